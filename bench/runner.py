@@ -18,8 +18,8 @@ import argparse
 import contextlib
 import json
 import os
+import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -37,6 +37,7 @@ from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
     add_zenoh_arguments,
+    local_endpoint,
     safe_chunk,
     telemetry_from_args,
 )
@@ -191,19 +192,15 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             "--record", str(record), *telemetry]
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 class _Recorder:
     """The run's ``hilbench record`` process: started before the children, stopped after."""
 
     def __init__(self, s: Scenario, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
                  run_name: str, env: dict[str, str], log: Any) -> None:
         self.path = plan.path or out_dir / "recording.mcap"
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        # A socket of its own in the private runtime directory: parallel runs
+        # (sweeps, campaigns) never meet, and other users cannot reach it.
+        self.endpoint = local_endpoint(f"run{os.getpid()}-{secrets.token_hex(4)}")
         self.stats_path = out_dir / "recorder.json"
         self.log_path = out_dir / "recorder.log"
         ready = out_dir / ".recorder-ready"
@@ -213,6 +210,7 @@ class _Recorder:
                 "--key", f"hilbench/{run_name}/**", "--listen", self.endpoint,
                 "--flush-ms", str(plan.flush_interval_s * 1000), "--stats", str(self.stats_path),
                 "--ready-file", str(ready), "--parent-pid", str(os.getpid()), "--quiet",
+                "--source", f"drive{s.node_id}", "--source", "controller", "--source", "bus",
                 "--metadata", "scenario=" + json.dumps(asdict(s)),
                 "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)})]
         if plan.net.zenoh_config is not None:
@@ -308,7 +306,8 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
             # --connect points (a remote recorder, a router).
             expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
             wait_s = 10.0 if expected else 0.0
-            # Without any endpoint the children use the default (a recorder on 7447).
+            # Without any endpoint the children use the default (the private
+            # zenoh-telemetry.sock of a standalone `hilbench record`).
             net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
                                   plan.net.zenoh_config)
             telemetry = [*net.to_args(), *PublishOptions(
@@ -459,7 +458,8 @@ def _telemetry_metrics(outcome: RecorderOutcome | None,
         out["recording"] = str(outcome.path) if outcome.path else None
         out["error"] = outcome.error
         if outcome.stats:
-            out.update({k: outcome.stats[k] for k in ("lost_samples", "gaps", "streams")
+            out.update({k: outcome.stats[k] for k in ("lost_samples", "gaps", "refused",
+                                                      "refused_samples", "streams")
                         if k in outcome.stats})
     if controller:
         out["controller_publisher"] = controller

@@ -14,11 +14,11 @@ from mcap_ros2._dynamic import generate_dynamic
 
 from bench.recording import read_metadata, read_series
 from bench.telemetry.config import (
-    DEFAULT_ENDPOINT,
     PublishOptions,
     Role,
     TelemetryConfig,
     add_publish_arguments,
+    local_endpoint,
     publish_options_from_args,
     telemetry_from_args,
 )
@@ -118,8 +118,10 @@ def test_packets_round_trip() -> None:
 
 def test_defaults_stay_on_loopback_with_multicast_off() -> None:
     net = TelemetryConfig()
-    assert net.endpoints("publisher") == ((DEFAULT_ENDPOINT,), ())
-    assert net.endpoints("recorder") == ((), (DEFAULT_ENDPOINT,))
+    ep = local_endpoint()
+    assert ep.startswith("unixsock-stream/") and ep.endswith("/zenoh-telemetry.sock")
+    assert net.endpoints("publisher") == ((ep,), ())
+    assert net.endpoints("recorder") == ((), (ep,))
     roles: tuple[Role, ...] = ("publisher", "recorder")
     for role in roles:
         conf = net.to_zenoh(role)
@@ -191,10 +193,13 @@ def test_recorder_counts_gaps_lost_tails_and_restarts(tmp_path: Path) -> None:
     rec._process(key, encode_end(400))  # 320..399 lost at the end
     rec._process("hilbench/r/other/x", b"garbage")
     st = rec.streams[key]
-    assert (st.received, st.gaps, st.missing, st.duplicates) == (256, 2, 144, 64)
+    counted = rec.stats()["streams"][key]
+    assert (counted["received"], counted["gaps"], counted["missing"],
+            counted["duplicates"]) == (256, 2, 144, 64)
     assert st.ended and st.published == 400
     rec._process(key, _batch(0, 8))  # the publisher started over
     assert st.restarts == 1
+    assert rec.stats()["streams"][key]["missing"] == 144  # the old tail stays counted
     rec._close()
     stats = read_metadata(tmp_path / "gaps.mcap")["telemetry"]
     assert stats["streams"][key]["missing"] == 144 and stats["lost_samples"] == 144

@@ -10,7 +10,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from bench.telemetry.config import add_zenoh_arguments, telemetry_from_args
+from bench.telemetry.config import add_zenoh_arguments, check_chunk, telemetry_from_args
 from protocols.errors import ConfigError
 
 DESCRIPTION = (
@@ -18,8 +18,9 @@ DESCRIPTION = (
     "channel per stream, raw CAN frames on their own channel, the run's config, EDS and "
     "controller coefficients as metadata and attachments. Runs until SIGINT / SIGTERM "
     "(or --duration); then waits for the data still in flight and writes the summary. "
-    "By default listens on tcp/127.0.0.1:7447, where the drive emulator and the "
-    "controller connect by default. Exit code 0 when the file is complete, 1 when it "
+    "By default listens on a Unix socket in the user's private runtime directory "
+    "(<dir>/zenoh-telemetry.sock, mode 0600; no TCP port), where the drive emulator and "
+    "the controller connect by default. Exit code 0 when the file is complete, 1 when it "
     "could not be written, 2 on bad arguments.")
 
 
@@ -42,6 +43,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="after SIGINT / SIGTERM, seconds of quiet to wait for streams that "
                    "have not ended (default: %(default)s)")
     p.add_argument("--duration", type=float, help="stop by itself after this many seconds")
+    p.add_argument("--source", action="append", default=[], metavar="NAME",
+                   help="take samples only from this source (drive1, controller, bus; "
+                   "repeatable); others are refused and counted (default: every source)")
     p.add_argument("--metadata", action="append", default=[], metavar="NAME=JSON",
                    help="add a metadata record NAME whose fields are the JSON object "
                    "(repeatable)")
@@ -78,7 +82,8 @@ def _record(args: argparse.Namespace) -> int:
         out=args.out, key=args.key, net=telemetry_from_args(args),
         flush_interval_s=args.flush_ms / 1000.0, linger_s=args.linger,
         metadata=_metadata(args.metadata), stats_path=args.stats,
-        ready_path=args.ready_file, duration_s=args.duration, parent_pid=args.parent_pid)
+        ready_path=args.ready_file, duration_s=args.duration, parent_pid=args.parent_pid,
+        sources=tuple(check_chunk(x, "--source") for x in args.source))
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:
@@ -111,6 +116,9 @@ def _print_stats(stats: dict[str, Any]) -> None:
         print(f"  {key}: {st['received']} samples (published {published}), "
               f"{st['gaps']} gaps, {st['missing']} missing", file=out)
     print(f"lost samples: {stats['lost_samples']}", file=out)
+    if stats.get("refused"):
+        reasons = ", ".join(f"{k} {v}" for k, v in stats["refused"].items())
+        print(f"refused packets: {reasons} ({stats['refused_samples']} samples)", file=out)
 
 
 if __name__ == "__main__":

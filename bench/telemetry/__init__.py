@@ -24,10 +24,10 @@ Errors: :class:`~bench.telemetry.config.TelemetryError` (session set-up) and
 """
 
 from bench.telemetry.config import (
-    DEFAULT_ENDPOINT,
     PublishOptions,
     TelemetryConfig,
     TelemetryError,
+    local_endpoint,
 )
 
-__all__ = ["DEFAULT_ENDPOINT", "PublishOptions", "TelemetryConfig", "TelemetryError"]
+__all__ = ["PublishOptions", "TelemetryConfig", "TelemetryError", "local_endpoint"]

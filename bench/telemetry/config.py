@@ -1,11 +1,20 @@
 """Zenoh session configuration shared by every publisher and recorder.
 
-Defaults keep everything on this machine: peer mode, multicast scouting off
-(these machines must not multicast), and explicit loopback endpoints -- the
-recorder listens on ``tcp/127.0.0.1:7447`` and publishers connect to it. To
-span hosts, give ``--connect tcp/HOST:PORT`` (a ``zenohd`` router or another
-peer) and / or ``--listen tcp/ADDR:PORT``; once either is given, only the
-given endpoints are used.
+Defaults keep everything on this machine and to its user: peer mode,
+multicast scouting off (these machines must not multicast), and one explicit
+endpoint, a Unix socket in the user's private runtime directory (the embedded
+bus's: ``$HILBENCH_BUS_DIR`` > ``$XDG_RUNTIME_DIR/hilbench`` >
+``/tmp/hilbench-<uid>``, mode 0700, owned by the user; the socket itself
+0600). The recorder listens on it and publishers connect to it; no TCP or UDP
+port is opened, so another local user can neither connect nor publish into a
+recording. ``hilbench run`` gives each run a socket of its own.
+
+To span hosts, give ``--connect tcp/HOST:PORT`` (a ``zenohd`` router or
+another peer) and / or ``--listen tcp/ADDR:PORT``; once either is given, only
+the given endpoints are used. Across hosts, authenticate: a
+``--zenoh-config FILE`` with Zenoh's TLS transport (``tls/HOST:PORT`` with
+``transport/link/tls`` certificates) or user-password authentication
+(``transport/auth/usrpwd``); see ``docs/telemetry.md``.
 
 Precedence: flags > ``--zenoh-config FILE`` (a JSON5 Zenoh configuration,
 for tuning beyond these flags) > built-in defaults. Multicast scouting stays
@@ -16,15 +25,40 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import zenoh
 
+from bench.embedded_bus import framing as fr
 from protocols.errors import ConfigError, HilBenchError
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+UNIXSOCK = "unixsock-stream/"
+
+
+def local_endpoint(name: str = "telemetry", runtime_dir: str | os.PathLike[str] | None = None
+                   ) -> str:
+    """The private Unix-socket endpoint ``name`` (``unixsock-stream/<dir>/zenoh-<name>.sock``).
+
+    ``telemetry`` is the default that ``hilbench record`` listens on and the
+    drive emulator and controller connect to when no endpoint is given.
+
+    Raises
+    ------
+    ConfigError
+        If the runtime directory is not private to this user.
+    """
+    check_chunk(name, "endpoint name")
+    return f"{UNIXSOCK}{fr.runtime_dir(runtime_dir)}/zenoh-{name}.sock"
+
+
+def socket_path(endpoint: str) -> Path | None:
+    """The file of a ``unixsock-stream`` endpoint, None for other transports."""
+    if not endpoint.startswith(UNIXSOCK):
+        return None
+    return Path(endpoint[len(UNIXSOCK):].split("#", 1)[0])
 
 Role = Literal["publisher", "recorder"]
 
@@ -40,7 +74,7 @@ class TelemetryConfig:
     Attributes
     ----------
     mode : Zenoh mode, ``peer`` (default) or ``client`` (through a router only)
-    connect : endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``
+    connect : endpoints to connect to, e.g. ``tcp/192.0.2.1:7447``
     listen : endpoints to listen on
     zenoh_config : optional JSON5 Zenoh configuration file applied first
     """
@@ -57,10 +91,11 @@ class TelemetryConfig:
                 raise ConfigError(f"bad Zenoh endpoint {ep!r} (expected e.g. tcp/127.0.0.1:7447)")
 
     def endpoints(self, role: Role) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        """(connect, listen) for ``role``, with the loopback defaults filled in."""
+        """(connect, listen) for ``role``, with the private local default filled in."""
         if self.connect or self.listen:
             return self.connect, self.listen
-        return ((), (DEFAULT_ENDPOINT,)) if role == "recorder" else ((DEFAULT_ENDPOINT,), ())
+        ep = local_endpoint()
+        return ((), (ep,)) if role == "recorder" else ((ep,), ())
 
     def to_zenoh(self, role: Role) -> zenoh.Config:
         """The Zenoh configuration object.
@@ -94,13 +129,24 @@ class TelemetryConfig:
             If the session cannot be opened (e.g. a listen endpoint is taken).
         """
         conf = self.to_zenoh(role)
+        connect, listen = self.endpoints(role)
         try:
-            return zenoh.open(conf)
+            session = zenoh.open(conf)
         except zenoh.ZError as err:
-            connect, listen = self.endpoints(role)
             raise TelemetryError(
                 f"cannot open Zenoh session (listen {list(listen)}, connect {list(connect)}): "
                 f"{err}") from err
+        for ep in listen:
+            # The directory is private already; the socket's own mode should not
+            # depend on the umask of whoever started us.
+            path = socket_path(ep)
+            if path is not None:
+                try:
+                    os.chmod(path, 0o600)
+                except OSError as err:
+                    session.close()
+                    raise TelemetryError(f"cannot restrict Zenoh socket {path}: {err}") from err
+        return session
 
     def to_args(self) -> list[str]:
         """Flags that reproduce this config in a child process."""
@@ -164,10 +210,11 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("telemetry network (Zenoh)")
     g.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to, e.g. tcp/192.0.2.1:7447 for a zenohd "
-                   "router (repeatable; default: tcp/127.0.0.1:7447 for publishers)")
+                   "router (repeatable; default for publishers: the private Unix socket "
+                   "<runtime dir>/zenoh-telemetry.sock)")
     g.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to listen on (repeatable; default: "
-                   "tcp/127.0.0.1:7447 for the recorder)")
+                   help="Zenoh endpoint to listen on (repeatable; default for the recorder: "
+                   "the private Unix socket <runtime dir>/zenoh-telemetry.sock)")
     g.add_argument("--zenoh-mode", choices=["peer", "client"], default="peer",
                    help="Zenoh mode (default: %(default)s)")
     g.add_argument("--zenoh-config", type=Path, metavar="FILE",

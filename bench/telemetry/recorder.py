@@ -21,6 +21,16 @@ count is higher than what arrived counts the lost tail. The counts go into
 the file's metadata record ``telemetry`` and into the stats JSON that
 ``hilbench run`` merges into ``metrics.json``.
 
+What gets in: the transport keeps other users out (a private Unix socket by
+default, see :mod:`bench.telemetry.config`); the recorder then takes only
+what fits the run. A sample must sit at ``hilbench/<run>/<source>/<stream>``,
+from one of the expected sources (when the recorder was told them, as
+``hilbench run`` does); a stream keeps the schema of its first
+batch; a source's metadata and an attachment's content are written once and
+never replaced; an end-of-stream marker only counts the lost tail, it never
+makes later samples look like duplicates. Everything else is refused and
+counted by reason (``refused`` in the stats and the ``telemetry`` metadata).
+
 Stopping: on a stop request the recorder keeps receiving until every stream
 it knows has ended and the network has been quiet for a moment (or for
 ``linger_s`` when some stream never ended), so data in flight when the run
@@ -64,7 +74,8 @@ class RecorderConfig:
     ----------
     out : the MCAP file
     key : Zenoh key expression to subscribe to
-    net : Zenoh endpoints (the recorder listens on tcp/127.0.0.1:7447 by default)
+    net : Zenoh endpoints (by default the recorder listens on the private Unix socket
+        of :func:`bench.telemetry.config.local_endpoint`)
     flush_interval_s : wall time between chunk flushes; bounds the loss on SIGKILL
     linger_s : after a stop request, quiet time after which to stop when some
         stream never sent its end marker
@@ -74,6 +85,8 @@ class RecorderConfig:
     ready_path : create this file once subscribed (for orchestrators)
     duration_s : stop by itself after this many seconds (None: on SIGINT / SIGTERM)
     parent_pid : stop when this process is gone (an orchestrator that was killed)
+    sources : the sources (``drive1``, ``controller``, ``bus``) whose samples are
+        taken; empty: any source under ``key``
     """
 
     out: Path
@@ -87,6 +100,7 @@ class RecorderConfig:
     ready_path: Path | None = None
     duration_s: float | None = None
     parent_pid: int | None = None
+    sources: tuple[str, ...] = ()
 
 
 @dataclass
@@ -118,6 +132,10 @@ class Recorder:
         self.config = config
         self.streams: dict[str, StreamStats] = {}
         self.bad_packets = 0
+        self.refused: dict[str, int] = {}
+        self.refused_samples = 0
+        self._stream_schema: dict[str, tuple[str, str]] = {}
+        self._config_seen: dict[str, str] = {}
         self.flushes = 0
         self.max_backlog = 0
         self.first_packet_unix_s: float | None = None
@@ -126,7 +144,7 @@ class Recorder:
         self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
         self._schemas: dict[tuple[str, str], StreamSchema] = {}
         self._channels: dict[str, tuple[int, StreamSchema]] = {}
-        self._attached: set[tuple[str, int]] = set()
+        self._attached: dict[str, bytes] = {}
         self._writer: RecordingWriter | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -220,28 +238,56 @@ class Recorder:
         self._writer.flush()
         self.flushes += 1
 
+    def _refuse(self, reason: str, key: str, samples: int = 0) -> None:
+        if reason not in self.refused:
+            log.warning("refused telemetry on %s: %s", key, reason)
+        self.refused[reason] = self.refused.get(reason, 0) + 1
+        self.refused_samples += samples
+
+    def _source(self, key: str) -> str | None:
+        """The ``<source>`` of ``hilbench/<run>/<source>/<stream>``, None if ``key`` is not one."""
+        parts = key.split("/")
+        if len(parts) != 4 or parts[0] != "hilbench" or not all(parts):
+            return None
+        return parts[2]
+
     def _process(self, key: str, payload: bytes) -> None:
         try:
             pkt = decode_packet(payload)
         except (ValueError, UnicodeDecodeError):
             self.bad_packets += 1
             return
+        samples = pkt.count if pkt.kind == KIND_BATCH else 0
+        source = self._source(key)
+        if source is None:
+            self._refuse("bad_key", key, samples)
+            return
+        if self.config.sources and source not in self.config.sources:
+            self._refuse("unknown_source", key, samples)
+            return
         if pkt.kind == KIND_BATCH:
             self._batch(key, pkt.first_seq, pkt.count, pkt.schema_name, pkt.schema_text,
                         pkt.records)
         elif pkt.kind == KIND_END:
-            st = self.streams.setdefault(key, StreamStats())
-            published = pkt.first_seq
-            if published > st.next_seq:
-                st.gaps += 1
-                st.missing += published - st.next_seq
-                st.next_seq = published
-            st.published = published
-            st.ended = True
+            self._end(key, pkt.first_seq)
         elif pkt.kind == KIND_CONFIG and pkt.config is not None:
-            self._config(pkt.config)
+            self._config(key, source, pkt.config)
         else:
             self.bad_packets += 1
+
+    def _end(self, key: str, published: int) -> None:
+        st = self.streams.get(key)
+        if st is None:
+            self._refuse("end_of_unknown_stream", key)
+            return
+        if published < st.next_seq:
+            self._refuse("end_before_received", key)
+            return
+        # The tail is counted at the end (``stats``), next_seq stays: a marker
+        # that claims more than was sent must not turn the samples still to
+        # come into duplicates.
+        st.published = published
+        st.ended = True
 
     def _batch(self, key: str, first: int, count: int, name: str, text: str,
                records: memoryview) -> None:
@@ -257,6 +303,10 @@ class Recorder:
         if count == 0 or len(records) != count * schema.record_size:
             self.bad_packets += count != 0
             return
+        pinned = self._stream_schema.setdefault(key, (name, text))
+        if pinned != (name, text):
+            self._refuse("schema_mismatch", key, count)
+            return
         st = self.streams.setdefault(key, StreamStats())
         st.schema = name
         if first < st.next_seq:
@@ -264,14 +314,20 @@ class Recorder:
                 st.duplicates += count
                 return
             st.restarts += 1  # the publisher started over (a new process)
+            if st.published is not None and st.published > st.next_seq:
+                st.gaps += 1  # the old run's lost tail
+                st.missing += st.published - st.next_seq
+            st.published, st.ended = None, False
         elif first > st.next_seq:
             st.gaps += 1
             st.missing += first - st.next_seq
         st.next_seq = first + count
         st.received += count
-        st.ended = False
+        if st.published is not None and st.next_seq > st.published:
+            st.published = None
+            st.ended = False
         chan = self._channels.get(key)
-        if chan is None or chan[1] != schema:
+        if chan is None:
             chan = (self._writer.channel(key, schema), schema)
             self._channels[key] = chan
         self._writer.write_batch(chan[0], schema, first, count, records)
@@ -280,16 +336,32 @@ class Recorder:
             st.first_t = t[0]
         st.last_t = t[1]
 
-    def _config(self, config: dict[str, Any]) -> None:
+    def _config(self, key: str, source: str, config: dict[str, Any]) -> None:
         assert self._writer is not None
-        source = str(config.get("source", "unknown"))
-        self._writer.metadata(source, config.get("metadata", {}))
-        for name, media_type, text in config.get("attachments", []):
-            data = str(text).encode()
-            tag = (str(name), hash(data))
-            if tag not in self._attached:
-                self._attached.add(tag)
+        if config.get("source") != source:
+            self._refuse("config_source_mismatch", key)
+            return
+        metadata = config.get("metadata", {})
+        attachments = config.get("attachments", [])
+        if not isinstance(metadata, dict) or not isinstance(attachments, list) or not all(
+                isinstance(a, list) and len(a) == 3 for a in attachments):
+            self._refuse("bad_config", key)
+            return
+        text = json.dumps(metadata, sort_keys=True)
+        seen = self._config_seen.setdefault(source, text)
+        if seen != text:
+            self._refuse("config_conflict", key)
+            return
+        if seen is text:  # first time for this source
+            self._writer.metadata(source, metadata)
+        for name, media_type, body in attachments:
+            data = str(body).encode()
+            known = self._attached.get(str(name))
+            if known is None:
+                self._attached[str(name)] = data
                 self._writer.attach(str(name), str(media_type), data)
+            elif known != data:
+                self._refuse("attachment_conflict", key)
 
     def stats(self) -> dict[str, Any]:
         """Per-stream counts and totals (JSON-ready)."""
@@ -297,13 +369,19 @@ class Recorder:
         for key, st in sorted(self.streams.items()):
             d = asdict(st)
             d.pop("next_seq")
+            tail = (st.published - st.next_seq if st.published is not None else 0)
+            if tail > 0:
+                d["gaps"] += 1
+                d["missing"] += tail
             streams[key] = d
         return {
             "file": str(self.config.out),
             "streams": streams,
-            "lost_samples": sum(s.missing for s in self.streams.values()),
-            "gaps": sum(s.gaps for s in self.streams.values()),
+            "lost_samples": sum(d["missing"] for d in streams.values()),
+            "gaps": sum(d["gaps"] for d in streams.values()),
             "bad_packets": self.bad_packets,
+            "refused": dict(sorted(self.refused.items())),
+            "refused_samples": self.refused_samples,
             "flushes": self.flushes,
             "max_backlog_packets": self.max_backlog,
             "first_packet_unix_s": self.first_packet_unix_s,
