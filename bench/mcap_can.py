@@ -83,7 +83,7 @@ class McapReader(MessageReader):
                     error_state_indicator=bool(row["error_state_indicator"]),
                     is_rx=bool(row["is_rx"]),
                     dlc=dlc,
-                    data=bytes(row["data"][:dlc]),
+                    data=b"" if row["is_remote_frame"] else bytes(row["data"][:dlc]),
                     channel=topic,
                 )
 
@@ -118,7 +118,11 @@ class McapWriter(MessageWriter):
         data = bytes(msg.data)[:64]
         payload = np.zeros((1, 64), dtype=np.uint8)
         payload[0, :len(data)] = np.frombuffer(data, dtype=np.uint8)
-        cols = {"cycle": [0], "id": [msg.arbitration_id], "dlc": [len(data)],
+        # A remote frame carries no data but requests dlc bytes: keep that length.
+        dlc = msg.dlc if msg.is_remote_frame else len(data)
+        if msg.is_remote_frame:
+            payload[:] = 0
+        cols = {"cycle": [0], "id": [msg.arbitration_id], "dlc": [dlc],
                 "is_rx": [msg.is_rx], "is_extended_id": [msg.is_extended_id],
                 "is_remote_frame": [msg.is_remote_frame], "is_error_frame": [msg.is_error_frame],
                 "is_fd": [msg.is_fd], "bitrate_switch": [msg.bitrate_switch],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -51,12 +52,27 @@ def test_logger_and_logreader_pick_the_plugin_by_suffix(tmp_path: Path) -> None:
     got = list(reader)
     assert len(got) == len(sent)
     for a, b in zip(got, sent, strict=True):
-        # A remote frame has no data; its requested length is not kept.
-        if b.is_remote_frame:
-            assert a.is_remote_frame and a.arbitration_id == b.arbitration_id
-        else:
-            assert same(a, b), (a, b)
+        assert same(a, b), (a, b)
+    remote = next(m for m in got if m.is_remote_frame)
+    assert (remote.dlc, remote.data) == (4, bytearray())  # the requested length is kept
     assert [c.topic for c in channels(path)] == ["hilbench/bus/bus/frames"]
+
+
+def test_frames_convert_to_and_from_python_cans_asc_unchanged(tmp_path: Path) -> None:
+    # python-can's own ASC writer and reader on the other side of the plugin.
+    mcap_path, asc_path = tmp_path / "bus.mcap", tmp_path / "bus.asc"
+    writer = can.Logger(str(mcap_path))
+    for msg in frames():
+        writer(msg)
+    writer.stop()
+    with can.Logger(str(asc_path)) as asc:
+        for msg in can.LogReader(str(mcap_path)):
+            asc(msg)
+    back = [m for m in can.LogReader(str(asc_path)) if not m.is_error_frame]
+    sent = [m for m in frames() if not m.is_error_frame]
+    assert [(m.arbitration_id, m.is_remote_frame, m.dlc, bytes(m.data), m.is_fd)
+            for m in back] == [(m.arbitration_id, m.is_remote_frame, m.dlc, bytes(m.data),
+                                m.is_fd) for m in sent]
 
 
 def test_the_reader_reads_a_log_cut_short(tmp_path: Path) -> None:
@@ -110,3 +126,29 @@ def test_can_logger_and_can_player_work_on_mcap(tmp_path: Path, embedded_bus: st
         while (got := bus.recv(timeout=1.0)) is not None:
             played.append((got.arbitration_id, bytes(got.data)))
     assert played == [(m.arbitration_id, bytes(m.data)) for m in sent]
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".log"])
+def test_inspect_summarizes_any_trace_python_can_reads(tmp_path: Path, suffix: str) -> None:
+    path = tmp_path / f"trace{suffix}"
+    with can.Logger(str(path)) as log:  # python-can's own writer for the format
+        for msg in frames():
+            log(msg)
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "inspect", str(path), "--json"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["frames"] == len(frames())
+    assert info["error_frames"] == 1 and info["remote_frames"] == 1
+    assert sum(info["ids"].values()) == len(frames()) - 1
+    assert info["duration_s"] == pytest.approx(0.00125, abs=1e-5)
+
+
+def test_inspect_names_the_formats_it_reads(tmp_path: Path) -> None:
+    path = tmp_path / "trace.xyz"
+    path.write_text("not a trace\n")
+    out = subprocess.run([sys.executable, "-m", "bench.cli", "inspect", str(path)],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode != 0
+    assert "not a format hilbench inspect reads" in out.stderr and ".blf" in out.stderr
+    assert "Traceback" not in out.stderr

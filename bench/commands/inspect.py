@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +30,12 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "duration (simulated time), sequence gaps per stream, bus load, the run's "
         "configuration and attachments. --plot renders the standard plots and --export csv "
         "writes one CSV per channel, both from the recording alone. --recover rewrites a "
-        "recording cut short (recorder killed) into a complete file first.",
+        "recording cut short (recorder killed) into a complete file first. A CAN trace in "
+        "any other format python-can reads (.asc, .blf, .csv, .log, .trc, ...) gets a frame "
+        "summary (frames per identifier, duration, error / remote / FD frames).",
     )
-    p.add_argument("file", type=Path, help="the recording (.mcap)")
+    p.add_argument("file", type=Path, help="the recording (.mcap), or a CAN trace python-can "
+                   "reads")
     p.add_argument("--json", action="store_true", help="print the description as JSON")
     p.add_argument("--plot", type=Path, metavar="DIR",
                    help="write run.png and streams.png into DIR")
@@ -48,6 +52,8 @@ def _inspect(args: argparse.Namespace) -> int:
     path: Path = args.file
     if not path.exists():
         raise ConfigError(f"{path}: no such file")
+    if path.suffix.lower() != ".mcap":
+        return _inspect_trace(path, args)
     if args.recover:
         fixed = args.out or path.with_suffix(".recovered.mcap")
         report = recover(path, fixed)
@@ -69,6 +75,77 @@ def _inspect(args: argparse.Namespace) -> int:
         out = args.out if args.out and not args.recover else path.with_suffix("")
         for written in export_csv(path, out):
             print(f"exported {written}")
+    return 0
+
+
+def trace_formats() -> list[str]:
+    """The file suffixes python-can reads here (its own readers and the plugins')."""
+    from can.io.player import MESSAGE_READERS
+
+    return [*sorted(set(MESSAGE_READERS) - {".mcap"}), "(each also .gz)"]
+
+
+def describe_trace(path: Path) -> dict[str, Any]:
+    """Frame counts of a CAN trace in a format python-can reads.
+
+    Raises
+    ------
+    ConfigError
+        If python-can has no reader for the file's suffix, or cannot parse it.
+    """
+    import can
+
+    suffix = "".join(path.suffixes[-2:]) if path.suffix.lower() == ".gz" else path.suffix
+    unknown = ConfigError(f"{path}: not a format hilbench inspect reads (MCAP, or a CAN "
+                          f"trace python-can reads: {', '.join(trace_formats())})")
+    # python-can's readers raise what their parsers raise on a damaged file.
+    damaged = (ValueError, OSError, EOFError, IndexError, KeyError, struct.error)
+    try:
+        reader = can.LogReader(str(path))
+    except damaged as err:
+        if "No read support" in str(err):
+            raise unknown from err
+        raise ConfigError(f"{path}: cannot read it as a {suffix} trace: {err}") from err
+    except ImportError as err:  # e.g. .mf4 without asammdf
+        raise ConfigError(f"{path}: reading {suffix} needs an optional package: {err}") from err
+    per_id: dict[str, int] = {}
+    kinds = {"frames": 0, "error_frames": 0, "remote_frames": 0, "fd_frames": 0}
+    first = last = None
+    try:
+        with reader:
+            for msg in reader:
+                kinds["frames"] += 1
+                kinds["error_frames"] += msg.is_error_frame
+                kinds["remote_frames"] += msg.is_remote_frame
+                kinds["fd_frames"] += msg.is_fd
+                if not msg.is_error_frame:
+                    ident = (f"0x{msg.arbitration_id:08X}" if msg.is_extended_id
+                             else f"0x{msg.arbitration_id:03X}")
+                    per_id[ident] = per_id.get(ident, 0) + 1
+                first = msg.timestamp if first is None else first
+                last = msg.timestamp
+    except damaged as err:
+        raise ConfigError(f"{path}: cannot read it as a {suffix} trace: {err}") from err
+    return {"file": str(path), "format": suffix, **kinds,
+            "start_s": first, "end_s": last,
+            "duration_s": (last - first) if first is not None and last is not None else 0.0,
+            "ids": dict(sorted(per_id.items()))}
+
+
+def _inspect_trace(path: Path, args: argparse.Namespace) -> int:
+    if args.plot or args.export or args.recover:
+        raise ConfigError("--plot, --export and --recover take an MCAP recording; "
+                          f"{path.name} is a CAN trace (convert it with python-can's "
+                          "can.logconvert, e.g. to .mcap, first)")
+    info = describe_trace(path)
+    if args.json:
+        print(json.dumps(info, indent=1))
+        return 0
+    print(f"{info['file']}: {info['format']} trace, {info['frames']} frames over "
+          f"{info['duration_s']:.4f} s ({info['error_frames']} error, "
+          f"{info['remote_frames']} remote, {info['fd_frames']} FD)")
+    for ident, n in info["ids"].items():
+        print(f"  {ident}  {n:>9} frames")
     return 0
 
 
