@@ -1,9 +1,16 @@
 """The bus configuration every process shares, and the flags that set it.
 
 Precedence: command-line flags > environment (``HILBENCH_INTERFACE``,
-``HILBENCH_CHANNEL``, ``HILBENCH_BITRATE``, ``HILBENCH_FD``,
-``HILBENCH_DATA_BITRATE``) > built-in defaults (the embedded bus). There is no
-implicit configuration file.
+``HILBENCH_CHANNEL``, ``HILBENCH_BITRATE``, ``HILBENCH_FD`` = 1 / 0,
+``HILBENCH_DATA_BITRATE``) > built-in defaults (the embedded bus, CAN FD at
+1 Mbit/s nominal and 5 Mbit/s data rate). There is no implicit configuration
+file.
+
+Why CAN FD by default: the bench's cycle is the paper's 250 us, and on
+classic CAN at 1 Mbit/s even the least a cycle can carry (SYNC, the target
+torque, both encoder counts) takes 221-265 us of wire time, 88-106 % of the
+cycle before any statusword, SDO or heartbeat; no mapping fits. With bit
+rate switching the same frames cost less than half (README "Bus budget").
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ from protocols.errors import BusError, ConfigError
 DEFAULT_INTERFACE = "hilbench"
 DEFAULT_CHANNEL = "hb0"
 DEFAULT_BITRATE = 1_000_000
+DEFAULT_FD = True
+DEFAULT_DATA_BITRATE = 5_000_000
 
 
 @dataclass(frozen=True)
@@ -31,15 +40,15 @@ class BusConfig:
     interface : python-can interface name ("hilbench" = the embedded bus, "socketcan", ...)
     channel : channel name ("hb0", "vcan0", "can0", ...)
     bitrate : nominal bit rate (bit/s)
-    fd : CAN FD
+    fd : CAN FD, with bit rate switching (False: classic CAN)
     data_bitrate : CAN FD data phase bit rate (bit/s)
     """
 
     interface: str = DEFAULT_INTERFACE
     channel: str = DEFAULT_CHANNEL
     bitrate: int = DEFAULT_BITRATE
-    fd: bool = False
-    data_bitrate: int = 5_000_000
+    fd: bool = DEFAULT_FD
+    data_bitrate: int = DEFAULT_DATA_BITRATE
 
     def __post_init__(self) -> None:
         if self.bitrate <= 0 or self.data_bitrate <= 0:
@@ -76,6 +85,8 @@ class BusConfig:
                 "--bitrate", str(self.bitrate)]
         if self.fd:
             args += ["--fd", "--data-bitrate", str(self.data_bitrate)]
+        else:
+            args.append("--no-fd")
         return args
 
 
@@ -105,10 +116,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--bitrate", type=int,
                    default=int(env.get("HILBENCH_BITRATE", DEFAULT_BITRATE)),
                    help="nominal bit rate in bit/s (default: %(default)s)")
-    g.add_argument("--fd", action="store_true", default=env.get("HILBENCH_FD", "") == "1",
-                   help="use CAN FD")
+    g.add_argument("--fd", action=argparse.BooleanOptionalAction,
+                   default=env.get("HILBENCH_FD", "1" if DEFAULT_FD else "0") == "1",
+                   help="CAN FD with bit rate switching (default); --no-fd for classic CAN, "
+                   "e.g. a classic can0")
     g.add_argument("--data-bitrate", type=int,
-                   default=int(env.get("HILBENCH_DATA_BITRATE", 5_000_000)),
+                   default=int(env.get("HILBENCH_DATA_BITRATE", DEFAULT_DATA_BITRATE)),
                    help="CAN FD data bit rate in bit/s (default: %(default)s)")
 
 

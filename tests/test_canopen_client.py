@@ -37,7 +37,9 @@ def channel(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
 @pytest.fixture
 def network(channel: str) -> Iterator[canopen.Network]:
     net = canopen.Network()
-    net.connect(interface="hilbench", channel=channel)
+    # The bench's default bus is CAN FD: canopen opens it so through python-can
+    # and sends classic frames on it, as a classic CANopen tool on an FD bus does.
+    net.connect(interface="hilbench", channel=channel, fd=True)
     try:
         yield net
     finally:

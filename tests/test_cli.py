@@ -55,12 +55,16 @@ def test_realtime_run_completes_and_counts_late_cycles(tmp_path: Path) -> None:
 
 
 def test_master_takes_its_process_data_from_the_eds(tmp_path: Path) -> None:
-    from bench.controller.master import process_data_maps
+    from bench.controller.master import load_process_data
     from protocols import pdo
     from protocols.od import EDS_PATH
 
-    rpdo1, tpdo1, tpdo2 = process_data_maps(1)
-    assert (rpdo1, tpdo1, tpdo2) == (pdo.RPDO1_DEFAULT, pdo.TPDO1_DEFAULT, pdo.TPDO2_DEFAULT)
+    data = load_process_data(1)
+    assert (data.rpdo1, data.tpdo1, data.tpdo2) == (
+        pdo.RPDO1_DEFAULT, pdo.TPDO1_DEFAULT, pdo.TPDO2_DEFAULT)
+    # The encoder counts at every SYNC, the statusword at every 4th (EDS 0x1801:2).
+    assert (data.tpdo1_every, data.tpdo2_every) == (1, 4)
+    assert [data.due(k) for k in range(1, 9)] == [1, 1, 1, 3, 1, 1, 1, 3]
     # An EDS whose TPDO1 maps other objects: the controller refuses it clearly (exit 2).
     text = Path(EDS_PATH).read_text()
     start = text.index("[1A00sub1]")
@@ -74,3 +78,27 @@ def test_master_takes_its_process_data_from_the_eds(tmp_path: Path) -> None:
          "--boot-timeout", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert "EDS maps 0x1A00" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(("comm", "tt", "why"), [
+    ("1801", 255, "needs a synchronous cyclic TPDO2"),
+    ("1801", 0, "needs a synchronous cyclic TPDO2"),
+    ("1800", 2, "needs TPDO1 at every SYNC"),
+    ("1400", 254, "needs a synchronous RPDO1"),
+])
+def test_master_refuses_transmission_types_it_cannot_run_on(
+        tmp_path: Path, comm: str, tt: int, why: str) -> None:
+    from protocols.od import EDS_PATH
+
+    text = Path(EDS_PATH).read_text()
+    start = text.index(f"[{comm}sub2]")
+    end = text.index("\n\n", start)
+    section = text[start:end]
+    default = next(line for line in section.splitlines() if line.startswith("DefaultValue="))
+    eds = tmp_path / "other.eds"
+    eds.write_text(text[:start] + section.replace(default, f"DefaultValue={tt}") + text[end:])
+    proc = subprocess.run(
+        [sys.executable, "-m", "bench.controller", "--eds", str(eds), "--channel", "x",
+         "--boot-timeout", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert why in proc.stderr and f"type {tt}" in proc.stderr and "Traceback" not in proc.stderr

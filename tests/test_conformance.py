@@ -189,7 +189,8 @@ def test_cli_exit_code_and_junit_on_a_failure(
     node.od.on_write(range(0x1A00, 0x1C00), None, None)
     serve_node(node)
     junit = tmp_path / "report.xml"
-    code = cli.main(["conformance", "--interface", "hilbench", "--channel", channel,
+    # The node is served on a classic CAN channel (see serve_node).
+    code = cli.main(["conformance", "--interface", "hilbench", "--channel", channel, "--no-fd",
                      "--node", str(NODE), "--no-emulator", "--only", "sdo.abort.*",
                      "--junit", str(junit)])
     assert code == 1

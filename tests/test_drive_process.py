@@ -27,10 +27,12 @@ class Drive:
         self.record = tmp_path / "drive.npz"
         self.broker = BrokerProcess(BrokerConfig(channel=self.channel, runtime_dir=str(tmp_path)))
         self.broker.start()
+        # A classic CAN client, so the drive is told classic CAN too (its default is FD).
         self.bus = can.Bus(interface="hilbench", channel=self.channel)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "drive_emulator", "--interface", "hilbench", "--channel",
-             self.channel, "--record", str(self.record)], cwd=ROOT, stderr=subprocess.PIPE)
+             self.channel, "--no-fd", "--record", str(self.record)], cwd=ROOT,
+            stderr=subprocess.PIPE)
 
     def stop(self) -> int:
         """SIGTERM the drive; return its exit code."""
@@ -81,8 +83,17 @@ def wait_for(bus: can.BusABC, cob_id: int, timeout: float = 20.0) -> can.Message
             return msg
 
 
-def sync_status(bus: can.BusABC) -> State:
+def sync(bus: can.BusABC) -> None:
+    """One SYNC, answered by TPDO1 (encoder counts) as every SYNC is."""
     send(bus, 0x080)
+    wait_for(bus, 0x181)
+
+
+def sync_status(bus: can.BusABC) -> State:
+    # TPDO2 (statusword) answers every 4th SYNC counted from the NMT start (EDS
+    # default), so each call sends four; the last one's TPDO2 follows its TPDO1.
+    for _ in range(4):
+        sync(bus)
     msg = wait_for(bus, 0x281)
     return cia402.state_from_statusword(pdo.TPDO2_DEFAULT.unpack(bytes(msg.data))[0])
 
@@ -115,7 +126,7 @@ def test_bad_frames_leave_the_drive_running_and_defined(drive: Drive) -> None:
 def test_drive_writes_its_record_on_sigterm(drive: Drive) -> None:
     boot(drive.bus)
     for _ in range(5):
-        sync_status(drive.bus)
+        sync(drive.bus)
     assert drive.stop() == 0
     with np.load(drive.record) as data:
         assert len(data["time_s"]) == 5

@@ -7,7 +7,7 @@ import pytest
 from drive_emulator.axis import Axis, AxisConfig
 from drive_emulator.node import DriveNode
 from drive_emulator.plant import arm_params
-from protocols import cia402, emcy, pdo
+from protocols import cia402, emcy, pdo, sdo
 from protocols.cia402 import State
 from protocols.nmt import NmtState
 
@@ -15,9 +15,14 @@ NODE = 1
 SYNC, RPDO1, TPDO1, TPDO2, EMCY, HB = 0x080, 0x201, 0x181, 0x281, 0x081, 0x701
 
 
-def make_node(**axis: float) -> DriveNode:
+def make_node(tpdo2_every_sync: bool = True, **axis: float) -> DriveNode:
+    """A booted node; by default TPDO2 set to every SYNC (type 1) by SDO, so that
+    each SYNC shows the statusword and torque the tests look at."""
     node = DriveNode(NODE, Axis(arm_params(), AxisConfig(**axis)), heartbeat_ms=100)  # type: ignore[arg-type]
     assert node.boot() == [(HB, b"\x00")]
+    if tpdo2_every_sync:
+        answer = node.on_frame(0x601, sdo.encode_expedited_download(0x1801, 2, b"\x01"))
+        assert answer == [(0x581, bytes((0x60, 0x01, 0x18, 0x02)) + bytes(4))], answer
     return node
 
 
@@ -49,12 +54,17 @@ def test_boot_up_then_pre_operational_without_pdos() -> None:
     assert out[0][1] == bytes((NmtState.PRE_OPERATIONAL,))
 
 
-def test_tpdos_on_every_sync_when_operational() -> None:
-    node = make_node()
+def test_default_tpdos_when_operational() -> None:
+    # EDS defaults: TPDO1 (encoder counts) at every SYNC, TPDO2 (statusword,
+    # torque) at every 4th, counted from the NMT start.
+    node = make_node(tpdo2_every_sync=False)
     node.on_frame(0x000, bytes((0x01, 0)))  # start all nodes
-    for _ in range(3):
+    pattern = []
+    for _ in range(12):
         ids = [i for i, _ in node.on_frame(SYNC, b"")]
-        assert TPDO1 in ids and TPDO2 in ids
+        assert ids.count(TPDO1) == 1
+        pattern.append(ids.count(TPDO2))
+    assert pattern == [0, 0, 0, 1] * 3
 
 
 def test_rpdo_takes_effect_at_the_next_sync() -> None:

@@ -236,9 +236,10 @@ def test_transmission_type_n_sends_every_nth_sync() -> None:
     node = make_node()
     write_ok(node, 0x1800, 2, 3, 1)
     start(node)
-    pattern = [sum(1 for i, _ in sync(node) if i == TPDO1) for _ in range(9)]
-    assert pattern == [0, 0, 1, 0, 0, 1, 0, 0, 1]
-    assert all(sum(1 for i, _ in sync(node) if i == TPDO2) == 1 for _ in range(3))
+    frames = [sync(node) for _ in range(12)]
+    assert [sum(1 for i, _ in f if i == TPDO1) for f in frames] == [0, 0, 1] * 4
+    # TPDO2 keeps its own EDS default, type 4, on the same SYNC count.
+    assert [sum(1 for i, _ in f if i == TPDO2) for f in frames] == [0, 0, 0, 1] * 3
 
 
 def test_event_timer_and_inhibit_time_in_simulated_time() -> None:
@@ -301,7 +302,8 @@ def test_sync_cob_id_can_move() -> None:
     write_ok(node, 0x1005, 0, 0x07F, 4)
     start(node)
     assert node.on_frame(SYNC, b"") == []
-    assert {i for i, _ in node.on_frame(0x07F, b"")} >= {TPDO1, TPDO2}
+    assert {i for i, _ in node.on_frame(0x07F, b"")} >= {TPDO1}
+    assert TPDO2 in {i for _ in range(3) for i, _ in node.on_frame(0x07F, b"")}
     assert write(node, 0x1005, 0, 0x40000080, 4) == abort_frame(0x1005, 0, 0x06090030)
 
 

@@ -189,8 +189,9 @@ def test_default_pdo_communication(od: ObjectDictionary) -> None:
     assert od.get(0x1801, 1) == 0x280 + NODE_ID
     assert od.get(0x1802, 1) == valid | (0x380 + NODE_ID)
     assert od.get(0x1803, 1) == valid | (0x480 + NODE_ID)
-    for index in (0x1400, 0x1800, 0x1801):
+    for index in (0x1400, 0x1800):
         assert od.get(index, 2) == 1
+    assert od.get(0x1801, 2) == 4  # statusword + torque actual at every 4th SYNC
     for index in range(0x1800, 0x1804):
         assert od.get(index, 3) == 0
         assert od.get(index, 5) == 0

@@ -66,21 +66,41 @@ def test_run_writes_a_readable_recording_and_a_plot(runs: dict[str, tuple[Path, 
     frames = read_series(d / "recording.mcap", "/bus/frames")
     assert len(ctrl) == m["cycles"]
     assert [s["seq"] for s in drive] == list(range(len(drive)))
-    # Every SYNC the master sent is on the frame channel, with the TPDOs answering it.
+    # Every SYNC the master sent is on the frame channel, with the TPDOs answering
+    # it: TPDO1 every SYNC, TPDO2 every 4th (EDS defaults).
     ids = [f["id"] for f in frames]
     assert ids.count(0x080) == len(drive)
-    assert ids.count(0x181) == ids.count(0x281) == ids.count(0x080)
+    assert ids.count(0x181) == ids.count(0x080)
+    assert ids.count(0x281) == ids.count(0x080) // 4
     # The controller's arm counts are the drive's quantized true position.
     e = m["enable_cycle"]
     assert ctrl[100]["arm_counts"] == math.floor(drive[e + 99]["theta_a"] * 2**20 / (2 * math.pi))
 
 
-def test_bus_load_is_reported(runs: dict[str, tuple[Path, dict]]) -> None:
-    load = runs["15kg"][1]["bus_load"]
-    # RPDO1 + SYNC + TPDO1 + TPDO2 each cycle: about 350 bit times on classic CAN.
-    assert load["frames_per_cycle"] == pytest.approx(4.0, abs=0.05)
-    assert 120 < load["mean_pct"] < 160
-    assert runs["15kg"][1]["warnings"], "a classic 1 Mbit/s bus cannot carry this at 4 kHz"
+def test_the_default_run_fits_its_bus_with_headroom(runs: dict[str, tuple[Path, dict]]) -> None:
+    m = runs["15kg"][1]
+    assert m["bus"]["fd"] and m["bus"]["bitrate"] == 1_000_000
+    assert m["bus"]["data_bitrate"] == 5_000_000
+    load = m["bus_load"]
+    # RPDO1 + SYNC + TPDO1 each cycle, TPDO2 every 4th, a heartbeat every 400th.
+    assert load["frames_per_cycle"] == pytest.approx(3.25, abs=0.01)
+    # README "Bus budget": 141-188 us of 250 us per cycle at worst-case stuffing;
+    # the busiest cycle keeps room for an 8-byte SDO frame (55 us).
+    assert 50 < load["mean_pct"] < 62
+    assert load["max_pct"] < 78
+    assert load["overloaded_cycles"] == 0 and "warnings" not in m
+
+
+def test_a_bus_that_does_not_fit_still_warns(tmp_path: Path) -> None:
+    # The same process data on classic CAN at 1 Mbit/s: 221-265 us for SYNC,
+    # RPDO1 and TPDO1 alone, more than Ts = 250 us with TPDO2.
+    m = run_ok(tmp_path / "classic", "--no-fd", "--duration", "0.05")
+    assert not m["bus"]["fd"]
+    load = m["bus_load"]
+    assert load["mean_pct"] > 95 and load["max_pct"] > 100
+    assert load["overloaded_cycles"] >= load["cycles_counted"] // 4
+    (warning,) = m["warnings"]
+    assert warning.startswith("bus overloaded:") and "CAN 1000000 bit/s" in warning
 
 
 def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
@@ -96,7 +116,8 @@ def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k]), k
-    assert len(a["ctrl.frame_id"]) > 4 * 1200
+    # RPDO1 + SYNC + TPDO1 every cycle, TPDO2 every 4th.
+    assert len(a["ctrl.frame_id"]) > 3.25 * 1200
 
 
 @pytest.mark.parametrize("load", list(Load))

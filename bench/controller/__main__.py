@@ -24,7 +24,7 @@ from bench.controller.master import (
     ControllerRecord,
     Master,
     MasterConfig,
-    process_data_maps,
+    load_process_data,
 )
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
@@ -140,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             spec = catalog.build(args.law, Load.from_kg(args.ff_load), ts_s)
             law = CascadeLaw(spec, cfg.max_torque_nm)
         ref = SCurve(args.amplitude_deg, args.move_start, args.move_time)
-        process_data = process_data_maps(cfg.node_id, cfg.eds_path)
+        process_data = load_process_data(cfg.node_id, cfg.eds_path)
         publish = publish_options_from_args(args)
         bus = bus_config.open()
         try:

@@ -4,12 +4,21 @@ One cycle in lockstep (DESIGN "Time")::
 
     send RPDO1 (controlword, torque computed in the previous cycle)
     send SYNC k
-    wait for TPDO1 + TPDO2 of SYNC k (encoder counts, statusword, torque)
+    wait for the TPDOs due at SYNC k: TPDO1 (encoder counts) at every SYNC,
+        TPDO2 (statusword, torque actual) at every n-th (its transmission type)
     compute the torque for the next cycle
 
 so the torque computed from the samples of SYNC k acts over [k+1, k+2]: one
 cycle of compute delay, as on a real SYNC-driven drive. In real time, SYNC is
 paced on the wall clock and TPDOs that miss their cycle are counted as late.
+
+Which TPDOs a SYNC brings follows from their transmission types (CiA 301:
+type n = at every n-th SYNC), which the master reads from the EDS with the
+mappings, counting SYNCs from its NMT start as the drive does. Waiting for
+exactly those keeps a lockstep run deterministic: a cycle never depends on
+whether a frame happened to be read yet. The statusword is then at most
+n - 1 cycles older than the encoder counts; a fault reaches the master that
+much later than the SYNC at which the drive sampled it (EMCY comes at once).
 """
 
 from __future__ import annotations
@@ -30,7 +39,13 @@ from drive_emulator.axis import nm_to_per_mille, per_mille_to_nm
 from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, wrap_int32
 from protocols import cia402, cob, emcy, nmt, od, pdo
 from protocols.cia402 import State
-from protocols.errors import ConfigError, DriveError, DriveTimeoutError, FrameDecodeError
+from protocols.errors import (
+    ConfigError,
+    DriveError,
+    DriveTimeoutError,
+    FrameDecodeError,
+    SdoAbortedError,
+)
 from protocols.nmt import NmtCommand, NmtState
 
 log = logging.getLogger(__name__)
@@ -184,7 +199,8 @@ class Master:
     reference : function of time since OPERATION ENABLED (s) -> r (rad, motor side)
     config : MasterConfig
     log_frames : keep every frame in the record
-    process_data : RPDO1, TPDO1, TPDO2 layouts (default: from the EDS of ``config``)
+    process_data : RPDO1, TPDO1, TPDO2 layouts and periods (default: from the
+        EDS of ``config``)
     """
 
     def __init__(
@@ -194,7 +210,7 @@ class Master:
         reference: Reference,
         config: MasterConfig | None = None,
         log_frames: bool = True,
-        process_data: tuple[pdo.PdoMap, pdo.PdoMap, pdo.PdoMap] | None = None,
+        process_data: ProcessData | None = None,
     ) -> None:
         self.bus = bus
         self.law = law
@@ -203,8 +219,11 @@ class Master:
         self.log_frames = log_frames
         self.record = ControllerRecord()
         self._send_batch = getattr(bus, "send_batch", None)
-        self._rpdo1_map, self._tpdo1_map, self._tpdo2_map = process_data or process_data_maps(
+        self.process_data = process_data or load_process_data(
             self.cfg.node_id, self.cfg.eds_path)
+        self._rpdo1_map = self.process_data.rpdo1
+        self._tpdo1_map = self.process_data.tpdo1
+        self._tpdo2_map = self.process_data.tpdo2
         #: Called after every control cycle with the number of the SYNC just sent,
         #: once that cycle's record entries are in (telemetry hooks in here).
         self.on_cycle: Callable[[int], None] | None = None
@@ -298,15 +317,16 @@ class Master:
 
     # -- cycles ------------------------------------------------------------
     def _exchange(self, controlword: int, torque_per_mille: int, deadline: float | None) -> bool:
-        """One cycle on the bus; True if both TPDOs of this SYNC arrived in time."""
+        """One cycle on the bus; True if the TPDOs due at this SYNC arrived in time."""
         rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
         self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
         self._have = 0
+        due = self.process_data.due(self._cycle)
         bus = self.bus
         if deadline is None:
             limit = time.monotonic() + self.cfg.frame_timeout_s
-            while self._have != 3:
+            while self._have & due != due:
                 msg = bus.recv(timeout=self.cfg.frame_timeout_s)
                 if msg is None or time.monotonic() > limit:
                     raise DriveTimeoutError(
@@ -315,7 +335,7 @@ class Master:
                     )
                 self._dispatch(msg)
             return True
-        while self._have != 3:
+        while self._have & due != due:
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 return False
@@ -350,17 +370,21 @@ class Master:
             return target + cfg.ts_s
 
         controlword = cia402.CONTROLWORD_SHUTDOWN
-        for _ in range(cfg.enable_timeout_cycles):
+        enable_cycles = cfg.enable_timeout_cycles * self.process_data.tpdo2_every
+        for _ in range(enable_cycles):
             # The enable sequence waits for each SYNC's TPDOs, even in real time:
-            # each step depends on the statusword the previous one produced.
+            # each step depends on the statusword the previous one produced, so
+            # the controlword only moves on when a new statusword came.
             self._exchange(controlword, 0, None)
+            if not self._have & 2:
+                continue
             state = cia402.state_from_statusword(self.statusword)
             if state == State.OPERATION_ENABLED:
                 break
             controlword = _enable_step(state, controlword)
         else:
             raise DriveError(
-                f"node {cfg.node_id} not enabled after {cfg.enable_timeout_cycles} cycles "
+                f"node {cfg.node_id} not enabled after {enable_cycles} cycles "
                 f"(statusword 0x{self.statusword:04X})"
             )
         rec.enable_cycle = self._cycle
@@ -417,6 +441,30 @@ class Master:
         return rec
 
 
+@dataclass(frozen=True)
+class ProcessData:
+    """What the master exchanges with the drive each cycle.
+
+    Attributes
+    ----------
+    rpdo1, tpdo1, tpdo2 : the compiled layouts
+    tpdo1_every, tpdo2_every : the TPDO's period in SYNCs (its transmission
+        type, 1-240): it answers SYNC k when k, counted from the NMT start,
+        is a multiple of it
+    """
+
+    rpdo1: pdo.PdoMap
+    tpdo1: pdo.PdoMap
+    tpdo2: pdo.PdoMap
+    tpdo1_every: int = 1
+    tpdo2_every: int = 1
+
+    def due(self, sync: int) -> int:
+        """The TPDOs that answer SYNC ``sync`` (bit 0 TPDO1, bit 1 TPDO2)."""
+        return ((1 if sync % self.tpdo1_every == 0 else 0)
+                | (2 if sync % self.tpdo2_every == 0 else 0))
+
+
 #: What this master exchanges: (mapping object, the objects in order).
 _PROCESS_DATA = (
     (0x1600, (pdo.CONTROLWORD, pdo.TARGET_TORQUE)),
@@ -425,16 +473,18 @@ _PROCESS_DATA = (
 )
 
 
-def process_data_maps(
-    node_id: int, eds_path: str | None = None
-) -> tuple[pdo.PdoMap, pdo.PdoMap, pdo.PdoMap]:
-    """RPDO1, TPDO1 and TPDO2 layouts from the drive's EDS (its default mapping).
+def load_process_data(node_id: int, eds_path: str | None = None) -> ProcessData:
+    """RPDO1, TPDO1 and TPDO2 from the drive's EDS: default mapping and transmission types.
 
     Raises
     ------
     ConfigError
-        If the EDS cannot be read, or its default mapping is not the process
-        data this master runs on (DESIGN "Units and default process data").
+        If the EDS cannot be read, or its defaults are not process data this
+        master runs on (DESIGN "Units and default process data"): other
+        objects, an RPDO1 that is not synchronous, a TPDO1 not sent at every
+        SYNC (the law needs fresh counts each cycle) or a TPDO2 that is not
+        synchronous and cyclic (types 1-240; an event-driven statusword would
+        make a lockstep cycle depend on when a frame is read).
     """
     dictionary = od.load_file(eds_path, node_id) if eds_path else od.load_default(node_id)
     maps = []
@@ -448,7 +498,28 @@ def process_data_maps(
             need = ", ".join(f"0x{e.index:04X}:{e.subindex}" for e in wanted)
             raise ConfigError(f"EDS maps 0x{index:04X} to [{got}]; this master needs [{need}]")
         maps.append(layout)
-    return maps[0], maps[1], maps[2]
+    rpdo1_type, tpdo1_type, tpdo2_type = (
+        _transmission_type(dictionary, comm) for comm in (0x1400, 0x1800, 0x1801))
+    if rpdo1_type > 240:
+        raise ConfigError(f"EDS gives RPDO1 transmission type {rpdo1_type}; this master "
+                          f"needs a synchronous RPDO1 (0-240)")
+    if tpdo1_type != 1:
+        raise ConfigError(f"EDS gives TPDO1 transmission type {tpdo1_type}; this master "
+                          f"needs TPDO1 at every SYNC (type 1)")
+    if not 1 <= tpdo2_type <= 240:
+        raise ConfigError(f"EDS gives TPDO2 transmission type {tpdo2_type}; this master "
+                          f"needs a synchronous cyclic TPDO2 (1-240)")
+    return ProcessData(maps[0], maps[1], maps[2], tpdo1_type, tpdo2_type)
+
+
+def _transmission_type(dictionary: od.ObjectDictionary, comm: int) -> int:
+    try:
+        value = dictionary.get(comm, 2)
+    except SdoAbortedError as err:
+        raise ConfigError(f"EDS has no transmission type 0x{comm:04X}:02") from err
+    if not isinstance(value, int) or isinstance(value, bool):
+        raise ConfigError(f"EDS transmission type 0x{comm:04X}:02 = {value!r} is no integer")
+    return value
 
 
 def _enable_step(state: State, previous: int) -> int:

@@ -128,6 +128,23 @@ def cyclic_tpdos(eds: EdsFile) -> list[int]:
     return found
 
 
+def synchronous_tpdo_with(eds: EdsFile, index: int, sub: int = 0) -> tuple[int, int] | None:
+    """(number, transmission type) of a default-valid synchronous cyclic TPDO
+    (types 1-240: every n-th SYNC) that maps ``index:sub``, type 1 first."""
+    found = []
+    for n in range(1, 513):
+        comm = 0x1800 + n - 1
+        if comm not in eds.od:
+            break
+        cob_id, tt = eds.od.get(comm, 1), eds.od.get(comm, 2)
+        if (isinstance(cob_id, int) and not cob_id & 1 << 31 and isinstance(tt, int)
+                and 1 <= tt <= 240
+                and any((m.index, m.sub) == (index, sub)
+                        for m in eds.od.pdo_mapping(0x1A00 + n - 1))):
+            found.append((tt, n))
+    return (min(found)[1], min(found)[0]) if found else None
+
+
 def tpdo_with(eds: EdsFile, index: int, sub: int = 0) -> int | None:
     """The number of a default-valid TPDO of transmission type 1 that maps ``index:sub``."""
     for n in cyclic_tpdos(eds):
@@ -180,6 +197,7 @@ __all__ = [
     "rpdo_payload",
     "size_of",
     "sync_cycles",
+    "synchronous_tpdo_with",
     "tpdo_value",
     "tpdo_with",
     "u",

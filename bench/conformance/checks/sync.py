@@ -10,6 +10,7 @@ from bench.conformance.checks._common import (
     EdsFile,
     cyclic_tpdos,
     rpdo_payload,
+    synchronous_tpdo_with,
     tpdo_value,
     tpdo_with,
 )
@@ -66,9 +67,10 @@ def tpdo_on_every_sync(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
 
 @check("sync.tpdo_sampled_at_sync", "SYNC", "a TPDO on SYNC carries the values of that SYNC")
 def tpdo_sampled(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
-    n = tpdo_with(eds, 0x6041)
-    if n is None:
-        return skip("no cyclic TPDO maps the statusword 0x6041")
+    found = synchronous_tpdo_with(eds, 0x6041)
+    if found is None:
+        return skip("no synchronous cyclic TPDO maps the statusword 0x6041")
+    n, every = found
     t = Tester(bus, node_id)
     tpdo = cob.tpdo_id(n, node_id)
     seen = []
@@ -79,9 +81,14 @@ def tpdo_sampled(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
                            (CONTROLWORD_DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED)):
             t.controlword(cw)  # by SDO: in force before the next SYNC
             t.drain(0.0)
-            t.sync()
-            rx = t.wait_for(lambda r: r.cob_id == tpdo, _RESPONSE_S)
-            expect(rx is not None, f"no TPDO{n} after SYNC")
+            # Type n: the TPDO answers one of the next n SYNCs, with that SYNC's values.
+            rx = None
+            for _ in range(every):
+                t.sync()
+                rx = t.wait_for(lambda r: r.cob_id == tpdo, _RESPONSE_S)
+                if rx is not None:
+                    break
+            expect(rx is not None, f"no TPDO{n} (type {every}) in {every} SYNCs")
             assert rx is not None
             word = tpdo_value(eds, n, rx.data, 0x6041)
             assert word is not None
@@ -90,7 +97,7 @@ def tpdo_sampled(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
             seen.append(wanted.name)
     finally:
         t.reset_node()
-    return ok(f"TPDO{n} statusword followed the state at each SYNC: {', '.join(seen)}")
+    return ok(f"TPDO{n} (type {every}) statusword followed the state: {', '.join(seen)}")
 
 
 @check("sync.rpdo_at_next_sync", "SYNC", "a synchronous RPDO takes effect at the next SYNC")
