@@ -146,7 +146,8 @@ def test_inspect_shows_counts_gaps_bus_load_and_config(recorded_run: tuple[Path,
     assert counts["controller/state"] == m["cycles"]
     assert all(c["encoding"] == "cdr" for c in info["channels"])
     assert info["lost_samples"] == 0 and all(g["gaps"] == 0 for g in info["gaps"].values())
-    assert info["bus_load"]["frames_per_cycle"] == pytest.approx(4.0, abs=0.05)
+    # RPDO1 + SYNC + TPDO1 each cycle, TPDO2 every 4th (EDS defaults).
+    assert info["bus_load"]["frames_per_cycle"] == pytest.approx(3.25, abs=0.05)
     assert info["bus_load"]["mean_pct"] == pytest.approx(m["bus_load"]["mean_pct"], rel=0.05)
     assert info["metadata"]["scenario"]["load_kg"] == 15.0
     assert info["metadata"]["controller"]["name"] == "2dof-ppi"

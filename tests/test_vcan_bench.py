@@ -274,9 +274,13 @@ def test_closed_loop_on_vcan0_runs_every_cycle_in_lockstep(closed_loop: ClosedLo
     ids = [i for i, _ in frames_of(run.ctrl)]
     syncs = ids.count(SYNC)
     # Every SYNC the master sent (enable sequence, run, final shutdown) was answered
-    # by both TPDOs and integrated by the drive once.
+    # by TPDO1, every 4th also by TPDO2 (EDS defaults), and integrated by the
+    # drive once.
     assert syncs == len(run.drive["time_s"]) > m["cycles"]
-    assert ids.count(TPDO1) == ids.count(TPDO2) == ids.count(RPDO1) == syncs
+    assert ids.count(TPDO1) == ids.count(RPDO1) == syncs
+    assert ids.count(TPDO2) == syncs // 4
+    # The default bus is CAN FD (1 / 5 Mbit/s), on vcan0 as on the embedded bus.
+    assert m["bus"]["fd"] and not m.get("warnings"), m.get("warnings")
     # Heartbeats ride on SYNCs (simulated time), one per 100 ms = 400 cycles.
     assert ids.count(HEARTBEAT) >= syncs // 400
     for name in ("recording.mcap", "run.png"):
@@ -297,7 +301,7 @@ def test_closed_loop_frames_crossed_vcan0_as_the_master_logged_them(
     # over the kernel's bus, byte for byte and in the order the master logged.
     on_wire = [f for f in closed_loop.transcript if f[0] in PROCESS_DATA]
     logged = [f for f in frames_of(closed_loop.vcan.ctrl) if f[0] in PROCESS_DATA]
-    assert len(on_wire) == len(logged) > 4 * closed_loop.vcan.metrics["cycles"]
+    assert len(on_wire) == len(logged) > 3.25 * closed_loop.vcan.metrics["cycles"]
     assert on_wire == logged
 
 
@@ -376,6 +380,18 @@ def ids_of(answer: list[Frame]) -> list[int]:
     return sorted(i for i, _ in answer)
 
 
+def syncs_until_tpdo2(dump: CanDump, drive: subprocess.Popen[bytes], what: str) -> list[Frame]:
+    """Three SYNCs answered by TPDO1 alone, then the 4th, answered by TPDO1 + TPDO2.
+
+    TPDO2 has transmission type 4 (EDS default), counted from the NMT start;
+    the answer to the 4th SYNC is returned.
+    """
+    for k in range(3):
+        answer = answer_to(dump, drive, "080#", (TPDO1,), f"TPDO1 of SYNC {k + 1} ({what})")
+        assert TPDO2 not in ids_of(answer), show(answer)
+    return answer_to(dump, drive, "080#", (TPDO1, TPDO2), f"TPDOs of SYNC 4 ({what})")
+
+
 @needs_socketcan()
 @pytest.mark.timeout(TEST_TIMEOUT_S)
 def test_cansend_and_candump_drive_the_emulator_through_nmt(tmp_path: Path) -> None:
@@ -389,16 +405,17 @@ def test_cansend_and_candump_drive_the_emulator_through_nmt(tmp_path: Path) -> N
         answer = answer_to(dump, drive, "080#", (HEARTBEAT,), "heartbeat in pre-operational")
         assert answer == [(HEARTBEAT, PRE_OPERATIONAL)], show(answer)
 
-        # NMT start: now every SYNC brings TPDO1 (8 bytes) and TPDO2 (4 bytes); the
-        # next heartbeat is 100 ms (400 SYNCs) away.
+        # NMT start: now every SYNC brings TPDO1 (8 bytes), every 4th also TPDO2
+        # (4 bytes); the next heartbeat is 100 ms (400 SYNCs) away.
         dump.send("000#0101")
-        answer = answer_to(dump, drive, "080#", (TPDO1, TPDO2), "TPDOs after NMT start")
+        answer = syncs_until_tpdo2(dump, drive, "after NMT start")
         assert ids_of(answer) == [TPDO1, TPDO2], show(answer)
         assert tpdo_values(answer) == (0, 0, State.SWITCH_ON_DISABLED, 0)
 
-        # An RPDO from cansend (controlword shutdown, torque 0) acts at the next SYNC.
+        # An RPDO from cansend (controlword shutdown, torque 0) acts at the next
+        # SYNC; the statusword shows it with the next TPDO2, 4 SYNCs on.
         dump.send("201#06000000")
-        answer = answer_to(dump, drive, "080#", (TPDO1, TPDO2), "TPDOs after the RPDO")
+        answer = syncs_until_tpdo2(dump, drive, "after the RPDO")
         assert ids_of(answer) == [TPDO1, TPDO2], show(answer)
         assert tpdo_values(answer)[2] == State.READY_TO_SWITCH_ON
 
@@ -414,10 +431,15 @@ def test_cansend_and_candump_drive_the_emulator_through_nmt(tmp_path: Path) -> N
         # After the reset the CiA 402 state machine starts over, and the first SYNC
         # carries the heartbeat again, now with the operational state.
         dump.send("000#0101")
-        answer = answer_to(dump, drive, "080#", (TPDO1, TPDO2, HEARTBEAT),
-                           "TPDOs and heartbeat after the reset")
-        assert ids_of(answer) == [TPDO1, TPDO2, HEARTBEAT], show(answer)
+        answer = answer_to(dump, drive, "080#", (TPDO1, HEARTBEAT),
+                           "TPDO1 and heartbeat after the reset")
+        assert ids_of(answer) == [TPDO1, HEARTBEAT], show(answer)
         assert dict(answer)[HEARTBEAT] == OPERATIONAL
+        for k in range(2):
+            answer = answer_to(dump, drive, "080#", (TPDO1,), f"TPDO1 of SYNC {k + 2}")
+            assert ids_of(answer) == [TPDO1], show(answer)
+        answer = answer_to(dump, drive, "080#", (TPDO1, TPDO2), "TPDOs of SYNC 4")
+        assert ids_of(answer) == [TPDO1, TPDO2], show(answer)
         assert tpdo_values(answer)[2] == State.SWITCH_ON_DISABLED
         assert drive.poll() is None
         assert stop_process(drive) == 0, (tmp_path / "drive.log").read_text()
