@@ -72,7 +72,8 @@ class MasterConfig:
     clock : lockstep or real time
     boot_timeout_s : wall time to wait for the drive's boot-up
     frame_timeout_s : wall time to wait for a cycle's TPDOs in lockstep
-    enable_timeout_cycles : cycles the CiA 402 enable sequence may take
+    enable_timeout_cycles : statusword updates (TPDO2 periods) the CiA 402 enable
+        sequence may take
     fd : send CAN FD frames with bit rate switch
     eds_path : the drive's EDS, from which the process data layout is taken
         (default: the emulated drive's, ``protocols/hilbench_drive.eds``)
