@@ -35,7 +35,7 @@ from bench.conformance import (
 from bench.conformance.registry import Check
 from bench.embedded_bus import BrokerConfig, BrokerProcess
 from drive_emulator.axis import Axis
-from drive_emulator.node import DriveNode, NodeClock
+from drive_emulator.node import DriveNode, Frame, NodeClock
 from drive_emulator.plant import arm_params
 from drive_emulator.runner import serve
 from protocols.od import EDS_PATH, AbortCode
@@ -145,6 +145,35 @@ def test_a_node_without_a_mapping_guard_fails_the_device_state_check(
     (case,) = run_suite(bus, NODE, only=["sdo.abort.device_state"]).cases
     assert not case.result.passed
     assert "no abort, expected 0x08000022" in case.result.reason
+
+
+class LastPeriodsTpdo2(DriveNode):
+    """A drive whose TPDO2 (type 4) carries the values of its previous transmission."""
+
+    def __init__(self) -> None:
+        super().__init__(NODE, Axis(arm_params()), record=False, clock=NodeClock.REALTIME)
+        self.tpdo2 = 0x280 + NODE
+        self.last: bytes | None = None
+
+    def on_frame(self, cob_id: int, data: bytes, now_s: float | None = None) -> list[Frame]:
+        out = []
+        for cid, payload in super().on_frame(cob_id, data, now_s):
+            if cid == self.tpdo2:
+                self.last, payload = payload, self.last if self.last is not None else payload
+            out.append((cid, payload))
+        return out
+
+
+def test_a_type_n_tpdo_with_stale_values_fails_the_sampling_check(
+    serve_node: Callable[[DriveNode], can.BusABC],
+) -> None:
+    bus = serve_node(LastPeriodsTpdo2())
+    result = run_suite(bus, NODE, only=["sync.tpdo_sampled_at_sync"])
+    (case,) = result.cases
+    assert not case.result.passed
+    # The first transmission has nothing older to send; the second carries the
+    # state of the first step, not the new one.
+    assert "TPDO2 after the state changed carries READY_TO_SWITCH_ON" in case.result.reason
 
 
 def test_the_suite_measures_against_the_eds_it_is_given(
