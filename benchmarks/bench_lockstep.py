@@ -4,7 +4,8 @@ Figures, all measured in the same run on the same bus:
 
 * **raw**: two processes doing nothing but the bench's frame pattern with
   python-can: A sends RPDO1 (4 bytes) + SYNC, B answers with TPDO1 (8 bytes) +
-  TPDO2 (4 bytes). This is the floor the bus and python-can set.
+  TPDO2 (4 bytes). This is the floor the bus and python-can set (the bench
+  itself now sends TPDO2 at every 4th SYNC only, so it moves fewer frames).
 * **bench**: the real thing, ``drive_emulator`` and ``bench.controller`` as
   separate processes (plant integration, CiA 402, control law, per-cycle
   records), exactly as ``hilbench run`` starts them, without telemetry
@@ -93,7 +94,9 @@ def raw_cycles_per_s(channel: str, cycles: int) -> float:
 
 def bench_cycles_per_s(channel: str, cycles: int, workdir: Path, telemetry: bool) -> float:
     """The real drive + controller processes, in control cycles per second."""
-    bus = BusConfig(channel=channel)
+    # Classic CAN like the raw ping-pong and the broker above, so that the figures
+    # stay comparable with earlier runs; lockstep speed does not depend on wire time.
+    bus = BusConfig(channel=channel, fd=False)
     out = workdir / f"run-{time.monotonic_ns()}"
     execute(Scenario(duration_s=cycles * TS_S), bus, out,
             recording=RecordingPlan(telemetry=telemetry, recorder=telemetry))
