@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from bench.config import BusConfig, timing_slack
+from bench.lifeline import child_env
 from bench.metrics import move_metrics
 from bench.plots import plot_run
 from bench.telemetry.config import (
@@ -167,11 +168,7 @@ class RecorderOutcome:
 
 
 def _child_env() -> dict[str, str]:
-    env = dict(os.environ)
-    # Children must import this very checkout, whatever the working directory.
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    return env
+    return child_env()  # this checkout; the children die with this process
 
 
 def _drive_args(s: Scenario, bus: BusConfig, record: Path, telemetry: list[str]) -> list[str]:

@@ -20,19 +20,14 @@ from pathlib import Path
 import can
 
 from bench.config import BusConfig
+from bench.lifeline import child_env
 from protocols import cob, nmt
 from protocols.errors import DriveTimeoutError, PeerLostError
 from protocols.nmt import NmtCommand, NmtState
 
-_ROOT = Path(__file__).resolve().parents[2]
-
 
 def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    # The child must import this very checkout, whatever the working directory.
-    path = env.get("PYTHONPATH")
-    env["PYTHONPATH"] = str(_ROOT) + (os.pathsep + path if path else "")
-    return env
+    return child_env()  # this checkout; the emulator dies with its caller
 
 
 def emulator_args(bus: BusConfig, node_id: int, eds: Path | None = None) -> list[str]:

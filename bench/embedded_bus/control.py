@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from types import TracebackType
 
+from bench.lifeline import child_env
 from protocols.errors import BusError
 
 from . import framing as fr
@@ -30,19 +31,13 @@ from .broker import BrokerConfig, BrokerRunningError
 from .faults import FaultConfig
 from .stats import BusStats
 
-_PACKAGE_ROOT = Path(__file__).resolve().parents[2]
-
 
 def _argv(config: BrokerConfig, *extra: str) -> list[str]:
     return [sys.executable, "-m", "bench.embedded_bus", *config.to_argv(), *extra]
 
 
 def _env() -> dict[str, str]:
-    # The child must import this very package, installed or not.
-    env = dict(os.environ)
-    path = env.get("PYTHONPATH")
-    env["PYTHONPATH"] = os.fspath(_PACKAGE_ROOT) + (os.pathsep + path if path else "")
-    return env
+    return child_env()  # this package; an owned broker dies with its owner
 
 
 def _path(channel: str, runtime_dir: str | os.PathLike[str] | None) -> Path:

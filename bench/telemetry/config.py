@@ -36,6 +36,7 @@ from bench.embedded_bus import framing as fr
 from protocols.errors import ConfigError, HilBenchError
 
 UNIXSOCK = "unixsock-stream/"
+_SUN_PATH_MAX = 107  # sockaddr_un.sun_path on Linux, less the terminating NUL
 
 
 def local_endpoint(name: str = "telemetry", runtime_dir: str | os.PathLike[str] | None = None
@@ -51,7 +52,11 @@ def local_endpoint(name: str = "telemetry", runtime_dir: str | os.PathLike[str] 
         If the runtime directory is not private to this user.
     """
     check_chunk(name, "endpoint name")
-    return f"{UNIXSOCK}{fr.runtime_dir(runtime_dir)}/zenoh-{name}.sock"
+    path = f"{fr.runtime_dir(runtime_dir)}/zenoh-{name}.sock"
+    if len(os.fsencode(path)) > _SUN_PATH_MAX:
+        raise ConfigError(f"Unix socket path {path} is longer than {_SUN_PATH_MAX} bytes: "
+                          f"point HILBENCH_BUS_DIR at a shorter directory")
+    return UNIXSOCK + path
 
 
 def socket_path(endpoint: str) -> Path | None:

@@ -206,15 +206,17 @@ class Recorder:
         dirty = False
         while True:
             now = time.monotonic()
-            if stop_at is None and (stop.is_set() or (
-                    cfg.duration_s is not None and time.time() - started >= cfg.duration_s)
-                    or (cfg.parent_pid is not None and os.getppid() != cfg.parent_pid)):
+            orphaned = cfg.parent_pid is not None and os.getppid() != cfg.parent_pid
+            if stop_at is None and (stop.is_set() or orphaned or (
+                    cfg.duration_s is not None and time.time() - started >= cfg.duration_s)):
                 stop_at = now
             if stop_at is not None:
                 quiet = now - last_packet
                 ended = bool(self.streams) and all(s.ended for s in self.streams.values())
-                if (ended and quiet > 0.2) or quiet > cfg.linger_s \
-                        or now - stop_at > cfg.max_linger_s:
+                # Orphaned, the run's publishers died with our parent: finish the
+                # file at once rather than wait for streams that will never end.
+                linger, longest = (0.1, 0.5) if orphaned else (cfg.linger_s, cfg.max_linger_s)
+                if (ended and quiet > 0.2) or quiet > linger or now - stop_at > longest:
                     return
             try:
                 key, payload = self._inbox.get(timeout=min(0.05, cfg.flush_interval_s))
