@@ -34,6 +34,24 @@ clients until the laggard has caught up by half, so senders block in
 ``send()`` (and time out if they gave a timeout) rather than anything being
 lost.
 
+Hostile input: everything a connection sends is checked before it can
+reach the bus or the broker's state -- JSON requests field by field, records
+by :func:`~bench.embedded_bus.framing.check_record`. A malformed hello or
+request is answered ``{"ok": false, "error": ...}``, a malformed record with a
+``NOTICE_ERROR`` record; then the connection is closed and the reason logged
+(one line). The frames the client sent before the bad record are on the bus;
+nothing after it. Other clients see no difference. What a request can make
+the broker hold is bounded like the receivers' queues: injected error frames
+must fit into every receiver's queue, held-back (``delay``) frames are at most
+``max_queue_bytes`` worth, control replies waiting for a reader together at
+most that much, and connections that have not finished their handshake are
+few, small and short-lived.
+
+Who may connect: the socket is created with mode 0600 in a directory that
+must belong to the user and not be writable by others
+(:func:`~bench.embedded_bus.framing.check_private_dir`); the broker also
+refuses a peer whose credentials (``SO_PEERCRED``) are another user's.
+
 Lifetime: one broker per channel, elected by an exclusive ``flock`` on
 ``<channel>.lock`` in the runtime directory; the winner binds
 ``<channel>.sock``. With :attr:`BrokerConfig.idle_exit_s` set (as for brokers
@@ -44,13 +62,17 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import heapq
 import json
 import logging
+import math
 import os
 import random
+import resource
 import select
 import signal
 import socket
+import stat
 import struct
 import time
 from array import array
@@ -82,6 +104,98 @@ _FLAG_ESI = fr.FLAG_ESI
 _ERROR_BITS = ERROR_FRAME_BITS + INTERFRAME_BITS
 _CAN_ERR_PROT = 0x08
 _CAN_ERR_PROT_LOC_CRC_SEQ = 0x08
+_PEERCRED = struct.Struct("3i")
+_LINE_MAX = 1 << 20
+"""Longest request line (bytes): a hello with a thousand filters fits."""
+_PENDING_MAX = 64
+"""Connections not yet a bus client (handshake, control) kept at once."""
+_HANDSHAKE_S = 10.0
+"""Time a connection has to send its request and read the reply (s)."""
+_GOODBYE_S = 2.0
+"""Time a rejected client has to read why before it is cut off (s)."""
+_FILTERS_MAX = 1024
+_NAME_MAX = 128
+_FAULT_RULES_MAX = 4096
+_DURATION_MAX_S = 86_400.0
+_HELLO_KEYS = frozenset(
+    ("op", "version", "name", "pid", "fd", "receive_own", "bitrate", "data_bitrate", "filters")
+)
+_FILTER_KEYS = frozenset(("can_id", "can_mask", "extended"))
+_OP_KEYS: dict[str, frozenset[str]] = {
+    "ping": frozenset(),
+    "stats": frozenset(("since_cycle",)),
+    "reset_stats": frozenset(),
+    "faults": frozenset(("faults",)),
+    "get_faults": frozenset(),
+    "error_frame": frozenset(("count",)),
+    "bus_off": frozenset(("node", "duration_s")),
+    "bus_on": frozenset(("node",)),
+    "filters": frozenset(("client", "filters")),
+    "shutdown": frozenset(),
+}
+
+
+class _BadRequest(ValueError):
+    """A request that does not follow the protocol."""
+
+
+def _reject_constant(name: str) -> Any:
+    raise _BadRequest(f"{name} is not a number")
+
+
+def _int_field(req: dict[str, Any], key: str, lo: int, hi: int, default: int | None = None) -> int:
+    value = req.get(key, default)
+    # bool is an int to Python, never to the protocol.
+    if type(value) is not int or not lo <= value <= hi:
+        raise _BadRequest(f"{key!r} must be an integer in {lo}..{hi}, got {value!r:.40}")
+    return value
+
+
+def _opt_int_field(req: dict[str, Any], key: str, lo: int, hi: int) -> int | None:
+    return None if req.get(key) is None else _int_field(req, key, lo, hi)
+
+
+def _bool_field(req: dict[str, Any], key: str) -> bool:
+    value = req.get(key)
+    if value is not None and type(value) is not bool:
+        raise _BadRequest(f"{key!r} must be true or false, got {value!r:.40}")
+    return bool(value)
+
+
+def _check_keys(req: dict[str, Any], allowed: frozenset[str], what: str) -> None:
+    extra = set(req) - allowed
+    if extra:
+        names = ", ".join(repr(k)[:40] for k in sorted(extra)[:5])
+        raise _BadRequest(f"unknown field(s) in {what}: {names}")
+
+
+def parse_filters(raw: Any) -> list[tuple[int, int, bool | None]] | None:
+    """python-can filters as JSON (``[{"can_id", "can_mask", "extended"?}]``).
+
+    Raises
+    ------
+    ValueError
+        If ``raw`` is not ``null`` or a list of at most 1024 such objects
+        with 32-bit unsigned ``can_id`` and ``can_mask``.
+    """
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or len(raw) > _FILTERS_MAX:
+        raise _BadRequest(f"filters must be a list of at most {_FILTERS_MAX} objects")
+    if not raw:
+        return None
+    out = []
+    for f in raw:
+        if not isinstance(f, dict):
+            raise _BadRequest("each filter must be an object")
+        _check_keys(f, _FILTER_KEYS, "a filter")
+        can_id = _int_field(f, "can_id", 0, 0xFFFF_FFFF)
+        can_mask = _int_field(f, "can_mask", 0, 0xFFFF_FFFF)
+        ext = f.get("extended")
+        if ext is not None and type(ext) is not bool:
+            raise _BadRequest(f"filter 'extended' must be true, false or null, got {ext!r:.40}")
+        out.append((can_id, can_mask, ext))
+    return out
 
 
 class BrokerRunningError(BusError):
@@ -181,8 +295,10 @@ class _Conn:
         "out",
         "out_bytes",
         "out_off",
+        "peer",
         "pid",
         "receive_own",
+        "received",
         "sock",
         "tail",
         "want_out",
@@ -207,6 +323,8 @@ class _Conn:
         self.filters: list[tuple[int, int, bool | None]] | None = None
         self.bus_off = False
         self.bus_off_until: float | None = None
+        self.peer = ""
+        self.received = 0
 
 
 def _priority(cid: int) -> int:
@@ -302,8 +420,18 @@ class Broker:
         self._acct: list[bytes] = []
         self._bits_cache: dict[bytes, tuple[int, int]] = {}
         self._exact = config.stuffing == "exact"
-        self._delayed: list[list[Any]] = []
+        # Held-back frames: (due at transmitted-frame count, order, record).
+        self._delayed: list[tuple[int, int, bytes]] = []
+        self._delay_seq = 0
+        self._tx_count = 0
+        self._held_max = max(config.max_queue_bytes // fr.RECORD_SIZE, 1)
         self._timers: dict[int, float] = {}
+        # Connections that are not (or no longer) bus clients, with the
+        # time by which they must be done.
+        self._deadlines: dict[_Conn, float] = {}
+        self._uid = os.getuid()
+        soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+        self._conns_max = max(min(soft - 16, 4096), 8) if soft > 0 else 4096
         self._set_faults(config.faults)
         self._reset_stats()
 
@@ -320,23 +448,73 @@ class Broker:
             If the socket cannot be bound.
         """
         self._lock_fd = self._take_lock()
-        # Holding the lock, any socket file left is a dead broker's.
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.socket_path)
-        lsock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            lsock.bind(os.fspath(self.socket_path))
-            lsock.listen(128)
-        except OSError as err:
-            lsock.close()
+            self._remove_stale_socket()
+            lsock = self._bind_private()
+        except BaseException:
             self._release_lock()
-            raise BusError(f"cannot listen on {self.socket_path}: {err.strerror}") from err
+            raise
         lsock.setblocking(False)
-        self._listen_ino = os.stat(self.socket_path).st_ino
         self._listener = lsock
         self._ep.register(lsock.fileno(), select.EPOLLIN)
         self._ep.register(self._wake_r.fileno(), select.EPOLLIN)
         LOG.info("broker pid %d serves %s", os.getpid(), self.socket_path)
+
+    def _remove_stale_socket(self) -> None:
+        """Holding the lock, a socket file at our path is a dead broker's."""
+        path = self.socket_path
+        try:
+            st = os.lstat(path)
+        except FileNotFoundError:
+            return
+        except OSError as err:
+            raise BusError(f"cannot check {path}: {err.strerror}") from err
+        if not stat.S_ISSOCK(st.st_mode):
+            raise BusError(f"{path} exists and is not a socket: remove it")
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+        except OSError as err:
+            raise BusError(f"cannot remove the stale socket {path}: {err.strerror}") from err
+        LOG.info("removed the stale socket %s of a broker that is gone", path)
+
+    def _bind_private(self) -> socket.socket:
+        """Bind the listener with mode 0600 and check it before listening.
+
+        The file mode of an AF_UNIX socket decides who may connect. It comes
+        from the umask at bind(), so bind under a umask that leaves 0600,
+        then set and check the mode explicitly; nobody can connect before
+        listen(), which comes last.
+        """
+        path = os.fspath(self.socket_path)
+        lsock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            old = os.umask(0o177)
+            try:
+                lsock.bind(path)
+            finally:
+                os.umask(old)
+            os.chmod(path, 0o600)
+            st = os.lstat(path)
+            if (
+                not stat.S_ISSOCK(st.st_mode)
+                or stat.S_IMODE(st.st_mode) != 0o600
+                or st.st_uid != self._uid
+            ):
+                raise BusError(
+                    f"socket {path} has mode {stat.S_IMODE(st.st_mode):04o}, owner uid"
+                    f" {st.st_uid}: expected 0600 and uid {self._uid}"
+                )
+            self._listen_ino = st.st_ino
+            lsock.listen(128)
+        except OSError as err:
+            lsock.close()
+            raise BusError(f"cannot listen on {path}: {err.strerror}") from err
+        except BaseException:
+            lsock.close()
+            raise
+        return lsock
 
     def _take_lock(self) -> int:
         """The channel's lock file, exclusively locked.
@@ -413,7 +591,7 @@ class Broker:
         epoll_in = select.EPOLLIN | select.EPOLLHUP | select.EPOLLERR
         epoll_out = select.EPOLLOUT
         while not self._stopping:
-            busy = self._idle_since is None and not self._timers
+            busy = self._idle_since is None and not self._timers and not self._deadlines
             events = poll(-1.0 if busy else self._poll_timeout())
             batches: list[tuple[_Conn, bytes]] = []
             for fd, ev in events:
@@ -426,7 +604,15 @@ class Broker:
                             self._wake_r.recv(4096)
                     continue
                 if ev & epoll_in:
-                    data = read(conn) if conn.is_client else self._read_line(conn)
+                    if conn.is_client:
+                        data = read(conn)
+                    elif conn.closing:
+                        # Done with it: only its end (or its deadline) is awaited.
+                        if ev & (select.EPOLLHUP | select.EPOLLERR):
+                            self._close(conn)
+                        data = None
+                    else:
+                        data = self._read_line(conn)
                     if data:
                         batches.append((conn, data))
                 if ev & epoll_out and conn.fileno in conns:
@@ -446,6 +632,8 @@ class Broker:
                 self._account()
             if self._timers:
                 self._run_timers()
+            if self._deadlines:
+                self._run_deadlines()
             idle = self.config.idle_exit_s
             since = self._idle_since
             if since is not None and idle is not None and time.monotonic() - since >= idle:
@@ -457,10 +645,19 @@ class Broker:
         now = time.monotonic()
         if self._idle_since is not None and self.config.idle_exit_s is not None:
             timeout = max(self._idle_since + self.config.idle_exit_s - now, 0.0)
-        for due in self._timers.values():
+        for due in (*self._timers.values(), *self._deadlines.values()):
             left = max(due - now, 0.0)
             timeout = left if timeout < 0 else min(timeout, left)
         return timeout
+
+    def _run_deadlines(self) -> None:
+        now = time.monotonic()
+        for conn, due in list(self._deadlines.items()):
+            if due <= now:
+                if conn.closing:
+                    self._close(conn)
+                else:
+                    self._drop(conn, "no complete request in time")
 
     def _accept(self) -> None:
         assert self._listener is not None
@@ -470,11 +667,35 @@ class Broker:
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as err:
+                # Out of descriptors despite the cap: let the backlog wait
+                # rather than spin on a listener that stays readable.
                 LOG.warning("accept failed: %s", err)
                 return
             sock.setblocking(False)
+            try:
+                pid, uid, _ = _PEERCRED.unpack(
+                    sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, _PEERCRED.size)
+                )
+            except OSError:
+                pid, uid = 0, -1
+            if uid not in (self._uid, 0):
+                # The socket's mode keeps others out; this is the second lock.
+                LOG.warning("refused pid %d of uid %d: not the owner of this bus", pid, uid)
+                with contextlib.suppress(OSError):
+                    sock.send(fr.encode_line({"ok": False, "error": "not the owner of this bus"}))
+                sock.close()
+                continue
+            if len(self._conns) >= self._conns_max:
+                LOG.warning("refused pid %d: %d connections already", pid, len(self._conns))
+                sock.close()
+                continue
+            if len(self._deadlines) >= _PENDING_MAX:
+                # The oldest is the likeliest to be stuck.
+                self._drop(next(iter(self._deadlines)), "too many connections in handshake")
             conn = _Conn(sock)
+            conn.peer = f"pid {pid}"
             self._conns[conn.fileno] = conn
+            self._deadlines[conn] = time.monotonic() + _HANDSHAKE_S
             self._ep.register(conn.fileno, select.EPOLLIN)
 
     def _read_client(self, conn: _Conn) -> bytes | None:
@@ -496,7 +717,50 @@ class Broker:
         if part:
             conn.tail = data[-part:]
             data = data[:-part]
+        return self._checked(conn, data)
+
+    def _checked(self, conn: _Conn, data: bytes) -> bytes | None:
+        """The records of ``data`` up to the first malformed one, which ends the client."""
+        check = fr.check_record
+        fd, source = conn.is_fd, conn.client_id
+        for off in range(0, len(data), fr.RECORD_SIZE):
+            err = check(data, off, fd, source)
+            if err is not None:
+                self._drop(conn, f"record {conn.received + off // fr.RECORD_SIZE}: {err}")
+                return data[:off] or None
+        conn.received += len(data) // fr.RECORD_SIZE
         return data
+
+    def _drop(self, conn: _Conn, reason: str) -> None:
+        """Cut off a connection that broke the protocol: tell it why, log it."""
+        if conn.closing:
+            self._close(conn)
+            return
+        if conn.is_client:
+            LOG.warning(
+                "client %d (%s, %s) disconnected: %s", conn.client_id, conn.name, conn.peer, reason
+            )
+            self._retire(conn)
+            self._send(conn, fr.notice_error(reason))
+            conn.closing = True
+            self._deadlines[conn] = time.monotonic() + _GOODBYE_S
+            if not conn.out:
+                self._close(conn)
+            return
+        LOG.warning("connection of %s disconnected: %s", conn.peer, reason)
+        self._reply(conn, {"ok": False, "error": reason}, close=True)
+
+    def _retire(self, conn: _Conn) -> None:
+        """Take a client off the bus (its connection may live on a little)."""
+        if not conn.is_client:
+            return
+        conn.is_client = False
+        self._clients = tuple(c for c in self._clients if c is not conn)
+        self._timers.pop(conn.client_id, None)
+        if not self._clients:
+            self._idle_since = time.monotonic()
+        if self._paused:
+            self._maybe_resume()
 
     def _read_line(self, conn: _Conn) -> bytes | None:
         """Handshake / control input: one JSON request per line."""
@@ -509,33 +773,52 @@ class Broker:
         if not chunk:
             self._close(conn)
             return None
+        nl = chunk.find(b"\n")
+        if nl >= 0:
+            nl += len(conn.inbuf)
         conn.inbuf += chunk
-        nl = conn.inbuf.find(b"\n")
         if nl < 0:
-            if len(conn.inbuf) > 1 << 22:
-                self._close(conn)
+            if len(conn.inbuf) > _LINE_MAX:
+                self._drop(conn, f"request line longer than {_LINE_MAX} bytes")
+            return None
+        if nl > _LINE_MAX:
+            self._drop(conn, f"request line longer than {_LINE_MAX} bytes")
             return None
         line = bytes(conn.inbuf[:nl])
         rest = bytes(conn.inbuf[nl + 1 :])
         conn.inbuf = bytearray()
         try:
-            req = json.loads(line)
+            req = json.loads(line, parse_constant=_reject_constant)
             if not isinstance(req, dict):
-                raise ValueError("not an object")
+                raise _BadRequest("a request is a JSON object")
+        except RecursionError:
+            self._drop(conn, "bad request: nested too deeply")
+            return None
         except ValueError as err:
-            self._reply(conn, {"ok": False, "error": f"bad request: {err}"}, close=True)
+            self._drop(conn, f"bad request: {str(err)[:200]}")
             return None
         if req.get("op") == "hello":
-            self._hello(conn, req)
+            try:
+                self._hello(conn, req)
+            except _BadRequest as err:
+                self._drop(conn, f"bad hello: {err}")
+                return None
             if not conn.is_client:
                 return None
             part = len(rest) % fr.RECORD_SIZE
             conn.tail = rest[len(rest) - part :] if part else b""
-            return rest[: len(rest) - part] or None
+            return self._checked(conn, rest[: len(rest) - part]) if len(rest) > part else None
+        op = req.get("op")
         try:
             reply, payload = self._control(conn, req)
-        except (ConfigError, ValueError, KeyError, TypeError) as err:
-            reply, payload = {"ok": False, "error": str(err)}, b""
+        except (_BadRequest, ConfigError, KeyError) as err:
+            self._drop(conn, f"bad request {str(op)[:40]!r}: {str(err)[:200]}")
+            return None
+        except Exception as err:
+            # One request must not take the bus down with it.
+            LOG.debug("request %.40r of %s failed", op, conn.peer, exc_info=True)
+            self._drop(conn, f"request {str(op)[:40]!r} failed: {err!r:.200}")
+            return None
         self._reply(conn, reply, payload, close=True)
         return None
 
@@ -553,21 +836,42 @@ class Broker:
     # -- clients ----------------------------------------------------------
 
     def _hello(self, conn: _Conn, req: dict[str, Any]) -> None:
+        """Make ``conn`` a bus client, or refuse it with a reason.
+
+        Raises
+        ------
+        _BadRequest
+            If a field is missing, of the wrong type or out of range.
+        """
         cfg = self.config
+        version = req.get("version")
+        if version != fr.PROTOCOL_VERSION or type(version) is not int:
+            raise _BadRequest(f"protocol version {version!r:.20} != broker's {fr.PROTOCOL_VERSION}")
+        _check_keys(req, _HELLO_KEYS, "hello")
+        name = req.get("name")
+        if name is not None and (
+            not isinstance(name, str) or len(name) > _NAME_MAX or not name.isprintable()
+        ):
+            raise _BadRequest(f"'name' must be up to {_NAME_MAX} printable characters")
+        pid = _opt_int_field(req, "pid", 0, 0x7FFF_FFFF) or 0
+        is_fd = _bool_field(req, "fd")
+        receive_own = _bool_field(req, "receive_own")
+        bitrate = _opt_int_field(req, "bitrate", 1, 1 << 32)
+        data_bitrate = _opt_int_field(req, "data_bitrate", 1, 1 << 32)
+        filters = parse_filters(req.get("filters"))
         err = None
-        if req.get("version") != fr.PROTOCOL_VERSION:
-            err = f"protocol version {req.get('version')} != broker's {fr.PROTOCOL_VERSION}"
-        elif req.get("bitrate") not in (None, cfg.bitrate):
+        if bitrate not in (None, cfg.bitrate):
             err = (
                 f"channel {cfg.channel!r} runs at {cfg.bitrate} bit/s, "
-                f"the bus was opened with bitrate={req['bitrate']}"
+                f"the bus was opened with bitrate={bitrate}"
             )
-        elif req.get("fd") and req.get("data_bitrate") not in (None, cfg.effective_data_bitrate):
+        elif is_fd and data_bitrate not in (None, cfg.effective_data_bitrate):
             err = (
                 f"channel {cfg.channel!r} has a data bit rate of {cfg.effective_data_bitrate} "
-                f"bit/s, the bus was opened with data_bitrate={req['data_bitrate']}"
+                f"bit/s, the bus was opened with data_bitrate={data_bitrate}"
             )
         if err is not None:
+            LOG.warning("connection of %s refused: %s", conn.peer, err)
             self._reply(conn, {"ok": False, "error": err}, close=True)
             return
         used = {c.client_id for c in self._clients}
@@ -576,11 +880,12 @@ class Broker:
         conn.client_id = self._next_id
         self._next_id = self._next_id % 0xFFFF + 1
         conn.is_client = True
-        conn.name = str(req.get("name") or f"pid{req.get('pid', 0)}")
-        conn.pid = int(req.get("pid") or 0)
-        conn.is_fd = bool(req.get("fd"))
-        conn.receive_own = bool(req.get("receive_own"))
-        conn.filters = self._parse_filters(req.get("filters"))
+        conn.name = name or f"pid{pid}"
+        conn.pid = pid
+        conn.is_fd = is_fd
+        conn.receive_own = receive_own
+        conn.filters = filters
+        self._deadlines.pop(conn, None)
         self._clients = (*self._clients, conn)
         self._idle_since = None
         if self._paused:
@@ -599,30 +904,16 @@ class Broker:
         )
         LOG.info("client %d (%s, pid %d) joined", conn.client_id, conn.name, conn.pid)
 
-    @staticmethod
-    def _parse_filters(raw: Any) -> list[tuple[int, int, bool | None]] | None:
-        if not raw:
-            return None
-        out = []
-        for f in raw:
-            ext = f.get("extended")
-            out.append((int(f["can_id"]), int(f["can_mask"]), None if ext is None else bool(ext)))
-        return out
-
     def _close(self, conn: _Conn) -> None:
         if self._conns.pop(conn.fileno, None) is None:
             return
+        self._deadlines.pop(conn, None)
         with contextlib.suppress(OSError, ValueError):
             self._ep.unregister(conn.fileno)
         conn.sock.close()
         if conn.is_client:
-            self._clients = tuple(c for c in self._clients if c is not conn)
-            self._timers.pop(conn.client_id, None)
             LOG.info("client %d (%s) left", conn.client_id, conn.name)
-            if not self._clients:
-                self._idle_since = time.monotonic()
-            if self._paused:
-                self._maybe_resume()
+            self._retire(conn)
 
     def _send(self, conn: _Conn, payload: bytes | bytearray) -> None:
         """Queue-or-send ``payload`` to one connection, never blocking."""
@@ -748,6 +1039,7 @@ class Broker:
         """Apply faults to frames in bus order, then deliver and count them."""
         sent: list[bytes] = []
         rules = self._rules
+        held = self._delayed
         for rec in frames:
             fate = self._fate(rec) if rules else None
             if fate is None:
@@ -757,7 +1049,11 @@ class Broker:
                 continue
             elif fate.action == "delay":
                 self._faults_hit["delay"] += 1
-                self._delayed.append([fate.delay_frames, rec])
+                if len(held) >= self._held_max:
+                    # Memory bound: the held frame due first goes out early.
+                    sent.append(heapq.heappop(held)[2])
+                self._delay_seq += 1
+                heapq.heappush(held, (self._tx_count + fate.delay_frames, self._delay_seq, rec))
                 continue
             elif fate.action == "corrupt":
                 sent.append(self._corrupt(rec, fate))
@@ -765,15 +1061,10 @@ class Broker:
                 self._faults_hit["error"] += 1
                 sent.append(self._error_record())
                 sent.append(rec)
-            if self._delayed:
-                due = []
-                for item in self._delayed:
-                    item[0] -= 1
-                    if item[0] <= 0:
-                        due.append(item)
-                for item in due:
-                    self._delayed.remove(item)
-                    sent.append(item[1])
+            # A held frame is due once delay_frames frames went out after it.
+            self._tx_count += 1
+            while held and held[0][0] <= self._tx_count:
+                sent.append(heapq.heappop(held)[2])
         self._simple = not self._rules and not self._delayed
         if not sent:
             return
@@ -863,39 +1154,82 @@ class Broker:
     # -- control requests -------------------------------------------------
 
     def _control(self, conn: _Conn, req: dict[str, Any]) -> tuple[dict[str, Any], bytes]:
+        """Answer one control request.
+
+        Raises
+        ------
+        _BadRequest, ConfigError
+            For a malformed request.
+        KeyError
+            For a client that is not connected.
+        """
         op = req.get("op")
+        allowed = _OP_KEYS.get(op) if isinstance(op, str) else None
+        if allowed is None:
+            raise _BadRequest(f"unknown op {str(op)[:40]!r}")
+        _check_keys(req, allowed | {"op"}, f"{op!r}")
         if op == "ping":
             return {"ok": True, "pid": os.getpid()}, b""
         if op == "stats":
+            since = _int_field(req, "since_cycle", 0, 1 << 62, default=0)
             self._account()
-            return self._stats_reply(int(req.get("since_cycle", 0)))
+            reply, payload = self._stats_reply(since)
+            waiting = sum(c.out_bytes for c in self._deadlines)
+            if payload and waiting + len(payload) > self.config.max_queue_bytes:
+                return {
+                    "ok": False,
+                    "error": f"{waiting} bytes of replies wait for their readers: try again",
+                }, b""
+            return reply, payload
         if op == "reset_stats":
             self._account()
             self._reset_stats()
             return {"ok": True}, b""
         if op == "faults":
-            self._set_faults(FaultConfig.from_dict(req["faults"]))
+            faults = FaultConfig.from_dict(req.get("faults"))
+            if len(faults.rules) > _FAULT_RULES_MAX:
+                raise _BadRequest(f"more than {_FAULT_RULES_MAX} fault rules")
+            self._set_faults(faults)
             return {"ok": True}, b""
         if op == "get_faults":
             return {"ok": True, "faults": self._faults.to_dict()}, b""
         if op == "error_frame":
-            self._put_on_bus([self._error_record() for _ in range(int(req.get("count", 1)))])
+            limit = self.config.max_queue_bytes // fr.RECORD_SIZE
+            count = _int_field(req, "count", 1, limit, default=1)
+            behind = max((c.out_bytes for c in self._clients), default=0)
+            room = (self.config.max_queue_bytes - behind) // fr.RECORD_SIZE
+            if count > room:
+                return {
+                    "ok": False,
+                    "error": f"{count} error frames do not fit into the queue of a receiver"
+                    f" that is {behind} bytes behind (room for {max(room, 0)})",
+                }, b""
+            self._put_on_bus([self._error_record() for _ in range(count)])
             return {"ok": True}, b""
         if op in ("bus_off", "bus_on"):
-            target = self._find_client(req["node"])
+            node = req.get("node")
+            if type(node) not in (int, str):
+                raise _BadRequest(f"'node' must be a client id, name or pid, got {node!r:.40}")
             duration = req.get("duration_s")
-            self._set_bus_off(
-                target, op == "bus_off", None if duration is None else float(duration)
-            )
+            if duration is not None:
+                if type(duration) not in (int, float) or not (
+                    0.0 <= duration <= _DURATION_MAX_S and math.isfinite(duration)
+                ):
+                    raise _BadRequest(
+                        f"'duration_s' must be a number of seconds in 0..{_DURATION_MAX_S:g},"
+                        f" got {duration!r:.40}"
+                    )
+                duration = float(duration)
+            target = self._find_client(node)
+            self._set_bus_off(target, op == "bus_off", duration)
             return {"ok": True, "client": target.client_id}, b""
         if op == "filters":
-            target = self._find_client(int(req["client"]))
-            target.filters = self._parse_filters(req.get("filters"))
+            target = self._find_client(_int_field(req, "client", 1, 0xFFFF))
+            target.filters = parse_filters(req.get("filters"))
             return {"ok": True}, b""
-        if op == "shutdown":
-            self.request_stop()
-            return {"ok": True}, b""
-        raise ValueError(f"unknown op {op!r}")
+        assert op == "shutdown"
+        self.request_stop()
+        return {"ok": True}, b""
 
     # -- statistics -------------------------------------------------------
 

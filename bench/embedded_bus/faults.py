@@ -100,6 +100,8 @@ class FaultRule:
         ConfigError
             On unknown keys or bad values.
         """
+        if not isinstance(obj, dict):
+            raise ConfigError(f"a fault rule is an object, got {obj!r:.40}")
         known = {"cob_id", "action", "probability", "extended", "delay_frames", "bit"}
         extra = set(obj) - known
         if extra:
@@ -115,8 +117,8 @@ class FaultRule:
                 delay_frames=int(obj.get("delay_frames", 1)),
                 bit=None if obj.get("bit") is None else int(obj["bit"]),
             )
-        except (KeyError, TypeError, ValueError) as err:
-            raise ConfigError(f"bad fault rule {obj!r}: {err}") from err
+        except (KeyError, TypeError, ValueError, OverflowError) as err:
+            raise ConfigError(f"bad fault rule {obj!r:.200}: {err}") from err
 
 
 @dataclass(frozen=True)
@@ -139,7 +141,7 @@ class FaultConfig:
         return {"seed": self.seed, "rules": [r.to_dict() for r in self.rules]}
 
     @classmethod
-    def from_dict(cls, obj: dict[str, Any]) -> FaultConfig:
+    def from_dict(cls, obj: Any) -> FaultConfig:
         """Inverse of :meth:`to_dict`.
 
         Raises
@@ -151,6 +153,6 @@ class FaultConfig:
             raise ConfigError("a fault config is an object with a list 'rules'")
         try:
             seed = int(obj.get("seed", 0))
-        except (TypeError, ValueError) as err:
+        except (TypeError, ValueError, OverflowError) as err:
             raise ConfigError(f"bad fault seed {obj.get('seed')!r}") from err
         return cls(tuple(FaultRule.from_dict(r) for r in obj.get("rules", [])), seed)

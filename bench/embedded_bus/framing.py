@@ -18,7 +18,13 @@ Record (80 bytes, little endian)::
 Fixed-size records keep the per-frame work in Python to one ``unpack_from``
 and let the broker forward a client's bytes without re-encoding them. A
 record with ``FLAG_NOTICE`` is a broker notice to one client (``can_id`` holds
-the notice code), never a frame.
+the notice code), never a frame; only the broker sends them. ``NOTICE_ERROR``
+carries, as its data, why the broker is about to disconnect the client.
+
+A client's input is checked before anything of it reaches the bus (see
+:func:`check_record` and the broker's request parsing); a client that sends
+something malformed is told why and disconnected, the others keep their
+traffic.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import json
 import os
 import re
 import socket
+import stat
 import struct
 import time
 from pathlib import Path
@@ -52,6 +59,11 @@ FLAG_NOTICE = 0x80
 
 NOTICE_BUS_OFF = 1
 NOTICE_BUS_ON = 2
+NOTICE_ERROR = 3
+
+CLASSIC_LENGTHS = frozenset(range(9))
+FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+_FLAGS_KNOWN = FLAG_FD | FLAG_BRS | FLAG_ESI
 
 SOURCE_BROKER = 0
 
@@ -102,13 +114,106 @@ def runtime_dir(override: str | os.PathLike[str] | None = None, create: bool = T
         path = Path(f"/tmp/hilbench-{os.getuid()}")
     if create:
         try:
-            path.mkdir(mode=0o700, parents=True, exist_ok=True)
-            st = path.stat()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                path.mkdir(mode=0o700)
+            except FileExistsError:
+                pass
+            else:
+                # mkdir's mode passes through the umask; set it for sure.
+                os.chmod(path, 0o700)
         except OSError as err:
             raise ConfigError(f"embedded bus directory {path}: {err.strerror}") from err
-        if st.st_uid != os.getuid():
-            raise ConfigError(f"embedded bus directory {path} belongs to uid {st.st_uid}")
+        check_private_dir(path)
     return path
+
+
+def check_private_dir(path: Path) -> None:
+    """Refuse a socket directory that another user could write to.
+
+    Whoever can write to the directory can replace or rename the broker's
+    socket, so that clients connect to theirs. The directory (and, if
+    ``path`` is a symbolic link, the link) must belong to the current user
+    and must not be writable by group or others.
+
+    Raises
+    ------
+    ConfigError
+        Naming the directory and how to fix it.
+    """
+    uid = os.getuid()
+    try:
+        lst = path.lstat()
+        st = path.stat()
+    except OSError as err:
+        raise ConfigError(f"embedded bus directory {path}: {err.strerror}") from err
+    if stat.S_ISLNK(lst.st_mode) and lst.st_uid not in (uid, 0):
+        raise ConfigError(
+            f"embedded bus directory {path} is a symbolic link of uid {lst.st_uid}:"
+            f" remove it, or set {ENV_DIR} to a directory of your own"
+        )
+    if not stat.S_ISDIR(st.st_mode):
+        raise ConfigError(f"embedded bus directory {path} is not a directory")
+    if st.st_uid != uid:
+        raise ConfigError(
+            f"embedded bus directory {path} belongs to uid {st.st_uid}, not to you"
+            f" (uid {uid}): set {ENV_DIR} to a directory of your own"
+        )
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o022:
+        raise ConfigError(
+            f"embedded bus directory {path} is writable by group or others"
+            f" (mode {mode:04o}): run `chmod go-w {path}` or set {ENV_DIR}"
+            " to a private directory"
+        )
+
+
+def check_record(rec: bytes | bytearray, off: int, fd: bool, source: int) -> str | None:
+    """What is wrong with the client record at ``data[off:off + 80]``, or None.
+
+    A record is accepted as a data or remote frame that the client's bus may
+    send: no notice or error-frame bit, an identifier within its 11 or 29
+    bits, a length within the classic (0-8) or CAN FD (0-8, 12, ..., 64)
+    limits, CAN FD only on a bus opened with ``fd``, BRS / ESI only on CAN
+    FD, zero padding, a finite non-negative time stamp and the client's own
+    id as ``source``.
+    """
+    ts, cid, flags, length, src = HEADER.unpack_from(rec, off)
+    if flags & ~_FLAGS_KNOWN:
+        if flags & FLAG_NOTICE:
+            return "notices come only from the broker"
+        return f"unknown flags 0x{flags:02X}"
+    if src != source:
+        return f"source {src} is not this client's id {source}"
+    if cid & ID_ERROR:
+        return "error frames are injected through the broker, not sent"
+    ident = cid & ID_MASK
+    if not cid & ID_EXTENDED and ident > 0x7FF:
+        return f"standard identifier 0x{ident:X} exceeds 11 bits"
+    if flags & FLAG_FD:
+        if not fd:
+            return "CAN FD frame from a bus opened without fd=True"
+        if cid & ID_REMOTE:
+            return "CAN FD has no remote frames"
+        if length not in FD_LENGTHS:
+            return f"CAN FD length {length} (use 0-8, 12, 16, 20, 24, 32, 48, 64)"
+    else:
+        if flags:
+            return "BRS / ESI flags on a classical frame"
+        if length > 8:
+            return f"classical CAN length {length} (use 0-8)"
+    if not 0.0 <= ts < 1e12:  # NaN fails too
+        return f"time stamp {ts!r} is not a time"
+    start = off + HEADER_SIZE + (0 if cid & ID_REMOTE else length)
+    if rec.count(0, start, off + RECORD_SIZE) != off + RECORD_SIZE - start:
+        return "non-zero bytes beyond the data"
+    return None
+
+
+def notice_error(reason: str) -> bytes:
+    """The broker's last record to a client it disconnects: why (UTF-8, <= 64 bytes)."""
+    text = reason.encode("utf-8", "replace")[:64]
+    return RECORD.pack(time.time(), NOTICE_ERROR, FLAG_NOTICE, len(text), SOURCE_BROKER, text)
 
 
 def socket_path(directory: Path, channel: str) -> Path:

@@ -299,7 +299,7 @@ class EmbeddedBus(can.BusABC):
                     ts, cid, flags, length, src = _HEADER.unpack_from(self._rx, pos)
                     self._rx_pos = pos + _SIZE
                     if flags & _FLAG_NOTICE:
-                        msg = self._notice(cid, ts)
+                        msg = self._notice(cid, ts, pos, length)
                         if msg is None:
                             continue
                         return msg, True
@@ -379,7 +379,15 @@ class EmbeddedBus(can.BusABC):
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
         self._rcvtimeo = timeout
 
-    def _notice(self, code: int, ts: float) -> can.Message | None:
+    def _notice(self, code: int, ts: float, pos: int, length: int) -> can.Message | None:
+        if code == fr.NOTICE_ERROR:
+            start = pos + _HSIZE
+            reason = bytes(self._rx[start : start + min(length, 64)]).decode(errors="replace")
+            self._broken = (
+                f"embedded bus {self.channel!r}: the broker (pid {self.broker_pid})"
+                f" disconnected this bus: {reason}"
+            )
+            raise EmbeddedBusError(self._broken)
         if code == fr.NOTICE_BUS_OFF:
             self._bus_off = True
             if self._receive_error_frames:
