@@ -380,9 +380,9 @@ def test_records_cannot_impersonate_another_sender(rt: str, bystander: Bystander
         fr.RECORD.pack(1.0, 0x181 | fr.ID_ERROR, 0, 8, 0, b""),
         fr.RECORD.pack(1.0, 0x800, 0, 0, 0, b""),
         fr.RECORD.pack(1.0, 0x181 | fr.ID_REMOTE, fr.FLAG_FD, 0, 0, b""),
-        fr.RECORD.pack(1.0, 0x181, 0, 1, 0, b"\x01\x02"),
+        fr.RECORD.pack(float("inf"), 0x181, 0, 1, 0, b"\x01"),
     ],
-    ids=["nan-time", "negative-time", "error-frame", "11-bit-overflow", "fd-remote", "padding"],
+    ids=["nan-time", "negative-time", "error-frame", "11-bit-overflow", "fd-remote", "inf-time"],
 )
 def test_other_malformed_records(rt: str, bystander: Bystander, record: bytes) -> None:
     hostile = Client(rt)
@@ -390,6 +390,17 @@ def test_other_malformed_records(rt: str, bystander: Bystander, record: bytes) -
     rec = record[:14] + struct.pack("<H", hostile.client_id) + record[16:]
     assert fr.check_record(rec, 0, True, hostile.client_id) is not None
     _disconnect_reason(hostile.send_and_end(rec))
+    bystander.send()
+    bystander.check()
+
+
+def test_bad_time_stamp_behind_a_known_header(rt: str, bystander: Bystander) -> None:
+    hostile = Client(rt)
+    good = hostile.record(0x181, b"\x01")
+    _send(hostile.sock, good)
+    time.sleep(0.2)  # a read of its own: the header is known now
+    bad = fr.RECORD.pack(float("nan"), 0x181, 0, 1, hostile.client_id, b"\x01")
+    assert "record 1: time stamp nan" in _disconnect_reason(hostile.send_and_end(bad))
     bystander.send()
     bystander.check()
 

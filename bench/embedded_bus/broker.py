@@ -105,6 +105,11 @@ _ERROR_BITS = ERROR_FRAME_BITS + INTERFRAME_BITS
 _CAN_ERR_PROT = 0x08
 _CAN_ERR_PROT_LOC_CRC_SEQ = 0x08
 _PEERCRED = struct.Struct("3i")
+# Per record: the time stamp's bits and the 8 header bytes after it. For a
+# float64 >= 0 the bits order like the value; negatives, inf, NaN are above.
+_SCAN = struct.Struct("<Q8s64x").iter_unpack
+_TS_LIMIT = struct.unpack("<Q", struct.pack("<d", 1e12))[0]
+_GOOD_HEADERS_MAX = 4096
 _LINE_MAX = 1 << 20
 """Longest request line (bytes): a hello with a thousand filters fits."""
 _PENDING_MAX = 64
@@ -288,6 +293,7 @@ class _Conn:
         "closing",
         "fileno",
         "filters",
+        "good_headers",
         "inbuf",
         "is_client",
         "is_fd",
@@ -325,6 +331,7 @@ class _Conn:
         self.bus_off_until: float | None = None
         self.peer = ""
         self.received = 0
+        self.good_headers: set[bytes] = set()
 
 
 def _priority(cid: int) -> int:
@@ -720,15 +727,32 @@ class Broker:
         return self._checked(conn, data)
 
     def _checked(self, conn: _Conn, data: bytes) -> bytes | None:
-        """The records of ``data`` up to the first malformed one, which ends the client."""
-        check = fr.check_record
-        fd, source = conn.is_fd, conn.client_id
-        for off in range(0, len(data), fr.RECORD_SIZE):
-            err = check(data, off, fd, source)
-            if err is not None:
-                self._drop(conn, f"record {conn.received + off // fr.RECORD_SIZE}: {err}")
-                return data[:off] or None
+        """The records of ``data`` up to the first malformed one, which ends the client.
+
+        A node sends few distinct headers (identifier, flags, length): each
+        is checked in full once, later records only for a new header or a
+        time stamp that is not a plain positive number -- one C-level scan
+        per read, as this is on every frame's path.
+        """
+        good = conn.good_headers
+        for bits, head in _SCAN(data):
+            if bits >= _TS_LIMIT or head not in good:
+                return self._checked_slowly(conn, data)
         conn.received += len(data) // fr.RECORD_SIZE
+        return data
+
+    def _checked_slowly(self, conn: _Conn, data: bytes) -> bytes | None:
+        good = conn.good_headers
+        size = fr.RECORD_SIZE
+        for off in range(0, len(data), size):
+            err = fr.check_record(data, off, conn.is_fd, conn.client_id)
+            if err is not None:
+                self._drop(conn, f"record {conn.received + off // size}: {err}")
+                return data[:off] or None
+            if len(good) >= _GOOD_HEADERS_MAX:
+                good.clear()
+            good.add(data[off + 8 : off + 16])
+        conn.received += len(data) // size
         return data
 
     def _drop(self, conn: _Conn, reason: str) -> None:

@@ -175,8 +175,9 @@ def check_record(rec: bytes | bytearray, off: int, fd: bool, source: int) -> str
     send: no notice or error-frame bit, an identifier within its 11 or 29
     bits, a length within the classic (0-8) or CAN FD (0-8, 12, ..., 64)
     limits, CAN FD only on a bus opened with ``fd``, BRS / ESI only on CAN
-    FD, zero padding, a finite non-negative time stamp and the client's own
-    id as ``source``.
+    FD, a finite non-negative time stamp and the client's own id as
+    ``source``. Bytes beyond ``length`` are not looked at: nobody reads them
+    (receivers take ``length`` bytes, the wire model counts those).
     """
     ts, cid, flags, length, src = HEADER.unpack_from(rec, off)
     if flags & ~_FLAGS_KNOWN:
@@ -204,9 +205,6 @@ def check_record(rec: bytes | bytearray, off: int, fd: bool, source: int) -> str
             return f"classical CAN length {length} (use 0-8)"
     if not 0.0 <= ts < 1e12:  # NaN fails too
         return f"time stamp {ts!r} is not a time"
-    start = off + HEADER_SIZE + (0 if cid & ID_REMOTE else length)
-    if rec.count(0, start, off + RECORD_SIZE) != off + RECORD_SIZE - start:
-        return "non-zero bytes beyond the data"
     return None
 
 
