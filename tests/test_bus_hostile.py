@@ -791,7 +791,8 @@ def _disturbs_bystander(req: dict[str, Any], bystander: Bystander) -> bool:
         node = req.get("node")
         return type(node) in (int, str) and node in bystander.identities()
     if op == "filters":
-        return req.get("client") in bystander.identities()
+        client = req.get("client")
+        return type(client) is int and client in bystander.identities()
     if op == "faults":
         try:
             faults = FaultConfig.from_dict(req.get("faults"))

@@ -39,7 +39,9 @@ once); it exits a while (``broker_idle_s``) after its last client left.
 Orchestrators that want to own the bus use :class:`BrokerProcess`, the
 command line is ``python -m bench.embedded_bus --help``. Sockets live in
 ``$HILBENCH_BUS_DIR`` or ``$XDG_RUNTIME_DIR/hilbench`` or
-``/tmp/hilbench-<uid>`` as ``<channel>.sock``.
+``/tmp/hilbench-<uid>`` as ``<channel>.sock``, mode 0600, in a directory
+that must be the user's and not writable by others; a client that breaks the
+protocol is disconnected alone (see ``docs/embedded-bus-security.md``).
 
 Usage
 -----

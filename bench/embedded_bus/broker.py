@@ -766,10 +766,8 @@ class Broker:
             )
             self._retire(conn)
             self._send(conn, fr.notice_error(reason))
-            conn.closing = True
             self._deadlines[conn] = time.monotonic() + _GOODBYE_S
-            if not conn.out:
-                self._close(conn)
+            self._finish(conn)
             return
         LOG.warning("connection of %s disconnected: %s", conn.peer, reason)
         self._reply(conn, {"ok": False, "error": reason}, close=True)
@@ -853,9 +851,17 @@ class Broker:
             obj["payload"] = len(payload)
         self._send(conn, fr.encode_line(obj) + payload)
         if close:
-            conn.closing = True
-            if not conn.out:
-                self._close(conn)
+            self._finish(conn)
+
+    def _finish(self, conn: _Conn) -> None:
+        """Close once what is queued for ``conn`` is sent; read nothing more from it."""
+        conn.closing = True
+        if not conn.out:
+            self._close(conn)
+            return
+        # Level-triggered: input we will never read would wake us forever.
+        with contextlib.suppress(OSError):
+            self._ep.modify(conn.fileno, select.EPOLLOUT)
 
     # -- clients ----------------------------------------------------------
 
@@ -1018,7 +1024,7 @@ class Broker:
         if conn.want_out == on:
             return
         conn.want_out = on
-        reading = not (self._paused and conn.is_client)
+        reading = not conn.closing and not (self._paused and conn.is_client)
         ev = (select.EPOLLIN if reading else 0) | (select.EPOLLOUT if on else 0)
         with contextlib.suppress(OSError):
             self._ep.modify(conn.fileno, ev)
