@@ -540,10 +540,14 @@ def test_default_directory_is_created_private(
     assert stat.S_IMODE(path.stat().st_mode) == 0o700
 
 
-def test_directory_writable_by_others_is_refused(rt: str, tmp_path: Path) -> None:
+def test_directory_writable_by_others_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     open_dir = tmp_path / "open"
     open_dir.mkdir()
     open_dir.chmod(0o777)
+    monkeypatch.setenv(fr.ENV_DIR, str(open_dir))
+    assert can.detect_available_configs(interfaces=["hilbench"]) == []
     with pytest.raises(ConfigError, match=r"writable by group or others \(mode 0777\).*chmod go-w"):
         can.Bus(interface="hilbench", channel=CH, runtime_dir=open_dir)
     with pytest.raises(ConfigError, match="writable by group or others"):

@@ -96,13 +96,16 @@ def runtime_dir(override: str | os.PathLike[str] | None = None, create: bool = T
 
     Precedence: ``override`` > ``$HILBENCH_BUS_DIR`` > ``$XDG_RUNTIME_DIR/hilbench``
     > ``/tmp/hilbench-<uid>``. A directory this function creates is private
-    (mode 0700); an existing one must belong to the current user, so another
-    user cannot plant a socket where our clients would connect.
+    (mode 0700, whatever the umask); an existing one must belong to the
+    current user and not be writable by group or others, so that nobody else
+    can plant or move a socket where our clients connect.
 
     Raises
     ------
     ConfigError
-        If the directory cannot be created or belongs to someone else.
+        If the directory cannot be created, belongs to someone else or is
+        writable by others (see :func:`check_private_dir`); with ``create``
+        False, only if it exists.
     """
     if override is not None:
         path = Path(override)
@@ -124,6 +127,8 @@ def runtime_dir(override: str | os.PathLike[str] | None = None, create: bool = T
                 os.chmod(path, 0o700)
         except OSError as err:
             raise ConfigError(f"embedded bus directory {path}: {err.strerror}") from err
+        check_private_dir(path)
+    elif os.path.lexists(path):
         check_private_dir(path)
     return path
 

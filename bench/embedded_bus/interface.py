@@ -49,7 +49,7 @@ import can
 from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig, CanFilters
 
-from protocols.errors import BusError, BusTimeoutError
+from protocols.errors import BusError, BusTimeoutError, ConfigError
 
 from . import framing as fr
 from .control import bus_stats, ensure_broker
@@ -636,7 +636,8 @@ class EmbeddedBus(can.BusABC):
         try:
             directory = fr.runtime_dir(create=False)
             names = sorted(p.stem for p in directory.glob("*.sock"))
-        except (OSError, BusError):
+        except (OSError, BusError, ConfigError):
+            # Detection is best effort; opening a bus there reports why.
             return []
         found: list[AutoDetectedConfig] = []
         for name in names:
