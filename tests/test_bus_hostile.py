@@ -493,6 +493,19 @@ def test_held_back_frames_are_bounded(rt: str) -> None:
         rx.shutdown()
 
 
+def test_statistics_larger_than_the_queue_bound_still_come(rt: str) -> None:
+    config = BrokerConfig(channel=CH, runtime_dir=rt, max_queue_bytes=fr.RECORD_SIZE * 10)
+    with BrokerProcess(config):
+        tx, rx = _open(rt), _open(rt)
+        for _ in range(500):
+            tx.send(can.Message(arbitration_id=0x080, is_extended_id=False))
+        assert sum(1 for _ in iter(lambda: rx.recv(1.0), None)) == 500
+        # 499 cycles of 24 bytes: more than the 800-byte bound, and nothing else waits.
+        assert len(bus_stats(CH, rt).cycle_frames) == 499
+        tx.shutdown()
+        rx.shutdown()
+
+
 def test_stalled_handshakes_are_timed_out_and_capped(rt: str, bystander: Bystander) -> None:
     socks = [_connect(rt) for _ in range(70)]
     try:

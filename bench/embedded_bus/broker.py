@@ -1204,8 +1204,9 @@ class Broker:
             since = _int_field(req, "since_cycle", 0, 1 << 62, default=0)
             self._account()
             reply, payload = self._stats_reply(since)
+            # One reply may exceed the bound (max_cycles bounds it), several not.
             waiting = sum(c.out_bytes for c in self._deadlines)
-            if payload and waiting + len(payload) > self.config.max_queue_bytes:
+            if waiting and waiting + len(payload) > self.config.max_queue_bytes:
                 return {
                     "ok": False,
                     "error": f"{waiting} bytes of replies wait for their readers: try again",
