@@ -1,8 +1,11 @@
 """The ``hilbench`` command: one console script, one module per subcommand.
 
 Each subcommand module has ``add_subparser(subparsers)`` and a ``run(args) -> int``.
-User mistakes print ``error: ...`` on stderr and exit with 2; a failed run
-exits with 1; a traceback appears only with ``--debug``.
+User mistakes (bad flags, missing or malformed files, unwritable outputs) print
+one line ``error: ...`` on stderr and exit with 2 before anything starts; a
+failed run exits with 1 and names the process and its reason; a run that
+completed with a result that is not valid exits with 3 (``hilbench run``); a
+traceback appears only with ``--debug``.
 """
 
 from __future__ import annotations
@@ -11,16 +14,24 @@ import argparse
 import importlib
 import sys
 
-from protocols.errors import HilBenchError
+from bench.commands._args import (
+    EXIT_CODES_HELP,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_USAGE,
+    Parser,
+)
+from protocols.errors import ConfigError, HilBenchError
 
 SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep")
 
 
 def build_parser(commands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
     """The parser with every subcommand (or only ``commands``, for a lighter start)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="hilbench",
         description="Hardware-in-the-loop bench over CAN for servo-driven flexible robot arms.",
+        epilog=EXIT_CODES_HELP,
     )
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -36,14 +47,21 @@ def main(argv: list[str] | None = None, commands: tuple[str, ...] = SUBCOMMANDS)
     try:
         code: int = args.func(args)
         return code
-    except HilBenchError as err:
+    except ConfigError as err:
         if args.debug:
             raise
         print(f"error: {err}", file=sys.stderr)
-        return 1
+        return EXIT_USAGE
+    except (HilBenchError, OSError) as err:
+        # OSError: a file the command writes or reads failed (disk full, permissions)
+        # after its arguments were checked.
+        if args.debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -96,19 +96,22 @@ def timing_slack() -> float:
 
 def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """The shared bus flags, for every command that opens a bus."""
+    from bench.commands._args import integer
+
     env = os.environ
     g = parser.add_argument_group("bus")
     g.add_argument("--interface", default=env.get("HILBENCH_INTERFACE", DEFAULT_INTERFACE),
                    help="python-can interface: hilbench (embedded, default), socketcan, ...")
     g.add_argument("--channel", default=env.get("HILBENCH_CHANNEL", DEFAULT_CHANNEL),
                    help="bus channel, e.g. hb0 (embedded), vcan0, can0 (default: %(default)s)")
-    g.add_argument("--bitrate", type=int,
-                   default=int(env.get("HILBENCH_BITRATE", DEFAULT_BITRATE)),
+    # Defaults from the environment stay strings, so that argparse checks them like flags.
+    g.add_argument("--bitrate", type=integer(ge=1),
+                   default=env.get("HILBENCH_BITRATE", str(DEFAULT_BITRATE)),
                    help="nominal bit rate in bit/s (default: %(default)s)")
     g.add_argument("--fd", action="store_true", default=env.get("HILBENCH_FD", "") == "1",
                    help="use CAN FD")
-    g.add_argument("--data-bitrate", type=int,
-                   default=int(env.get("HILBENCH_DATA_BITRATE", 5_000_000)),
+    g.add_argument("--data-bitrate", type=integer(ge=1),
+                   default=env.get("HILBENCH_DATA_BITRATE", "5000000"),
                    help="CAN FD data bit rate in bit/s (default: %(default)s)")
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -30,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
+from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK, integer, number
 from bench.config import BusConfig, timing_slack
-from bench.metrics import move_metrics
+from bench.metrics import move_metrics, verdict
 from bench.plots import plot_run
 from bench.telemetry.config import (
     PublishOptions,
@@ -40,6 +42,7 @@ from bench.telemetry.config import (
     safe_chunk,
     telemetry_from_args,
 )
+from drive_emulator.axis import PEAK_TORQUE_NM
 from protocols.errors import ConfigError, HilBenchError, PeerLostError
 
 
@@ -81,8 +84,34 @@ class Scenario:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        for name in ("load_kg", "ff_load_kg", "duration_s", "amplitude_deg", "move_start_s",
+                     "move_time_s", "dead_time_us", "coulomb_nm", "ts_us"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"{name} {getattr(self, name)} must be a finite number")
+        if self.ts_us <= 0 or self.substeps < 1:
+            raise ConfigError(f"cycle time {self.ts_us} us and substeps {self.substeps} "
+                              "must be positive")
         if self.duration_s <= 0:
             raise ConfigError(f"duration {self.duration_s} s must be positive")
+        # Metrics compare at least two samples after enable; fewer cycles measure nothing.
+        if self.duration_s < 2 * self.ts_us * 1e-6:
+            raise ConfigError(f"duration {self.duration_s:g} s is shorter than two cycles "
+                              f"({2 * self.ts_us:g} us)")
+        move_end_s = self.move_start_s + self.move_time_s
+        if self.law != "chirp" and self.duration_s < move_end_s:
+            raise ConfigError(
+                f"duration {self.duration_s:g} s ends before the move does (move start "
+                f"{self.move_start_s:g} s + move time {self.move_time_s:g} s = "
+                f"{move_end_s:g} s): the run would measure no settling")
+        if self.move_start_s < 0 or self.move_time_s <= 0:
+            raise ConfigError("move start must be >= 0 s and move time > 0 s")
+        if self.dead_time_us < 0 or self.coulomb_nm < 0:
+            raise ConfigError(f"dead time {self.dead_time_us} us and Coulomb friction "
+                              f"{self.coulomb_nm} Nm must not be negative")
+        if self.clock not in ("lockstep", "realtime"):
+            raise ConfigError(f"clock {self.clock!r}: use lockstep or realtime")
+        if not 1 <= self.node_id <= 127:
+            raise ConfigError(f"node id {self.node_id} outside 1..127")
 
 
 @dataclass
@@ -137,11 +166,11 @@ def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
                    "(--connect / --listen say where)")
     g.add_argument("--no-telemetry", action="store_true",
                    help="publish nothing and record nothing (metrics.json and run.png only)")
-    g.add_argument("--flush-ms", type=float, default=100.0,
+    g.add_argument("--flush-ms", type=number(gt=0, unit=" ms"), default=100.0,
                    help="the recorder's flush interval (default: %(default)s)")
-    g.add_argument("--telemetry-batch", type=int, default=64,
+    g.add_argument("--telemetry-batch", type=integer(ge=1), default=64,
                    help="cycles per telemetry put (default: %(default)s)")
-    g.add_argument("--telemetry-queue", type=int, default=256,
+    g.add_argument("--telemetry-queue", type=integer(ge=1), default=256,
                    help="batches the publishers may queue before dropping (default: %(default)s)")
 
 
@@ -401,15 +430,21 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     arm_true_deg = np.degrees(drive["theta_a"][idx])
     arm_meas_deg = ctrl["arm_counts"] * 360.0 / 2**20
     ref = ctrl["ref_deg"]
-    m = move_metrics(t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], s.move_start_s)
+    applied = drive["tau_applied_nm"][idx]
+    m = move_metrics(t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], s.move_start_s,
+                     move_end_s=s.move_start_s + s.move_time_s, torque_limit_nm=PEAK_TORQUE_NM,
+                     applied_torque_nm=applied)
+    closed_loop = s.controller_file is not None or s.law != "chirp"
+    beyond_true = float(np.max(arm_true_deg - ref[-1])) if m.overshoot_deg is not None else None
     stats = json.loads(str(drive["stats_json"]))
     load = bus_load(ctrl, bus, ts_s)
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
         "bus": asdict(bus),
+        "verdict": verdict(m, closed_loop),
         **m.to_dict(),
-        "overshoot_true_deg": max(0.0, float(np.max(arm_true_deg - ref[-1]))),
-        "peak_torque_applied_nm": float(np.max(np.abs(drive["tau_applied_nm"][idx]))),
+        "overshoot_true_deg": None if beyond_true is None else max(0.0, beyond_true),
+        "peak_torque_applied_nm": float(np.max(np.abs(applied))),
         "cycles": n,
         "enable_cycle": enable,
         "late_cycles": int(meta.get("late_cycles", 0)),
@@ -471,7 +506,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     """Execute and collect one scenario. Starts (and stops) an embedded bus if needed.
 
     ``RunResult.error`` is set (exit code 1) when the recording failed; metrics.json
-    and run.png are written all the same.
+    and run.png are written all the same. A run whose result is not valid (metrics
+    ``verdict``: diverged, saturated) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
     with _bus_service(bus):
@@ -480,7 +516,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     files = {k: str(out_dir / k) for k in ("metrics.json", "run.png")}
     if outcome.path is not None and outcome.path.exists():
         files["recording.mcap"] = str(outcome.path)
-    code = 1 if outcome.error else 0
+    code = EXIT_FAILED if outcome.error else (
+        EXIT_OK if metrics["verdict"]["valid"] else EXIT_INVALID)
     return RunResult(out_dir, metrics, code, error=outcome.error, files=files)
 
 
@@ -502,15 +539,27 @@ def summary(metrics: dict[str, Any]) -> str:
     """A few lines for the terminal."""
     st = metrics["settling_time_s"]
     load = metrics.get("bus_load", {})
+    over = metrics["overshoot_deg"]
+    overshoot = (f"overshoot {over * 1000:.1f} mdeg ({metrics['overshoot_pct']:.2f} %)"
+                 if over is not None else "overshoot n/a (the arm never reached the target)")
+    if st is not None:
+        settling = f"{st * 1000:.1f} ms"
+    else:
+        settling = "not settled" if metrics.get("reached_band", True) else "never reached"
+    sat = metrics.get("saturated_fraction")
     lines = [
         f"cycles {metrics['cycles']}, late {metrics['late_cycles']}, "
         f"missing RPDO {metrics['missing_rpdo_cycles']}",
-        f"overshoot {metrics['overshoot_deg'] * 1000:.1f} mdeg "
-        f"({metrics['overshoot_pct']:.2f} %), settling into ±0.02 deg: "
-        + (f"{st * 1000:.1f} ms" if st is not None else "not settled"),
+        f"{overshoot}, settling into ±0.02 deg: {settling}",
         f"IAE {metrics['iae_deg_s'] * 1000:.2f} mdeg·s, peak torque "
-        f"{metrics['peak_torque_nm']:.3f} Nm",
+        f"{metrics['peak_torque_nm']:.3f} Nm"
+        + (f", at the limit {100 * sat:.1f} % of cycles" if sat else ""),
     ]
+    v = metrics.get("verdict")
+    if v is not None:
+        why = "; ".join(v["explanations"][c] for c in v["reasons"] + v["notes"])
+        lines.append(("verdict: valid" if v["valid"] else
+                      "verdict: NOT VALID (exit code 3)") + (f": {why}" if why else ""))
     if "mean_pct" in load:
         lines.append(f"bus load {load['mean_pct']:.1f} % mean, {load['max_pct']:.1f} % max at "
                      f"{load['bitrate'] // 1000} kbit/s")

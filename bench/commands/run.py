@@ -6,9 +6,19 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
-from bench.config import DEFAULT_CHANNEL, add_bus_arguments, bus_config_from_args
+from bench.commands._args import (
+    EXIT_CODES_HELP,
+    EXIT_FAILED,
+    existing_file,
+    integer,
+    number,
+    writable_dir,
+    writable_file,
+)
+from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
 from bench.runner import (
     RunError,
@@ -18,7 +28,11 @@ from bench.runner import (
     run,
     summary,
 )
-from protocols.errors import ConfigError
+from drive_emulator.axis import PEAK_TORQUE_NM
+from protocols.errors import BusError, ConfigError
+
+#: A dead time beyond this is no drive's: the delay line would outgrow the run.
+MAX_DEAD_TIME_US = 1e6
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -27,18 +41,23 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "run", help="run one scenario (drive emulator + controller over the bus)",
         description="Run one scenario: starts the bus (embedded by default), the drive "
         "emulator and the controller as separate processes, records the run and writes "
-        "recording.mcap, metrics.json and run.png into the output directory. "
-        "Exit code 0 when the run completed, 1 when a process failed, 2 on bad arguments.",
+        "recording.mcap, metrics.json and run.png into the output directory. Every "
+        "argument, the controller file and the output directory are checked before any "
+        "process starts. The result is judged from the drive's side: a run that diverges "
+        "or holds the torque at its limit for most of the run is not a valid result "
+        "(metrics.json 'verdict'); one that merely does not settle within the run is.",
+        epilog=EXIT_CODES_HELP,
     )
     add_bus_arguments(p)
     p.add_argument("--load", type=float, default=15.0, choices=LOADS_KG,
                    help="tip load in kg (default: %(default)s)")
     add_scenario_arguments(p)
-    p.add_argument("--dead-time-us", type=float, default=250.0,
-                   help="drive dead time L in us (default: %(default)s)")
-    p.add_argument("--coulomb-nm", type=float, default=0.0,
+    p.add_argument("--dead-time-us", type=number(ge=0, le=MAX_DEAD_TIME_US, unit=" us"),
+                   default=250.0, help="drive dead time L in us (default: %(default)s)")
+    p.add_argument("--coulomb-nm", type=number(ge=0, le=PEAK_TORQUE_NM, unit=" Nm"), default=0.0,
                    help="motor Coulomb friction in Nm (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed for randomness (recorded)")
+    p.add_argument("--seed", type=integer(ge=0), default=0,
+                   help="seed for randomness (recorded)")
     p.add_argument("--out", type=Path,
                    help="output directory (default: runs/<time>-<law>-<load>kg)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of a summary")
@@ -46,12 +65,42 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.set_defaults(func=_run)
 
 
+def _controller_file(path: Path, ts_us: float) -> str:
+    """The controller file, checked the way the controller process will load it."""
+    from bench.controller.laws import ControllerSpec
+
+    existing_file(path, "controller file")
+    spec = ControllerSpec.load(path)
+    if abs(spec.ts_s - ts_us * 1e-6) > 1e-12:
+        raise ConfigError(f"controller file {path} is designed for Ts = {spec.ts_s * 1e6:g} us, "
+                          f"the bench cycles at {ts_us:g} us")
+    return str(path.resolve())
+
+
+def _bus(args: argparse.Namespace) -> BusConfig:
+    """The run's bus, checked before anything starts."""
+    bus = bus_config_from_args(args)
+    if bus.interface == "hilbench":
+        if bus.channel == DEFAULT_CHANNEL:
+            # A private channel per run, so that parallel runs never share a bus.
+            bus = replace(bus, channel=f"run{os.getpid()}")
+        from bench.embedded_bus import BrokerConfig
+
+        BrokerConfig(channel=bus.channel, bitrate=bus.bitrate,
+                     data_bitrate=bus.data_bitrate if bus.fd else None)
+        return bus
+    try:
+        bus.open().shutdown()
+    except BusError as err:
+        raise ConfigError(str(err)) from err
+    return bus
+
+
 def _run(args: argparse.Namespace) -> int:
     name = args.controller.stem if args.controller else args.law
     try:
         scenario = Scenario(
-            load_kg=args.load, law=args.law,
-            controller_file=str(args.controller.resolve()) if args.controller else None,
+            load_kg=args.load, law=args.law, controller_file=None,
             ff_load_kg=args.ff_load, duration_s=args.duration, amplitude_deg=args.amplitude_deg,
             move_start_s=args.move_start, move_time_s=args.move_time,
             dead_time_us=args.dead_time_us,
@@ -59,19 +108,23 @@ def _run(args: argparse.Namespace) -> int:
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err
+    bus = _bus(args)
+    plan = recording_plan_from_args(args)
+    if plan.net.zenoh_config is not None:
+        existing_file(plan.net.zenoh_config, "Zenoh configuration")
+    if args.controller is not None:
+        scenario = replace(scenario, controller_file=_controller_file(args.controller,
+                                                                      scenario.ts_us))
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}-{args.load:g}kg"
-    bus = bus_config_from_args(args)
-    if bus.interface == "hilbench" and bus.channel == DEFAULT_CHANNEL:
-        # A private channel per run, so that parallel runs never share a bus.
-        from dataclasses import replace
-
-        bus = replace(bus, channel=f"run{os.getpid()}")
+    writable_dir(out, "output directory")
+    if plan.path is not None:
+        writable_file(plan.path, "recording")
     try:
-        result = run(scenario, bus, out, recording=recording_plan_from_args(args))
+        result = run(scenario, bus, out, recording=plan)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")
-        return 1
+        return EXIT_FAILED
     if args.json:
         print(json.dumps(result.metrics, indent=2))
     else:

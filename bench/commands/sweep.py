@@ -15,6 +15,14 @@ from typing import Any
 
 import numpy as np
 
+from bench.commands._args import (
+    EXIT_CODES_HELP,
+    EXIT_FAILED,
+    EXIT_INVALID,
+    integer,
+    number,
+    writable_dir,
+)
 from bench.config import BusConfig, add_bus_arguments, bus_config_from_args
 from bench.design.catalog import LAWS
 from bench.metrics import BAND_DEG
@@ -52,15 +60,17 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "cell) and Fig. 21 (arm position per load, one line per controller). Each run is "
         "also simulated offline (bench.design.offline) and the largest difference of the "
         "arm encoder between the two is reported.",
+        epilog=EXIT_CODES_HELP.replace("the run completed", "every run completed").replace(
+            "a process failed", "a run failed"),
     )
     add_bus_arguments(p)
     p.add_argument("--loads", type=float, nargs="+", default=list(LOADS_KG),
                    choices=list(LOADS_KG), help="loads in kg (default: all three)")
     p.add_argument("--laws", nargs="+", default=list(SWEEP_LAWS), choices=list(LAWS),
                    help="controllers (default: %(default)s)")
-    p.add_argument("--duration", type=float, default=1.0,
+    p.add_argument("--duration", type=number(gt=0, unit=" s"), default=1.0,
                    help="simulated seconds per run (default: %(default)s)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+    p.add_argument("--jobs", type=integer(ge=1), default=os.cpu_count() or 1,
                    help="runs in parallel (default: the core count, %(default)s)")
     p.add_argument("--out", type=Path, help="output directory (default: runs/sweep-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -68,8 +78,13 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 
 def _run(args: argparse.Namespace) -> int:
+    from bench.runner import Scenario
+
     out: Path = args.out or Path("runs") / f"sweep-{time.strftime('%Y%m%d-%H%M%S')}"
     bus = bus_config_from_args(args)
+    for law in args.laws:
+        Scenario(law=law, duration_s=args.duration)  # refuses a bad duration before any run
+    writable_dir(out, "output directory")
     cells = sweep(args.loads, args.laws, args.duration, bus, out, args.jobs, not args.quiet)
     table = format_table(cells)
     print(table)
@@ -80,7 +95,10 @@ def _run(args: argparse.Namespace) -> int:
     (out / "sweep.json").write_text(json.dumps([_cell_json(c) for c in cells], indent=1))
     fig = plot_fig21(out / "fig21.png", cells)
     print(f"table: {out / 'sweep.md'}, {out / 'sweep.json'}; Fig. 21: {fig}")
-    return 1 if any(c.error for c in cells) else 0
+    if any(c.error for c in cells):
+        return EXIT_FAILED
+    return EXIT_INVALID if any(not c.metrics.get("verdict", {}).get("valid", True)
+                               for c in cells) else 0
 
 
 def sweep(loads: list[float], laws: list[str], duration_s: float, bus: BusConfig, out: Path,
@@ -175,7 +193,12 @@ def format_table(cells: list[Cell]) -> str:
         m = c.metrics
         st = m.get("settling_time_s")
         off = "-" if c.offline_max_counts is None else f"{c.offline_max_counts:g}"
-        lines.append(f"| {c.load_kg:g} kg | {label} | {m['overshoot_deg'] * 1000:.1f} | "
+        over = m.get("overshoot_deg")
+        verdict = m.get("verdict", {})
+        mark = "" if verdict.get("valid", True) else " (not valid: " + ", ".join(
+            verdict.get("reasons", [])) + ")"
+        lines.append(f"| {c.load_kg:g} kg | {label}{mark} | "
+                     f"{'n/a' if over is None else f'{over * 1000:.1f}'} | "
                      f"{'not settled' if st is None else f'{st * 1000:.1f}'} | "
                      f"{m['iae_deg_s'] * 1000:.2f} | {m['peak_torque_nm']:.3f} | {off} |")
     return "\n".join(lines)
@@ -191,7 +214,9 @@ def central_claim(cells: list[Cell]) -> str:
             continue
         sa = a["settling_time_s"] if a["settling_time_s"] is not None else math.inf
         sb = b["settling_time_s"] if b["settling_time_s"] is not None else math.inf
-        over, settle = a["overshoot_deg"] < b["overshoot_deg"], sa < sb
+        oa = a["overshoot_deg"] if a["overshoot_deg"] is not None else math.inf
+        ob = b["overshoot_deg"] if b["overshoot_deg"] is not None else math.inf
+        over, settle = oa < ob, sa < sb
         verdicts.append(f"{kg:g} kg: overshoot {'better' if over else 'NOT better'}, "
                         f"settling {'better' if settle else 'NOT better'}")
     if not verdicts:
@@ -244,8 +269,9 @@ def plot_fig21(path: Path, cells: list[Cell]) -> Path:
 
 
 def _cell_json(c: Cell) -> dict[str, Any]:
-    keep = ("overshoot_deg", "overshoot_pct", "settled", "settling_time_s", "iae_deg_s",
-            "peak_torque_nm", "final_error_deg", "late_cycles", "missing_rpdo_cycles")
+    keep = ("verdict", "overshoot_deg", "overshoot_pct", "settled", "settling_time_s",
+            "iae_deg_s", "peak_torque_nm", "final_error_deg", "late_cycles",
+            "missing_rpdo_cycles")
     return {"load_kg": c.load_kg, "law": c.law, "controller": LABELS.get(c.law, c.law),
             "dir": str(c.out_dir), "error": c.error,
             "offline_max_abs_counts": c.offline_max_counts,

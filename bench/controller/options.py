@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from bench.commands._args import number
 from bench.design import catalog
 
 LOADS_KG = [15.0, 12.5, 10.0]
@@ -21,13 +22,15 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ff-load", type=float, default=15.0, choices=LOADS_KG,
                    help="load (kg) the feedforward model is built for (default: %(default)s, "
                    "as in the paper)")
-    p.add_argument("--duration", type=float, default=1.0,
+    p.add_argument("--duration", type=number(gt=0, unit=" s"), default=1.0,
                    help="simulated seconds after the drive is enabled (default: %(default)s)")
-    p.add_argument("--amplitude-deg", type=float, default=2.0,
-                   help="arm move in degrees (default: %(default)s)")
-    p.add_argument("--move-time", type=float, default=0.1,
+    # A move is at most a few turns of the arm: beyond that the counts of the arm
+    # encoder (INTEGER32, 2^20 per turn) would wrap within the run.
+    p.add_argument("--amplitude-deg", type=number(ge=-3600, le=3600, unit=" deg"), default=2.0,
+                   help="arm move in degrees, negative moves back (default: %(default)s)")
+    p.add_argument("--move-time", type=number(gt=0, unit=" s"), default=0.1,
                    help="duration of the S-curve move in s (default: %(default)s)")
-    p.add_argument("--move-start", type=float, default=0.01,
+    p.add_argument("--move-start", type=number(ge=0, unit=" s"), default=0.01,
                    help="start of the move in s after enable (default: %(default)s)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep (default, deterministic) or realtime SYNC pacing")
