@@ -50,18 +50,23 @@ def main(argv: list[str] | None = None, commands: tuple[str, ...] = SUBCOMMANDS)
     except ConfigError as err:
         if args.debug:
             raise
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
     except (HilBenchError, OSError) as err:
         # OSError: a file the command writes or reads failed (disk full, permissions)
         # after its arguments were checked.
         if args.debug:
             raise
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return EXIT_FAILED
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+
+
+def _one_line(err: BaseException) -> str:
+    # Some parsers (configparser, json) explain over several lines.
+    return "; ".join(line.strip() for line in str(err).splitlines() if line.strip())
 
 
 if __name__ == "__main__":

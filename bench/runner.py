@@ -23,11 +23,13 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -230,8 +232,9 @@ class _Recorder:
     """The run's ``hilbench record`` process: started before the children, stopped after."""
 
     def __init__(self, s: Scenario, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
-                 run_name: str, env: dict[str, str], log: Any) -> None:
+                 run_name: str, env: dict[str, str], log: _LogTee) -> None:
         self.path = plan.path or out_dir / "recording.mcap"
+        self.log = log
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.stats_path = out_dir / "recorder.json"
         self.log_path = out_dir / "recorder.log"
@@ -246,8 +249,7 @@ class _Recorder:
                 "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)})]
         if plan.net.zenoh_config is not None:
             args += ["--zenoh-config", str(plan.net.zenoh_config)]
-        self.proc = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL)
+        self.proc = log.start(args, env)
         deadline = time.monotonic() + 30.0 * timing_slack()
         while not ready.exists() and self.proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -270,11 +272,82 @@ class _Recorder:
             stats = json.loads(self.stats_path.read_text())
         if proc.returncode == 0:
             return RecorderOutcome(self.path, stats, None)
-        why = (stats or {}).get("error") or _tail(self.log_path, 3)
+        why = (stats or {}).get("error") or self.log.reason(3)
         if proc.returncode < 0:
             why = (f"recorder killed by {signal.Signals(-proc.returncode).name} during the run; "
                    f"{self.path} is truncated (hilbench inspect --recover {self.path})")
+        elif self.path.exists():
+            why += f"; what was written is recoverable: hilbench inspect --recover {self.path}"
         return RecorderOutcome(self.path, stats, f"recording failed: {why}")
+
+
+class _LogTee:
+    """A child's output, into its log file while the disk takes it and its last lines
+    in memory: a full disk (or a log file that cannot be written at all) never hides
+    why a process failed."""
+
+    def __init__(self, path: Path, keep: int = 50) -> None:
+        self.path = path
+        self.lines: deque[str] = deque(maxlen=keep)
+        self.write_error: str | None = None
+        self._thread: threading.Thread | None = None
+        self._file: IO[bytes] | None = None
+        try:
+            self._file = open(path, "wb")  # noqa: SIM115 - closed by the pump or close()
+        except OSError as err:
+            self.write_error = f"cannot write {path}: {err.strerror or err}"
+
+    def start(self, args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+        """Start the child with its stdout and stderr into this tee."""
+        proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        assert proc.stdout is not None
+        self._thread = threading.Thread(target=self._pump, args=(proc.stdout,),
+                                        name=f"log {self.path.name}", daemon=True)
+        self._thread.start()
+        return proc
+
+    def _pump(self, stream: IO[bytes]) -> None:
+        with stream:
+            for raw in iter(stream.readline, b""):
+                self.lines.append(raw.decode(errors="replace").rstrip())
+                if self._file is None:
+                    continue
+                try:
+                    self._file.write(raw)
+                    self._file.flush()
+                except OSError as err:
+                    self.write_error = f"cannot write {self.path}: {err.strerror or err}"
+                    self._close_file()
+
+    def _close_file(self) -> None:
+        f, self._file = self._file, None
+        if f is not None:
+            with contextlib.suppress(OSError):  # the disk is full; the lines are in memory
+                f.close()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Wait for the child's last lines (its pipe closes when it exits)."""
+        if self._thread is not None:
+            self._thread.join(timeout=timeout_s)
+        self._close_file()
+
+    def reason(self, lines: int = 5) -> str:
+        """Why the (exited) child failed: its ``error`` lines if it wrote any (a process of
+        the bench says why in one), else its last ``lines`` lines."""
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        return _reason(list(self.lines), lines)
+
+
+@contextlib.contextmanager
+def _tees(paths: dict[str, Path]) -> Iterator[dict[str, _LogTee]]:
+    tees = {name: _LogTee(path) for name, path in paths.items()}
+    try:
+        yield tees
+    finally:
+        for tee in tees.values():
+            tee.close()
 
 
 @contextlib.contextmanager
@@ -295,12 +368,24 @@ def _processes() -> Iterator[list[subprocess.Popen[bytes]]]:
                 p.wait()
 
 
-def _tail(path: Path, lines: int = 5) -> str:
+def _reason(text: list[str], lines: int = 5) -> str:
+    errors = [line.strip().removeprefix("error: ") for line in text
+              if line.lower().startswith("error:") or ": error: " in line.lower()]
+    if errors:
+        return " | ".join(dict.fromkeys(errors[-3:]))
+    return " | ".join(line for line in text[-lines:] if line.strip()) or "(no output)"
+
+
+def _write_output(path: Path, write: Any) -> None:
+    """Write one of the run's outputs through a temporary file: on a full disk the
+    output is absent rather than half written, and the error names the file."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")  # matplotlib goes by the suffix
     try:
-        text = path.read_text(errors="replace").strip().splitlines()
-    except OSError:
-        return ""
-    return " | ".join(text[-lines:])
+        write(tmp)
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise RunError(f"cannot write {path}: {err.strerror or err}") from err
 
 
 def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
@@ -323,14 +408,14 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     env = _child_env()
     timeout = timeout_s if timeout_s is not None else 120.0 + 200.0 * s.duration_s
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
-    with _processes() as procs, open(logs["drive"], "wb") as dlog, \
-            open(logs["controller"], "wb") as clog, open(logs["recorder"], "wb") as rlog:
+    # The tees close after the processes stopped, with their last lines read.
+    with _tees(logs) as tees, _processes() as procs:
         recorder = None
         telemetry: list[str] = []
         if plan.telemetry:
             connect = list(plan.net.connect)
             if plan.recorder:
-                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, rlog)
+                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"])
                 procs.append(recorder.proc)
                 connect.insert(0, recorder.endpoint)
             # Wait for a subscriber when one is expected: the local recorder, or wherever
@@ -342,33 +427,46 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
                                   plan.net.zenoh_config)
             telemetry = [*net.to_args(), *PublishOptions(
                 run_name, plan.batch_cycles, plan.queue_batches, wait_s).to_args()]
-        drive = subprocess.Popen(_drive_args(s, bus, out_dir / "drive.npz", telemetry), env=env,
-                                 stdout=dlog, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        drive = tees["drive"].start(_drive_args(s, bus, out_dir / "drive.npz", telemetry), env)
         procs.append(drive)
-        ctrl = subprocess.Popen(_controller_args(s, bus, out_dir / "controller.npz", telemetry),
-                                env=env, stdout=clog, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
+        ctrl = tees["controller"].start(
+            _controller_args(s, bus, out_dir / "controller.npz", telemetry), env)
         procs.append(ctrl)
-        deadline = time.monotonic() + timeout
-        while ctrl.poll() is None:
-            if drive.poll() is not None:
-                raise RunError(f"drive emulator exited early with code {drive.returncode}: "
-                               f"{_tail(logs['drive'])}")
-            if time.monotonic() > deadline:
-                raise RunError(f"run did not finish within {timeout:.0f} s")
-            time.sleep(0.02)
-        if ctrl.returncode != 0:
-            raise RunError(f"controller exited with code {ctrl.returncode}: "
-                           f"{_tail(logs['controller'])}")
-        drive.send_signal(signal.SIGTERM)
         try:
-            drive.wait(timeout=15.0 * timing_slack())
-        except subprocess.TimeoutExpired as err:
-            raise RunError("drive emulator did not stop on SIGTERM") from err
-        if drive.returncode != 0:
-            raise RunError(f"drive emulator exited with code {drive.returncode}: "
-                           f"{_tail(logs['drive'])}")
+            _wait_for(drive, ctrl, tees, timeout)
+        except RunError as err:
+            # Say what became of the recording too: on a full disk it is the first to know.
+            if recorder is None:
+                raise
+            rec = recorder.stop()
+            if rec.error is None:
+                raise
+            raise RunError(f"{err}; {rec.error}") from err
         return recorder.stop() if recorder is not None else RecorderOutcome()
+
+
+def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
+              tees: dict[str, _LogTee], timeout: float) -> None:
+    """Wait for the controller to end its run, then stop the drive; raise if either fails."""
+    deadline = time.monotonic() + timeout
+    while ctrl.poll() is None:
+        if drive.poll() is not None:
+            raise RunError(f"drive emulator exited early with code {drive.returncode}: "
+                           f"{tees['drive'].reason()}")
+        if time.monotonic() > deadline:
+            raise RunError(f"run did not finish within {timeout:.0f} s")
+        time.sleep(0.02)
+    if ctrl.returncode != 0:
+        raise RunError(f"controller exited with code {ctrl.returncode}: "
+                       f"{tees['controller'].reason()}")
+    drive.send_signal(signal.SIGTERM)
+    try:
+        drive.wait(timeout=15.0 * timing_slack())
+    except subprocess.TimeoutExpired as err:
+        raise RunError("drive emulator did not stop on SIGTERM") from err
+    if drive.returncode != 0:
+        raise RunError(f"drive emulator exited with code {drive.returncode}: "
+                       f"{tees['drive'].reason()}")
 
 
 def _load_npz(path: Path, who: str) -> dict[str, np.ndarray]:
@@ -469,11 +567,12 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
             f"into Ts = {s.ts_us:g} us on {kind} bit/s (up to {need_us:.0f} us of wire time per "
             f"cycle); lockstep is unaffected, but real hardware would need {fix} or a longer "
             f"cycle"]
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    plot_run(out_dir / "run.png", t, arm_meas_deg, ref, ctrl["tau_cmd_nm"],
-             drive["tau_applied_nm"][idx],
-             f"{meta['controller']['name']}, {s.load_kg:g} kg load, "
+    text = json.dumps(metrics, indent=2)
+    _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
+    title = (f"{meta['controller']['name']}, {s.load_kg:g} kg load, "
              f"{s.amplitude_deg:g} deg S-curve")
+    _write_output(out_dir / "run.png", lambda tmp: plot_run(
+        tmp, t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], applied, title))
     return metrics
 
 

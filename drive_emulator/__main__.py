@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.telemetry.config import (
     add_publish_arguments,
@@ -26,26 +27,30 @@ from protocols.errors import HilBenchError
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of the drive emulator."""
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="python -m drive_emulator",
         description="Emulated CiA 402 servo drive with a three-mass flexible arm. "
         "Runs until SIGTERM / Ctrl-C.",
+        epilog="Exit codes: 0 stopped on request; 2 bad arguments or configuration; 3 the "
+        "parent process went away; 4 the bus failed; 5 the record could not be written.",
     )
     add_bus_arguments(p)
-    p.add_argument("--node", type=int, default=1, help="node id (default: %(default)s)")
+    p.add_argument("--node", type=integer(ge=1, le=127), default=1,
+                   help="node id (default: %(default)s)")
     p.add_argument("--load", type=float, default=15.0, choices=[15.0, 12.5, 10.0],
                    help="tip load in kg, Table 3 (default: %(default)s)")
-    p.add_argument("--dead-time-us", type=float, default=DEFAULT_DEAD_TIME_S * 1e6,
+    p.add_argument("--dead-time-us", type=number(ge=0, le=1e6, unit=" us"),
+                   default=DEFAULT_DEAD_TIME_S * 1e6,
                    help="torque dead time L in microseconds (default: %(default)s)")
-    p.add_argument("--substeps", type=int, default=4,
+    p.add_argument("--substeps", type=integer(ge=1, le=1000), default=4,
                    help="integration sub-steps per cycle (default: %(default)s)")
-    p.add_argument("--coulomb-nm", type=float, default=0.0,
+    p.add_argument("--coulomb-nm", type=number(ge=0, unit=" Nm"), default=0.0,
                    help="motor-side Coulomb friction in Nm (default: %(default)s)")
-    p.add_argument("--max-torque-nm", type=float, default=PEAK_TORQUE_NM,
+    p.add_argument("--max-torque-nm", type=number(gt=0, unit=" Nm"), default=PEAK_TORQUE_NM,
                    help="torque limit in Nm (default: %(default)s)")
-    p.add_argument("--ts-us", type=float, default=250.0,
+    p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=250.0,
                    help="cycle time (SYNC period) in microseconds (default: %(default)s)")
-    p.add_argument("--heartbeat-ms", type=int, default=100,
+    p.add_argument("--heartbeat-ms", type=integer(ge=0, le=0xFFFF), default=100,
                    help="producer heartbeat time in ms (simulated with --clock lockstep), 0 = off")
     p.add_argument("--clock", choices=[c.value for c in NodeClock], default="lockstep",
                    help="timers of heartbeat, SDO timeout, event timers: lockstep = simulated "
@@ -53,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "as CANopen tools expect (default: %(default)s)")
     p.add_argument("--eds", type=Path,
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
-    p.add_argument("--sdo-timeout", type=float, default=1.0,
+    p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz) on exit")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")

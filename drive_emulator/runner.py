@@ -45,7 +45,8 @@ def serve(
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
     Returns the process exit code: 0 after a requested stop, 3 if the parent
-    process went away, 4 if the bus failed.
+    process went away, 4 if the bus failed, 5 if the record could not be
+    written (the reason is logged with the file's name; no partial file is left).
 
     With ``telemetry`` the node's cycle record is published as
     ``drive<id>/state`` (:func:`bench.telemetry.sources.drive_tap`): a length
@@ -127,7 +128,12 @@ def serve(
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
         if record_path is not None and node.record is not None:
-            save_record(record_path, node, cpu)
+            try:
+                save_record(record_path, node, cpu)
+            except OSError as err:
+                log.error("cannot write the drive's record %s: %s", record_path,
+                          err.strerror or err)
+                code = code or 5
         bus.shutdown()
         if telemetry is not None:
             telemetry.close(timeout_s=5.0)
@@ -158,5 +164,10 @@ def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None
     # The CPU times go with the counters: both differ from run to run.
     arrays["stats_json"] = np.asarray(json.dumps({**node.stats, "serve_cpu": cpu or {}}))
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)  # type: ignore[arg-type]
-    tmp.replace(path)
+    try:
+        np.savez(tmp, **arrays)  # type: ignore[arg-type]
+        tmp.replace(path)
+    except BaseException:
+        # A full disk must not leave a 0-byte temporary file that looks like a record.
+        tmp.unlink(missing_ok=True)
+        raise

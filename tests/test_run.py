@@ -119,11 +119,11 @@ def test_modes_through_the_whole_loop_match_table2(load: Load, tmp_path: Path) -
         assert measured == pytest.approx(expected, rel=0.03)
 
 
-def test_a_drive_that_fails_to_start_fails_the_run(tmp_path: Path) -> None:
+def test_a_bad_dead_time_is_refused_before_the_drive_starts(tmp_path: Path) -> None:
+    # Once found by the drive process after it started (exit 1); now an argument error.
     proc = hilbench("run", "--out", str(tmp_path / "x"), "--dead-time-us", "-5")
-    assert proc.returncode == 1
-    assert "drive emulator exited early" in proc.stdout
-    assert "dead time" in proc.stdout
+    assert proc.returncode == 2
+    assert "--dead-time-us" in proc.stderr and not (tmp_path / "x").exists()
 
 
 def test_bad_arguments_exit_2(tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from bench.commands._args import existing_file, integer, writable_dir
 from protocols.errors import ConfigError
 
 #: What the paper's Table 6 numbers do not tell and how ours differ; printed
@@ -45,7 +46,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "committed design)")
     p.add_argument("--out", type=Path, default=Path("analysis"),
                    help="directory for the PNGs and analysis.json (default: %(default)s)")
-    p.add_argument("--grid", type=int, default=7,
+    p.add_argument("--grid", type=integer(ge=2, le=200), default=7,
                    help="points per axis of the (Jl, K2) grid (default: %(default)s)")
     p.add_argument("--no-plots", action="store_true", help="tables only")
     p.add_argument("--full-order", action="store_true",
@@ -60,7 +61,10 @@ def _run(args: argparse.Namespace) -> int:
     from bench.design.loop import LoopTiming
     from drive_emulator.plant import Load, arm_params
 
+    if args.hinf is not None:
+        existing_file(args.hinf, "H-inf controller file")
     design = _design(args.hinf)
+    writable_dir(args.out, "output directory")
     cands = [an.ppi_candidate(), an.ppi_candidate(afb=True), an.hinf_candidate(design),
              an.hinf_candidate(design, afb=True)]
     rows = an.table6([cands[0], cands[2]])

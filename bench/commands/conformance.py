@@ -4,7 +4,8 @@ By default (the embedded bus) it starts a drive emulator for the purpose on
 a private channel and stops it after; with ``--no-emulator`` it tests
 whatever node answers on the bus given (a real drive on ``can0``). Exit code
 0 when every check passed (skips allowed), 1 when one failed or the node or
-bus could not be reached, 2 on bad arguments.
+bus could not be reached (the message gives the emulator's own reason), 2 on
+bad arguments (an EDS that does not load included: checked before anything starts).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from bench.commands._args import existing_file, integer, writable_file
 from bench.config import DEFAULT_CHANNEL, add_bus_arguments, bus_config_from_args
 from protocols.errors import ConfigError
 
@@ -29,7 +31,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "check passed, 1 when one failed, 2 on bad arguments.",
     )
     add_bus_arguments(p)
-    p.add_argument("--node", type=int, default=1, help="node id to test (default: %(default)s)")
+    p.add_argument("--node", type=integer(ge=1, le=127), default=1,
+                   help="node id to test (default: %(default)s)")
     p.add_argument("--eds", type=Path,
                    help="the node's EDS (default: the bundled hilbench_drive.eds)")
     p.add_argument("--junit", type=Path, help="write a JUnit XML report here")
@@ -44,7 +47,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--no-motion", action="store_true",
                    help="leave out the checks that turn the motor (CiA 402 modes)")
     p.add_argument("--list", action="store_true", help="list the checks and exit")
-    p.add_argument("--width", type=int, default=0,
+    p.add_argument("--width", type=integer(ge=0), default=0,
                    help="cut reasons in the table to this many characters (0: full)")
     p.add_argument("--emulator-log", type=Path, help="log file of the started emulator")
     p.set_defaults(func=_run)
@@ -58,17 +61,18 @@ def _run(args: argparse.Namespace) -> int:
         for c in select(all_checks(), args.only, args.skip):
             print(f"{c.category:10} {c.name:40} {c.title}{'  (moves)' if c.moves else ''}")
         return 0
-    try:
-        if not 1 <= args.node <= 127:
-            raise ConfigError(f"node id {args.node} outside 1..127")
-        if args.eds is not None and not args.eds.is_file():
-            raise ConfigError(f"no EDS file {args.eds}")
-        bus_config = bus_config_from_args(args)
-    except ConfigError as err:
-        if args.debug:
-            raise
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    # Everything the suite and the emulator would refuse, refused before either starts.
+    if not 1 <= args.node <= 127:
+        raise ConfigError(f"node id {args.node} outside 1..127")
+    if args.eds is not None:
+        from protocols import od
+
+        existing_file(args.eds, "EDS")
+        od.load_file(args.eds, args.node)
+    for path, what in ((args.junit, "JUnit report"), (args.emulator_log, "emulator log")):
+        if path is not None:
+            writable_file(path, what)
+    bus_config = bus_config_from_args(args)
     start_emulator = args.emulator if args.emulator is not None else (
         bus_config.interface == "hilbench")
     if start_emulator and bus_config.interface == "hilbench" and bus_config.channel == (

@@ -7,6 +7,7 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
+from bench.commands._args import integer, number, writable_file
 from bench.design import catalog
 from drive_emulator.plant import Load
 
@@ -32,13 +33,15 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="load (kg) of the nominal model: feedforward, AFB gain and the "
                    "H-inf design model (default: %(default)s, as in the paper)")
     p.add_argument("--out", type=Path, help="controller file (default: <kind>.json)")
-    p.add_argument("--ts-us", type=float, default=250.0, help="sample time in microseconds")
+    p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=250.0,
+                   help="sample time in microseconds")
     h = p.add_argument_group("hinf")
     h.add_argument("--afb", action="store_true",
                    help="add acceleration feedback to the H-inf controller (hinf-afb)")
-    h.add_argument("--seed", type=int, default=0, help="seed of the random starts")
-    h.add_argument("--starts", type=int, default=12, help="random starts (default: %(default)s)")
-    h.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+    h.add_argument("--seed", type=integer(ge=0), default=0, help="seed of the random starts")
+    h.add_argument("--starts", type=integer(ge=1), default=12,
+                   help="random starts (default: %(default)s)")
+    h.add_argument("--jobs", type=integer(ge=1), default=os.cpu_count() or 1,
                    help="starts in parallel (default: the core count, %(default)s)")
     h.add_argument("--no-delay", action="store_true",
                    help="design on the delay-free arm (the bench cannot run the result)")
@@ -53,6 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     load = Load.from_kg(args.load)
     ts_s = args.ts_us * 1e-6
     out: Path = args.out or Path(f"{args.kind}{'-afb' if args.afb else ''}.json")
+    writable_file(out, "controller file")
     if args.kind != "hinf":
         spec = catalog.build(KINDS[args.kind], load, ts_s)
         spec.save(out)

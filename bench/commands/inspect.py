@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.commands._args import existing_file, writable_dir, writable_file
 from bench.recording import (
     RecordingError,
     channels,
@@ -46,17 +47,28 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 
 def _inspect(args: argparse.Namespace) -> int:
     path: Path = args.file
-    if not path.exists():
-        raise ConfigError(f"{path}: no such file")
+    existing_file(path, "recording")
+    if args.plot:
+        writable_dir(args.plot, "plot directory")
     if args.recover:
         fixed = args.out or path.with_suffix(".recovered.mcap")
-        report = recover(path, fixed)
+        writable_file(fixed, "recovered recording")
+        try:
+            report = recover(path, fixed)
+        except RecordingError as err:
+            if fixed.exists() and not _same(fixed, path):
+                fixed.unlink()
+            raise ConfigError(f"{path} cannot be recovered: {err}") from err
         total = sum(report.messages.values())
         state = "was complete" if report.complete else "was truncated"
         print(f"{path} {state}; recovered {total} messages up to t = "
               f"{report.last_log_time_s:.4f} s into {fixed}")
         path = fixed
-    info = describe(path)
+    try:
+        info = describe(path)
+    except RecordingError as err:
+        # The input is no readable recording: a bad argument, not a failed command.
+        raise ConfigError(str(err)) from err
     if args.json:
         print(json.dumps(info, indent=1))
     else:
@@ -70,6 +82,13 @@ def _inspect(args: argparse.Namespace) -> int:
         for written in export_csv(path, out):
             print(f"exported {written}")
     return 0
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.samefile(b)
+    except OSError:
+        return False
 
 
 def _text(info: dict[str, Any]) -> str:

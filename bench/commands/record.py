@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from bench.commands._args import existing_file, integer, number, writable_file
 from bench.telemetry.config import add_zenoh_arguments, telemetry_from_args
 from protocols.errors import ConfigError
 
@@ -35,19 +36,20 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key", default="hilbench/**",
                    help="Zenoh key expression to record (default: %(default)s)")
     add_zenoh_arguments(p)
-    p.add_argument("--flush-ms", type=float, default=100.0,
+    p.add_argument("--flush-ms", type=number(gt=0, unit=" ms"), default=100.0,
                    help="wall time between chunk flushes; a SIGKILL loses at most about "
                    "this much received data (default: %(default)s)")
-    p.add_argument("--linger", type=float, default=1.0,
+    p.add_argument("--linger", type=number(ge=0, unit=" s"), default=1.0,
                    help="after SIGINT / SIGTERM, seconds of quiet to wait for streams that "
                    "have not ended (default: %(default)s)")
-    p.add_argument("--duration", type=float, help="stop by itself after this many seconds")
+    p.add_argument("--duration", type=number(gt=0, unit=" s"),
+                   help="stop by itself after this many seconds")
     p.add_argument("--metadata", action="append", default=[], metavar="NAME=JSON",
                    help="add a metadata record NAME whose fields are the JSON object "
                    "(repeatable)")
     p.add_argument("--stats", type=Path, help="write per-stream counts and gaps here (JSON)")
     p.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
-    p.add_argument("--parent-pid", type=int, help="stop (and finish the file) when this "
+    p.add_argument("--parent-pid", type=integer(ge=1), help="stop (and finish the file) when this "
                    "process is gone")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing when done")
     p.set_defaults(func=_record)
@@ -72,10 +74,14 @@ def _metadata(items: list[str]) -> dict[str, dict[str, Any]]:
 def _record(args: argparse.Namespace) -> int:
     from bench.telemetry.recorder import Recorder, RecorderConfig
 
-    if args.flush_ms <= 0:
-        raise ConfigError("--flush-ms must be positive")
+    writable_file(args.out, "recording")
+    if args.stats is not None:
+        writable_file(args.stats, "stats file")
+    net = telemetry_from_args(args)
+    if net.zenoh_config is not None:
+        existing_file(net.zenoh_config, "Zenoh configuration")
     config = RecorderConfig(
-        out=args.out, key=args.key, net=telemetry_from_args(args),
+        out=args.out, key=args.key, net=net,
         flush_interval_s=args.flush_ms / 1000.0, linger_s=args.linger,
         metadata=_metadata(args.metadata), stats_path=args.stats,
         ready_path=args.ready_file, duration_s=args.duration, parent_pid=args.parent_pid)

@@ -70,7 +70,12 @@ def _controller_file(path: Path, ts_us: float) -> str:
     from bench.controller.laws import ControllerSpec
 
     existing_file(path, "controller file")
-    spec = ControllerSpec.load(path)
+    try:
+        spec = ControllerSpec.load(path)
+    except ConfigError as err:
+        if str(path) in str(err):
+            raise
+        raise ConfigError(f"controller file {path}: {err}") from err
     if abs(spec.ts_s - ts_us * 1e-6) > 1e-12:
         raise ConfigError(f"controller file {path} is designed for Ts = {spec.ts_s * 1e6:g} us, "
                           f"the bench cycles at {ts_us:g} us")
@@ -116,8 +121,12 @@ def _run(args: argparse.Namespace) -> int:
         scenario = replace(scenario, controller_file=_controller_file(args.controller,
                                                                       scenario.ts_us))
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{name}-{args.load:g}kg"
+    # A recording inside the output directory can only be checked once that exists.
+    inside = plan.path is not None and out.resolve() in plan.path.parents
+    if plan.path is not None and not inside:
+        writable_file(plan.path, "recording")
     writable_dir(out, "output directory")
-    if plan.path is not None:
+    if plan.path is not None and inside:
         writable_file(plan.path, "recording")
     try:
         result = run(scenario, bus, out, recording=plan)

@@ -13,9 +13,11 @@ import contextlib
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import can
 
@@ -44,8 +46,27 @@ def emulator_args(bus: BusConfig, node_id: int, eds: Path | None = None) -> list
     return args
 
 
+def _why(log: Path | IO[bytes] | None, lines: int = 3) -> str:
+    """The emulator's own words on why it stopped: its ``error:`` lines, else its last lines."""
+    if log is None:
+        return ""
+    try:
+        if isinstance(log, Path):
+            raw = log.read_bytes() if log.exists() else b""
+        else:
+            log.flush()
+            log.seek(0)
+            raw = log.read()
+    except OSError:
+        return ""
+    text = [line.strip() for line in raw.decode(errors="replace").splitlines() if line.strip()]
+    errors = [line.removeprefix("error: ") for line in text if line.lower().startswith("error:")]
+    picked = errors[-lines:] or text[-lines:]
+    return (": " + " | ".join(picked)) if picked else ""
+
+
 def wait_for_boot(bus: can.BusABC, node_id: int, proc: subprocess.Popen[bytes] | None,
-                  timeout_s: float, log_path: Path | None = None) -> None:
+                  timeout_s: float, log_path: Path | IO[bytes] | None = None) -> None:
     """Reset the node's communication until its boot-up message arrives.
 
     Raises
@@ -60,10 +81,8 @@ def wait_for_boot(bus: can.BusABC, node_id: int, proc: subprocess.Popen[bytes] |
     boot_up = nmt.encode_heartbeat(NmtState.BOOT_UP)
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            tail = ""
-            if log_path is not None and log_path.exists():
-                tail = ": " + " | ".join(log_path.read_text(errors="replace").splitlines()[-3:])
-            raise PeerLostError(f"drive emulator exited with code {proc.returncode}{tail}")
+            raise PeerLostError(f"drive emulator exited with code {proc.returncode}"
+                                f"{_why(log_path)}")
         if time.monotonic() >= next_try:
             bus.send(can.Message(arbitration_id=cob.NMT_ID, is_extended_id=False,
                                  data=nmt.encode_command(NmtCommand.RESET_COMMUNICATION, node_id)))
@@ -90,13 +109,15 @@ def emulator(bus: BusConfig, node_id: int, *, eds: Path | None = None,
             stack.enter_context(BrokerProcess(BrokerConfig(
                 channel=bus.channel, bitrate=bus.bitrate,
                 data_bitrate=bus.data_bitrate if bus.fd else None)))
-        log = stack.enter_context(open(log_path, "wb")) if log_path else subprocess.DEVNULL
+        # Without a log file the output still goes somewhere, so that a failed start says why.
+        log: IO[bytes] = stack.enter_context(
+            open(log_path, "w+b") if log_path else tempfile.TemporaryFile())  # noqa: SIM115
         proc = subprocess.Popen(emulator_args(bus, node_id, eds), env=_env(), stdout=log,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:
             probe = bus.open()
             try:
-                wait_for_boot(probe, node_id, proc, boot_timeout_s, log_path)
+                wait_for_boot(probe, node_id, proc, boot_timeout_s, log)
             finally:
                 probe.shutdown()
             yield proc

@@ -1,7 +1,8 @@
 """``python -m bench.controller``: the CANopen master and control law, on a CAN bus.
 
 Exit codes: 0 run completed, 1 the drive failed (fault, timeout, not enabled),
-2 bad arguments or configuration, 4 the bus failed.
+2 bad arguments or configuration, 4 the bus failed, 5 the record could not be
+written (disk full, file too large: the message names the file), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.laws import CascadeLaw, ChirpExcitation, ControllerSpec, Law
 from bench.controller.master import (
@@ -39,22 +41,30 @@ from bench.telemetry.sources import ControllerTelemetry
 from drive_emulator.plant import Load
 from protocols.errors import BusError, ConfigError, DriveError, HilBenchError
 
+#: Exit code when the record could not be written.
+EXIT_RECORD = 5
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The command line of the controller process."""
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="python -m bench.controller",
         description="CANopen master: boots and enables the drive, produces SYNC, runs the "
         "control law over PDOs, and moves the arm along an S-curve.",
+        epilog="Exit codes: 0 run completed; 1 the drive failed (fault, timeout, not "
+        "enabled); 2 bad arguments or configuration; 4 the bus failed; 5 the record could "
+        "not be written; 130 interrupted.",
     )
     add_bus_arguments(p)
-    p.add_argument("--node", type=int, default=1, help="drive node id (default: %(default)s)")
+    p.add_argument("--node", type=integer(ge=1, le=127), default=1,
+                   help="drive node id (default: %(default)s)")
     add_scenario_arguments(p)
-    p.add_argument("--ts-us", type=float, default=250.0, help="cycle time in microseconds")
+    p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=250.0,
+                   help="cycle time in microseconds")
     p.add_argument("--eds", type=Path,
                    help="the drive's EDS, for its process data layout (default: the emulator's)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
-    p.add_argument("--boot-timeout", type=float, default=20.0,
+    p.add_argument("--boot-timeout", type=number(gt=0, unit=" s"), default=20.0,
                    help="seconds to wait for the drive's boot-up (default: %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -111,9 +121,25 @@ def save_record(path: Path, rec: ControllerRecord, meta: dict[str, object]) -> N
     arrays["frame_len"] = lengths
     arrays["emergencies"] = np.asarray(emergencies, dtype=np.int64).reshape(-1, 3)
     arrays["meta_json"] = np.asarray(json.dumps(meta))
+    write_npz(path, arrays)
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` to ``path`` (.npz) through a temporary file: ``path`` is either
+    complete or absent, and no temporary file is left behind when the write fails.
+
+    Raises
+    ------
+    OSError
+        If the file cannot be written (disk full: ENOSPC, file size limit: EFBIG, ...).
+    """
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)  # type: ignore[arg-type]
-    tmp.replace(path)
+    try:
+        np.savez(tmp, **arrays)  # type: ignore[arg-type]
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -200,7 +226,12 @@ def main(argv: list[str] | None = None) -> int:
                                   "start_s": ref.start_s, "duration_s": ref.duration_s},
                     "exit_code": code, "loop_timing": timer.summary(),
                     "telemetry": telemetry_stats}
-            save_record(args.record, master.record, meta)
+            try:
+                save_record(args.record, master.record, meta)
+            except OSError as err:
+                print(f"error: cannot write the controller's record {args.record}: "
+                      f"{err.strerror or err}", file=sys.stderr)
+                code = code or EXIT_RECORD
     return code
 
 

@@ -312,17 +312,20 @@ class Recorder:
         }
 
     def _close(self) -> None:
-        writer, self._writer = self._writer, None
+        writer = self._writer
         if writer is None:
             return
         try:
-            while True:  # what arrived before the subscriber was undeclared
+            # What arrived before the subscriber was undeclared; after a write error
+            # (disk full) nothing more goes into the file.
+            while self.error is None:
                 key, payload = self._inbox.get_nowait()
                 self._process(key, payload)
         except queue.Empty:
             pass
         except RecordingError as err:
             self.error = self.error or str(err)
+        self._writer = None
         try:
             if self.error is None:
                 writer.metadata("telemetry", {k: v for k, v in self.stats().items()
@@ -338,11 +341,16 @@ class Recorder:
             raise RecordingError(self.error)
 
     def _write_stats(self) -> None:
-        if self.config.stats_path is not None:
+        path = self.config.stats_path
+        if path is not None:
+            # Through a temporary file: on a full disk no half-written stats are left.
+            tmp = path.with_name(f".{path.name}.tmp")
             try:
-                self.config.stats_path.write_text(json.dumps(self.stats(), indent=1))
+                tmp.write_text(json.dumps(self.stats(), indent=1))
+                tmp.replace(path)
             except OSError as err:
-                log.error("cannot write %s: %s", self.config.stats_path, err)
+                tmp.unlink(missing_ok=True)
+                log.error("cannot write %s: %s", path, err)
 
 
 def records_time(schema: StreamSchema, records: memoryview, count: int) -> tuple[float, float]:
