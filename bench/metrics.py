@@ -2,8 +2,9 @@
 
 A run is a valid measurement unless the loop ran away from the target
 (``diverged``), the torque sat at its limit for most of the run
-(``saturated_fraction`` above :data:`MAX_SATURATED_FRACTION`) or the samples
-are not finite: then its numbers describe the limit, not the controller, and
+(``saturated_fraction`` above :data:`MAX_SATURATED_FRACTION`), too many cycles
+ran on late samples (``late_cycles``, real time, above :data:`MAX_LATE_FRACTION`)
+or the samples are not finite: then its numbers describe the limit, not the controller, and
 ``hilbench run`` exits with 3. A run that never reaches the band or does not
 settle within its duration is a valid measurement of a slow loop and is only
 noted (``never_reached_band``, ``not_settled``).
@@ -20,6 +21,9 @@ import numpy as np
 BAND_DEG = 0.02
 #: Above this share of cycles with the torque at its limit a run measures the limit.
 MAX_SATURATED_FRACTION = 0.5
+#: Above this share of late cycles (real time: samples that missed their cycle) the
+#: loop ran on stale data and the run measures the host, not the controller.
+MAX_LATE_FRACTION = 0.05
 #: A torque within this share of the limit counts as at the limit (the drive's
 #: per-mille quantization of 0x6071 puts a clamped command just below it).
 SATURATION_MARGIN = 1e-3
@@ -144,14 +148,16 @@ def move_metrics(
 
 
 def verdict(m: MoveMetrics, closed_loop: bool = True,
-            max_saturated_fraction: float = MAX_SATURATED_FRACTION) -> dict[str, Any]:
+            max_saturated_fraction: float = MAX_SATURATED_FRACTION,
+            late_fraction: float = 0.0) -> dict[str, Any]:
     """Whether the run is a valid measurement, and why not.
 
     Returns ``{"valid": bool, "reasons": [code, ...], "notes": [code, ...],
     "explanations": {code: text}}``: ``reasons`` make the run invalid
     (``diverged``, ``saturated_fraction``), ``notes`` do not (``never_reached_band``,
     ``not_settled``). An open-loop run (``closed_loop`` false: an identification
-    chirp) is judged on saturation alone.
+    chirp) is judged on saturation and lateness alone. ``late_fraction`` is the share
+    of cycles whose samples came late (``late_cycles``, above :data:`MAX_LATE_FRACTION`).
     """
     reasons: list[str] = []
     notes: list[str] = []
@@ -165,6 +171,10 @@ def verdict(m: MoveMetrics, closed_loop: bool = True,
         text["saturated_fraction"] = (f"torque at its limit in {100 * m.saturated_fraction:.1f} "
                                       f"% of the cycles (more than "
                                       f"{100 * max_saturated_fraction:.0f} %)")
+    if late_fraction > MAX_LATE_FRACTION:
+        reasons.append("late_cycles")
+        text["late_cycles"] = (f"{100 * late_fraction:.1f} % of the cycles ran on late "
+                               f"samples (more than {100 * MAX_LATE_FRACTION:.0f} %)")
     if closed_loop and not m.reached_band:
         notes.append("never_reached_band")
         text["never_reached_band"] = (f"the arm never came within ±{BAND_DEG} deg of the "

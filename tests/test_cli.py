@@ -45,8 +45,12 @@ def test_realtime_run_completes_and_counts_late_cycles(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "bench.cli", "run", "--clock", "realtime", "--duration", "0.25",
          "--out", str(tmp_path / "rt")], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
     m = json.loads((tmp_path / "rt" / "metrics.json").read_text())
+    # On a busy machine real time may fall behind: then the run says it is not valid.
+    if m["late_cycles"] > 0.05 * m["cycles"]:
+        assert proc.returncode == 3 and "late_cycles" in m["verdict"]["reasons"], proc.stdout
+    else:
+        assert proc.returncode == 0, proc.stdout + proc.stderr
     assert m["cycles"] == 1000
     assert 0 <= m["late_cycles"] <= m["cycles"]
     assert m["scenario"]["clock"] == "realtime"

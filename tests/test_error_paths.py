@@ -159,9 +159,13 @@ def test_controller_process_refuses_bad_numbers_alone() -> None:
 # -- a result that is not valid is loud ----------------------------------------------------
 
 
-def test_an_unstable_controller_is_not_a_valid_result(tmp_path: Path) -> None:
-    # Positive velocity feedback: the arm runs away with the torque at its limit.
-    ctl = write_controller(tmp_path / "unstable.json", name="unstable", cv__d=[[-0.04]])
+@pytest.mark.parametrize("loop", ["velocity", "position"])
+def test_an_unstable_controller_is_not_a_valid_result(loop: str, tmp_path: Path) -> None:
+    # Positive feedback: the arm runs away with the torque at its limit; with the
+    # position gain's sign flipped it runs away from the target and never reaches it.
+    change: dict[str, object] = {"cv__d": [[-0.04]]} if loop == "velocity" else {
+        "cp__d": [[-25.1327]]}
+    ctl = write_controller(tmp_path / "unstable.json", name="unstable", **change)
     out = tmp_path / "run"
     proc = hilbench("run", "--out", str(out), "--controller", str(ctl))
     assert proc.returncode == 3, proc.stdout + proc.stderr
@@ -172,8 +176,13 @@ def test_an_unstable_controller_is_not_a_valid_result(tmp_path: Path) -> None:
     assert {"diverged", "saturated_fraction"} <= set(v["reasons"])
     assert m["saturated_fraction"] > MAX_SATURATED_FRACTION
     assert m["settled"] is False and m["settling_time_s"] is None
-    # Whatever the overshoot says, it is not the 0 of a run that never got going.
-    assert m["overshoot_deg"] is None or m["overshoot_deg"] > 1.0
+    if loop == "position":
+        # Not "overshoot 0.0": there is no overshoot to measure.
+        assert m["overshoot_deg"] is None and m["overshoot_true_deg"] is None
+        assert "never_reached_band" in v["notes"] and m["reached_band"] is False
+        assert "overshoot n/a" in proc.stdout
+    else:
+        assert m["overshoot_deg"] > 1.0
     assert (out / "recording.mcap").exists() and (out / "run.png").exists()
 
 

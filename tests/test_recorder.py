@@ -217,7 +217,7 @@ def test_sigkill_leaves_a_recoverable_file_losing_at_most_the_flush_interval(
     pub.close(timeout_s=5.0)
     proc.communicate()
     code, _, err = cli(capsys, "inspect", str(out))
-    assert code == 1 and "--recover" in err
+    assert code == 2 and "--recover" in err
     fixed = tmp_path / "fixed.mcap"
     code, text, err = cli(capsys, "inspect", "--recover", str(out), "--out", str(fixed))
     assert code == 0, err
@@ -296,15 +296,16 @@ def test_an_unwritable_path_is_a_clear_error(tmp_path: Path,
     (tmp_path / "file").write_text("")
     code, _, err = cli(capsys, "record", "--out", str(tmp_path / "file" / "x.mcap"),
                        "--listen", f"tcp/127.0.0.1:{free_port()}")
-    assert code == 1
-    assert err.startswith("error: cannot write recording") and "Not a directory" in err
+    # Refused before subscribing to anything, as a bad argument.
+    assert code == 2
+    assert err.startswith("error: recording") and "is not a directory" in err
 
 
 def test_disk_full_fails_the_recording_and_keeps_the_other_outputs(tmp_path: Path) -> None:
     out = tmp_path / "full"
-    proc = hilbench("run", "--out", str(out), "--duration", "0.1", "--recording", "/dev/full")
+    proc = hilbench("run", "--out", str(out), "--duration", "0.15", "--recording", "/dev/full")
     assert proc.returncode == 1
     assert "error: recording failed" in proc.stdout and "No space left" in proc.stdout
     m = json.loads((out / "metrics.json").read_text())
-    assert m["cycles"] == 400 and "No space left" in m["telemetry"]["error"]
+    assert m["cycles"] == 600 and "No space left" in m["telemetry"]["error"]
     assert (out / "run.png").stat().st_size > 10_000

@@ -28,8 +28,9 @@ EXIT_INTERRUPTED = 130
 EXIT_CODES_HELP = (
     "Exit codes: 0 the run completed and its result is valid; 1 a process failed (the "
     "message names it and says why); 2 bad arguments (nothing was started); 3 the run "
-    "completed but its result is not valid (diverged, or the torque saturated for most of "
-    "the run: see 'verdict' in metrics.json); 130 interrupted.")
+    "completed but its result is not valid (diverged, the torque saturated for most of "
+    "the run, too many late cycles in real time: see 'verdict' in metrics.json); 130 "
+    "interrupted.")
 
 
 class Parser(argparse.ArgumentParser):
@@ -115,6 +116,8 @@ def writable_file(path: Path, what: str) -> Path:
     if path.is_dir():
         raise ConfigError(f"{what} {path} is a directory")
     parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"{what} {path}: {parent} is not a directory")
     if not parent.is_dir():
         raise ConfigError(f"{what} {path}: no such directory {parent}")
     if path.exists() and not os.access(path, os.W_OK):

@@ -43,8 +43,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "emulator and the controller as separate processes, records the run and writes "
         "recording.mcap, metrics.json and run.png into the output directory. Every "
         "argument, the controller file and the output directory are checked before any "
-        "process starts. The result is judged from the drive's side: a run that diverges "
-        "or holds the torque at its limit for most of the run is not a valid result "
+        "process starts. The result is judged from the drive's side: a run that diverges, "
+        "holds the torque at its limit for most of the run or (real time) runs more than "
+        "5 %% of its cycles on late samples is not a valid result "
         "(metrics.json 'verdict'); one that merely does not settle within the run is.",
         epilog=EXIT_CODES_HELP,
     )
