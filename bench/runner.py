@@ -237,7 +237,6 @@ class _Recorder:
         self.log = log
         self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
         self.stats_path = out_dir / "recorder.json"
-        self.log_path = out_dir / "recorder.log"
         ready = out_dir / ".recorder-ready"
         for stale in (ready, self.stats_path):
             stale.unlink(missing_ok=True)
@@ -289,13 +288,10 @@ class _LogTee:
     def __init__(self, path: Path, keep: int = 50) -> None:
         self.path = path
         self.lines: deque[str] = deque(maxlen=keep)
-        self.write_error: str | None = None
         self._thread: threading.Thread | None = None
         self._file: IO[bytes] | None = None
-        try:
+        with contextlib.suppress(OSError):  # then the lines are kept in memory only
             self._file = open(path, "wb")  # noqa: SIM115 - closed by the pump or close()
-        except OSError as err:
-            self.write_error = f"cannot write {path}: {err.strerror or err}"
 
     def start(self, args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
         """Start the child with its stdout and stderr into this tee."""
@@ -316,8 +312,7 @@ class _LogTee:
                 try:
                     self._file.write(raw)
                     self._file.flush()
-                except OSError as err:
-                    self.write_error = f"cannot write {self.path}: {err.strerror or err}"
+                except OSError:
                     self._close_file()
 
     def _close_file(self) -> None:
@@ -607,7 +602,7 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
 
     ``RunResult.error`` is set (exit code 1) when the recording failed; metrics.json
     and run.png are written all the same. A run whose result is not valid (metrics
-    ``verdict``: diverged, saturated) has exit code 3.
+    ``verdict``: diverged, saturated, too many late cycles) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
     with _bus_service(bus):

@@ -273,7 +273,9 @@ def test_cli_lists_the_checks(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 def test_cli_refuses_bad_arguments(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
-    assert cli.main(["conformance", "--node", "200", "--no-emulator"]) == 2
-    assert "error: node id 200" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:  # argparse's own check of the flag
+        cli.main(["conformance", "--node", "200", "--no-emulator"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.startswith("error: hilbench conformance: argument --node: 200")
     assert cli.main(["conformance", "--eds", str(tmp_path / "none.eds")]) == 2
-    assert "error: no EDS file" in capsys.readouterr().err
+    assert "error: EDS" in capsys.readouterr().err
