@@ -17,22 +17,26 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
+from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK, integer, number
 from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
-from bench.metrics import move_metrics
+from bench.metrics import move_metrics, verdict
 from bench.plots import plot_run
 from bench.telemetry.config import (
     PublishOptions,
@@ -42,6 +46,7 @@ from bench.telemetry.config import (
     safe_chunk,
     telemetry_from_args,
 )
+from drive_emulator.axis import PEAK_TORQUE_NM
 from protocols.errors import ConfigError, HilBenchError, PeerLostError
 
 
@@ -83,8 +88,34 @@ class Scenario:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        for name in ("load_kg", "ff_load_kg", "duration_s", "amplitude_deg", "move_start_s",
+                     "move_time_s", "dead_time_us", "coulomb_nm", "ts_us"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"{name} {getattr(self, name)} must be a finite number")
+        if self.ts_us <= 0 or self.substeps < 1:
+            raise ConfigError(f"cycle time {self.ts_us} us and substeps {self.substeps} "
+                              "must be positive")
         if self.duration_s <= 0:
             raise ConfigError(f"duration {self.duration_s} s must be positive")
+        # Metrics compare at least two samples after enable; fewer cycles measure nothing.
+        if self.duration_s < 2 * self.ts_us * 1e-6:
+            raise ConfigError(f"duration {self.duration_s:g} s is shorter than two cycles "
+                              f"({2 * self.ts_us:g} us)")
+        move_end_s = self.move_start_s + self.move_time_s
+        if self.law != "chirp" and self.duration_s < move_end_s:
+            raise ConfigError(
+                f"duration {self.duration_s:g} s ends before the move does (move start "
+                f"{self.move_start_s:g} s + move time {self.move_time_s:g} s = "
+                f"{move_end_s:g} s): the run would measure no settling")
+        if self.move_start_s < 0 or self.move_time_s <= 0:
+            raise ConfigError("move start must be >= 0 s and move time > 0 s")
+        if self.dead_time_us < 0 or self.coulomb_nm < 0:
+            raise ConfigError(f"dead time {self.dead_time_us} us and Coulomb friction "
+                              f"{self.coulomb_nm} Nm must not be negative")
+        if self.clock not in ("lockstep", "realtime"):
+            raise ConfigError(f"clock {self.clock!r}: use lockstep or realtime")
+        if not 1 <= self.node_id <= 127:
+            raise ConfigError(f"node id {self.node_id} outside 1..127")
 
 
 @dataclass
@@ -139,11 +170,11 @@ def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
                    "(--connect / --listen say where)")
     g.add_argument("--no-telemetry", action="store_true",
                    help="publish nothing and record nothing (metrics.json and run.png only)")
-    g.add_argument("--flush-ms", type=float, default=100.0,
+    g.add_argument("--flush-ms", type=number(gt=0, unit=" ms"), default=100.0,
                    help="the recorder's flush interval (default: %(default)s)")
-    g.add_argument("--telemetry-batch", type=int, default=64,
+    g.add_argument("--telemetry-batch", type=integer(ge=1), default=64,
                    help="cycles per telemetry put (default: %(default)s)")
-    g.add_argument("--telemetry-queue", type=int, default=256,
+    g.add_argument("--telemetry-queue", type=integer(ge=1), default=256,
                    help="batches the publishers may queue before dropping (default: %(default)s)")
 
 
@@ -193,13 +224,13 @@ class _Recorder:
     """The run's ``hilbench record`` process: started before the children, stopped after."""
 
     def __init__(self, s: Scenario, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
-                 run_name: str, env: dict[str, str], log: Any) -> None:
+                 run_name: str, env: dict[str, str], log: _LogTee) -> None:
         self.path = plan.path or out_dir / "recording.mcap"
+        self.log = log
         # A socket of its own in the private runtime directory: parallel runs
         # (sweeps, campaigns) never meet, and other users cannot reach it.
         self.endpoint = local_endpoint(f"run{os.getpid()}-{secrets.token_hex(4)}")
         self.stats_path = out_dir / "recorder.json"
-        self.log_path = out_dir / "recorder.log"
         ready = out_dir / ".recorder-ready"
         for stale in (ready, self.stats_path):
             stale.unlink(missing_ok=True)
@@ -212,8 +243,7 @@ class _Recorder:
                 "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)})]
         if plan.net.zenoh_config is not None:
             args += ["--zenoh-config", str(plan.net.zenoh_config)]
-        self.proc = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL)
+        self.proc = log.start(args, env)
         deadline = time.monotonic() + 30.0 * timing_slack()
         while not ready.exists() and self.proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -236,11 +266,78 @@ class _Recorder:
             stats = json.loads(self.stats_path.read_text())
         if proc.returncode == 0:
             return RecorderOutcome(self.path, stats, None)
-        why = (stats or {}).get("error") or _tail(self.log_path, 3)
+        why = (stats or {}).get("error") or self.log.reason(3)
         if proc.returncode < 0:
             why = (f"recorder killed by {signal.Signals(-proc.returncode).name} during the run; "
                    f"{self.path} is truncated (hilbench inspect --recover {self.path})")
+        elif self.path.exists():
+            why += f"; what was written is recoverable: hilbench inspect --recover {self.path}"
         return RecorderOutcome(self.path, stats, f"recording failed: {why}")
+
+
+class _LogTee:
+    """A child's output, into its log file while the disk takes it and its last lines
+    in memory: a full disk (or a log file that cannot be written at all) never hides
+    why a process failed."""
+
+    def __init__(self, path: Path, keep: int = 50) -> None:
+        self.path = path
+        self.lines: deque[str] = deque(maxlen=keep)
+        self._thread: threading.Thread | None = None
+        self._file: IO[bytes] | None = None
+        with contextlib.suppress(OSError):  # then the lines are kept in memory only
+            self._file = open(path, "wb")  # noqa: SIM115 - closed by the pump or close()
+
+    def start(self, args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
+        """Start the child with its stdout and stderr into this tee."""
+        proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        assert proc.stdout is not None
+        self._thread = threading.Thread(target=self._pump, args=(proc.stdout,),
+                                        name=f"log {self.path.name}", daemon=True)
+        self._thread.start()
+        return proc
+
+    def _pump(self, stream: IO[bytes]) -> None:
+        with stream:
+            for raw in iter(stream.readline, b""):
+                self.lines.append(raw.decode(errors="replace").rstrip())
+                if self._file is None:
+                    continue
+                try:
+                    self._file.write(raw)
+                    self._file.flush()
+                except OSError:
+                    self._close_file()
+
+    def _close_file(self) -> None:
+        f, self._file = self._file, None
+        if f is not None:
+            with contextlib.suppress(OSError):  # the disk is full; the lines are in memory
+                f.close()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Wait for the child's last lines (its pipe closes when it exits)."""
+        if self._thread is not None:
+            self._thread.join(timeout=timeout_s)
+        self._close_file()
+
+    def reason(self, lines: int = 5) -> str:
+        """Why the (exited) child failed: its ``error`` lines if it wrote any (a process of
+        the bench says why in one), else its last ``lines`` lines."""
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        return _reason(list(self.lines), lines)
+
+
+@contextlib.contextmanager
+def _tees(paths: dict[str, Path]) -> Iterator[dict[str, _LogTee]]:
+    tees = {name: _LogTee(path) for name, path in paths.items()}
+    try:
+        yield tees
+    finally:
+        for tee in tees.values():
+            tee.close()
 
 
 @contextlib.contextmanager
@@ -261,12 +358,24 @@ def _processes() -> Iterator[list[subprocess.Popen[bytes]]]:
                 p.wait()
 
 
-def _tail(path: Path, lines: int = 5) -> str:
+def _reason(text: list[str], lines: int = 5) -> str:
+    errors = [line.strip().removeprefix("error: ") for line in text
+              if line.lower().startswith("error:") or ": error: " in line.lower()]
+    if errors:
+        return " | ".join(dict.fromkeys(errors[-3:]))
+    return " | ".join(line for line in text[-lines:] if line.strip()) or "(no output)"
+
+
+def _write_output(path: Path, write: Any) -> None:
+    """Write one of the run's outputs through a temporary file: on a full disk the
+    output is absent rather than half written, and the error names the file."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")  # matplotlib goes by the suffix
     try:
-        text = path.read_text(errors="replace").strip().splitlines()
-    except OSError:
-        return ""
-    return " | ".join(text[-lines:])
+        write(tmp)
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise RunError(f"cannot write {path}: {err.strerror or err}") from err
 
 
 def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
@@ -289,14 +398,14 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     env = _child_env()
     timeout = timeout_s if timeout_s is not None else 120.0 + 200.0 * s.duration_s
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
-    with _processes() as procs, open(logs["drive"], "wb") as dlog, \
-            open(logs["controller"], "wb") as clog, open(logs["recorder"], "wb") as rlog:
+    # The tees close after the processes stopped, with their last lines read.
+    with _tees(logs) as tees, _processes() as procs:
         recorder = None
         telemetry: list[str] = []
         if plan.telemetry:
             connect = list(plan.net.connect)
             if plan.recorder:
-                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, rlog)
+                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"])
                 procs.append(recorder.proc)
                 connect.insert(0, recorder.endpoint)
             # Wait for a subscriber when one is expected: the local recorder, or wherever
@@ -309,33 +418,46 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
                                   plan.net.zenoh_config)
             telemetry = [*net.to_args(), *PublishOptions(
                 run_name, plan.batch_cycles, plan.queue_batches, wait_s).to_args()]
-        drive = subprocess.Popen(_drive_args(s, bus, out_dir / "drive.npz", telemetry), env=env,
-                                 stdout=dlog, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        drive = tees["drive"].start(_drive_args(s, bus, out_dir / "drive.npz", telemetry), env)
         procs.append(drive)
-        ctrl = subprocess.Popen(_controller_args(s, bus, out_dir / "controller.npz", telemetry),
-                                env=env, stdout=clog, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
+        ctrl = tees["controller"].start(
+            _controller_args(s, bus, out_dir / "controller.npz", telemetry), env)
         procs.append(ctrl)
-        deadline = time.monotonic() + timeout
-        while ctrl.poll() is None:
-            if drive.poll() is not None:
-                raise RunError(f"drive emulator exited early with code {drive.returncode}: "
-                               f"{_tail(logs['drive'])}")
-            if time.monotonic() > deadline:
-                raise RunError(f"run did not finish within {timeout:.0f} s")
-            time.sleep(0.02)
-        if ctrl.returncode != 0:
-            raise RunError(f"controller exited with code {ctrl.returncode}: "
-                           f"{_tail(logs['controller'])}")
-        drive.send_signal(signal.SIGTERM)
         try:
-            drive.wait(timeout=15.0 * timing_slack())
-        except subprocess.TimeoutExpired as err:
-            raise RunError("drive emulator did not stop on SIGTERM") from err
-        if drive.returncode != 0:
-            raise RunError(f"drive emulator exited with code {drive.returncode}: "
-                           f"{_tail(logs['drive'])}")
+            _wait_for(drive, ctrl, tees, timeout)
+        except RunError as err:
+            # Say what became of the recording too: on a full disk it is the first to know.
+            if recorder is None:
+                raise
+            rec = recorder.stop()
+            if rec.error is None:
+                raise
+            raise RunError(f"{err}; {rec.error}") from err
         return recorder.stop() if recorder is not None else RecorderOutcome()
+
+
+def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
+              tees: dict[str, _LogTee], timeout: float) -> None:
+    """Wait for the controller to end its run, then stop the drive; raise if either fails."""
+    deadline = time.monotonic() + timeout
+    while ctrl.poll() is None:
+        if drive.poll() is not None:
+            raise RunError(f"drive emulator exited early with code {drive.returncode}: "
+                           f"{tees['drive'].reason()}")
+        if time.monotonic() > deadline:
+            raise RunError(f"run did not finish within {timeout:.0f} s")
+        time.sleep(0.02)
+    if ctrl.returncode != 0:
+        raise RunError(f"controller exited with code {ctrl.returncode}: "
+                       f"{tees['controller'].reason()}")
+    drive.send_signal(signal.SIGTERM)
+    try:
+        drive.wait(timeout=15.0 * timing_slack())
+    except subprocess.TimeoutExpired as err:
+        raise RunError("drive emulator did not stop on SIGTERM") from err
+    if drive.returncode != 0:
+        raise RunError(f"drive emulator exited with code {drive.returncode}: "
+                       f"{tees['drive'].reason()}")
 
 
 def _load_npz(path: Path, who: str) -> dict[str, np.ndarray]:
@@ -397,15 +519,22 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     arm_true_deg = np.degrees(drive["theta_a"][idx])
     arm_meas_deg = ctrl["arm_counts"] * 360.0 / 2**20
     ref = ctrl["ref_deg"]
-    m = move_metrics(t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], s.move_start_s)
+    applied = drive["tau_applied_nm"][idx]
+    m = move_metrics(t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], s.move_start_s,
+                     move_end_s=s.move_start_s + s.move_time_s, torque_limit_nm=PEAK_TORQUE_NM,
+                     applied_torque_nm=applied)
+    closed_loop = s.controller_file is not None or s.law != "chirp"
+    beyond_true = float(np.max(arm_true_deg - ref[-1])) if m.overshoot_deg is not None else None
     stats = json.loads(str(drive["stats_json"]))
     load = bus_load(ctrl, bus, ts_s)
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
         "bus": asdict(bus),
+        "verdict": verdict(m, closed_loop,
+                           late_fraction=int(meta.get("late_cycles", 0)) / max(1, n)),
         **m.to_dict(),
-        "overshoot_true_deg": max(0.0, float(np.max(arm_true_deg - ref[-1]))),
-        "peak_torque_applied_nm": float(np.max(np.abs(drive["tau_applied_nm"][idx]))),
+        "overshoot_true_deg": None if beyond_true is None else max(0.0, beyond_true),
+        "peak_torque_applied_nm": float(np.max(np.abs(applied))),
         "cycles": n,
         "enable_cycle": enable,
         "late_cycles": int(meta.get("late_cycles", 0)),
@@ -430,11 +559,12 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
             f"into Ts = {s.ts_us:g} us on {kind} bit/s (up to {need_us:.0f} us of wire time per "
             f"cycle); lockstep is unaffected, but real hardware would need {fix} or a longer "
             f"cycle"]
-    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
-    plot_run(out_dir / "run.png", t, arm_meas_deg, ref, ctrl["tau_cmd_nm"],
-             drive["tau_applied_nm"][idx],
-             f"{meta['controller']['name']}, {s.load_kg:g} kg load, "
+    text = json.dumps(metrics, indent=2)
+    _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
+    title = (f"{meta['controller']['name']}, {s.load_kg:g} kg load, "
              f"{s.amplitude_deg:g} deg S-curve")
+    _write_output(out_dir / "run.png", lambda tmp: plot_run(
+        tmp, t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], applied, title))
     return metrics
 
 
@@ -468,7 +598,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     """Execute and collect one scenario. Starts (and stops) an embedded bus if needed.
 
     ``RunResult.error`` is set (exit code 1) when the recording failed; metrics.json
-    and run.png are written all the same.
+    and run.png are written all the same. A run whose result is not valid (metrics
+    ``verdict``: diverged, saturated, too many late cycles) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
     with _bus_service(bus):
@@ -477,7 +608,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     files = {k: str(out_dir / k) for k in ("metrics.json", "run.png")}
     if outcome.path is not None and outcome.path.exists():
         files["recording.mcap"] = str(outcome.path)
-    code = 1 if outcome.error else 0
+    code = EXIT_FAILED if outcome.error else (
+        EXIT_OK if metrics["verdict"]["valid"] else EXIT_INVALID)
     return RunResult(out_dir, metrics, code, error=outcome.error, files=files)
 
 
@@ -499,15 +631,27 @@ def summary(metrics: dict[str, Any]) -> str:
     """A few lines for the terminal."""
     st = metrics["settling_time_s"]
     load = metrics.get("bus_load", {})
+    over = metrics["overshoot_deg"]
+    overshoot = (f"overshoot {over * 1000:.1f} mdeg ({metrics['overshoot_pct']:.2f} %)"
+                 if over is not None else "overshoot n/a (the arm never reached the target)")
+    if st is not None:
+        settling = f"{st * 1000:.1f} ms"
+    else:
+        settling = "not settled" if metrics.get("reached_band", True) else "never reached"
+    sat = metrics.get("saturated_fraction")
     lines = [
         f"cycles {metrics['cycles']}, late {metrics['late_cycles']}, "
         f"missing RPDO {metrics['missing_rpdo_cycles']}",
-        f"overshoot {metrics['overshoot_deg'] * 1000:.1f} mdeg "
-        f"({metrics['overshoot_pct']:.2f} %), settling into ±0.02 deg: "
-        + (f"{st * 1000:.1f} ms" if st is not None else "not settled"),
+        f"{overshoot}, settling into ±0.02 deg: {settling}",
         f"IAE {metrics['iae_deg_s'] * 1000:.2f} mdeg·s, peak torque "
-        f"{metrics['peak_torque_nm']:.3f} Nm",
+        f"{metrics['peak_torque_nm']:.3f} Nm"
+        + (f", at the limit {100 * sat:.1f} % of cycles" if sat else ""),
     ]
+    v = metrics.get("verdict")
+    if v is not None:
+        why = "; ".join(v["explanations"][c] for c in v["reasons"] + v["notes"])
+        lines.append(("verdict: valid" if v["valid"] else
+                      "verdict: NOT VALID (exit code 3)") + (f": {why}" if why else ""))
     if "mean_pct" in load:
         lines.append(f"bus load {load['mean_pct']:.1f} % mean, {load['max_pct']:.1f} % max at "
                      f"{load['bitrate'] // 1000} kbit/s")
