@@ -491,6 +491,8 @@ def bus_load(ctrl: dict[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[s
     steady = load[max(first, 1):]
     return {
         "bitrate": bus.bitrate,
+        "fd": bus.fd,
+        "data_bitrate": bus.data_bitrate if bus.fd else None,
         "mean_pct": float(100 * steady.mean()) if len(steady) else 0.0,
         "max_pct": float(100 * steady.max()) if len(steady) else 0.0,
         "overloaded_cycles": int(np.count_nonzero(steady > 1.0)),
@@ -653,8 +655,11 @@ def summary(metrics: dict[str, Any]) -> str:
         lines.append(("verdict: valid" if v["valid"] else
                       "verdict: NOT VALID (exit code 3)") + (f": {why}" if why else ""))
     if "mean_pct" in load:
-        lines.append(f"bus load {load['mean_pct']:.1f} % mean, {load['max_pct']:.1f} % max at "
-                     f"{load['bitrate'] // 1000} kbit/s")
+        rate = f"{load['bitrate'] // 1000} kbit/s"
+        if load.get("fd"):
+            rate = f"CAN FD {rate}, data {load['data_bitrate'] // 1000} kbit/s"
+        lines.append(f"bus load {load['mean_pct']:.1f} % mean, {load['max_pct']:.1f} % max on "
+                     f"{rate}")
     lines += metrics.get("warnings", [])
     return "\n".join(lines)
 
