@@ -148,6 +148,8 @@ class RecordingPlan:
         recorder's (``--connect`` / ``--listen`` of ``hilbench run``)
     flush_interval_s : the recorder's chunk flush interval
     batch_cycles, queue_batches : the publishers' batching and hand-off queue
+    allow_loss : a recording with lost or refused samples is still a valid run
+        (off: such a run's verdict is ``telemetry_incomplete``, exit code 3)
     """
 
     telemetry: bool = True
@@ -157,6 +159,7 @@ class RecordingPlan:
     flush_interval_s: float = 0.1
     batch_cycles: int = 64
     queue_batches: int = 256
+    allow_loss: bool = False
 
 
 def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
@@ -176,6 +179,9 @@ def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
                    help="cycles per telemetry put (default: %(default)s)")
     g.add_argument("--telemetry-queue", type=integer(ge=1), default=256,
                    help="batches the publishers may queue before dropping (default: %(default)s)")
+    g.add_argument("--allow-loss", action="store_true",
+                   help="accept a recording with lost or refused telemetry samples (default: "
+                   "such a run is not valid, exit code 3)")
 
 
 def recording_plan_from_args(args: argparse.Namespace) -> RecordingPlan:
@@ -186,7 +192,8 @@ def recording_plan_from_args(args: argparse.Namespace) -> RecordingPlan:
         telemetry=not args.no_telemetry, recorder=not args.no_recorder,
         path=args.recording.resolve() if args.recording else None,
         net=telemetry_from_args(args), flush_interval_s=args.flush_ms / 1000.0,
-        batch_cycles=args.telemetry_batch, queue_batches=args.telemetry_queue)
+        batch_cycles=args.telemetry_batch, queue_batches=args.telemetry_queue,
+        allow_loss=args.allow_loss)
 
 
 @dataclass
@@ -503,11 +510,14 @@ def bus_load(ctrl: dict[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[s
 
 
 def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
-            recording: RecorderOutcome | None = None) -> dict[str, Any]:
+            recording: RecorderOutcome | None = None,
+            allow_loss: bool = False) -> dict[str, Any]:
     """Turn the processes' records into metrics.json and run.png.
 
     The recording itself was written live by the recorder; its per-stream counts
-    and gaps (or why it failed) go into the metrics under ``telemetry``.
+    and gaps (or why it failed) go into the metrics under ``telemetry``. Lost or
+    refused samples make the verdict ``telemetry_incomplete`` (not valid) unless
+    ``allow_loss``, which turns it into a note.
     """
     drive = _load_npz(out_dir / "drive.npz", "drive emulator")
     ctrl = _load_npz(out_dir / "controller.npz", "controller")
@@ -550,6 +560,7 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         "bus_load": load,
         "telemetry": _telemetry_metrics(recording, meta.get("telemetry")),
     }
+    _judge_telemetry(metrics["verdict"], metrics["telemetry"], allow_loss)
     if load.get("overloaded_cycles"):
         kind = f"CAN FD {bus.bitrate}/{bus.data_bitrate}" if bus.fd else f"CAN {bus.bitrate}"
         need_us = load["max_pct"] * s.ts_us / 100.0
@@ -568,6 +579,23 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     _write_output(out_dir / "run.png", lambda tmp: plot_run(
         tmp, t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], applied, title))
     return metrics
+
+
+def _judge_telemetry(v: dict[str, Any], telemetry: dict[str, Any], allow_loss: bool) -> None:
+    """Add ``telemetry_incomplete`` to the verdict ``v`` when samples were lost or refused."""
+    lost = int(telemetry.get("lost_samples") or 0)
+    refused = int(telemetry.get("refused_samples") or 0)
+    refused_packets = sum((telemetry.get("refused") or {}).values())
+    if not (lost or refused or refused_packets):
+        return
+    parts = [f"{lost} samples lost"] if lost else []
+    if refused or refused_packets:
+        parts.append(f"{refused_packets} packets ({refused} samples) refused")
+    v["explanations"]["telemetry_incomplete"] = (
+        "the recording is incomplete: " + ", ".join(parts)
+        + (" (accepted with --allow-loss)" if allow_loss else " (--allow-loss accepts it)"))
+    (v["notes"] if allow_loss else v["reasons"]).append("telemetry_incomplete")
+    v["valid"] = not v["reasons"]
 
 
 def _drive_cpu(drive: dict[str, np.ndarray]) -> dict[str, float]:
@@ -601,12 +629,14 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
 
     ``RunResult.error`` is set (exit code 1) when the recording failed; metrics.json
     and run.png are written all the same. A run whose result is not valid (metrics
-    ``verdict``: diverged, saturated, too many late cycles) has exit code 3.
+    ``verdict``: diverged, saturated, too many late cycles, telemetry lost or
+    refused) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
     with _bus_service(bus):
         outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
-    metrics = collect(s, bus, out_dir, run_name, outcome)
+    metrics = collect(s, bus, out_dir, run_name, outcome,
+                      allow_loss=recording is not None and recording.allow_loss)
     files = {k: str(out_dir / k) for k in ("metrics.json", "run.png")}
     if outcome.path is not None and outcome.path.exists():
         files["recording.mcap"] = str(outcome.path)

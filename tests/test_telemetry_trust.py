@@ -14,6 +14,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -253,3 +254,25 @@ def test_across_hosts_user_password_authentication_keeps_strangers_out(
     stats = rec.stats()
     assert stats["streams"][key]["received"] == 32
     assert stats["lost_samples"] == 0 and stats["streams"][key]["duplicates"] == 0
+
+
+def test_lost_or_refused_samples_make_the_run_not_valid_unless_allowed() -> None:
+    from bench.runner import _judge_telemetry
+
+    def fresh() -> dict[str, Any]:
+        return {"valid": True, "reasons": [], "notes": [], "explanations": {}}
+
+    clean = fresh()
+    _judge_telemetry(clean, {"lost_samples": 0, "refused_samples": 0, "refused": {}}, False)
+    assert clean == fresh()
+    lossy = fresh()
+    _judge_telemetry(lossy, {"lost_samples": 1000, "refused": {}}, False)
+    assert not lossy["valid"] and lossy["reasons"] == ["telemetry_incomplete"]
+    assert "1000 samples lost" in lossy["explanations"]["telemetry_incomplete"]
+    forged = fresh()
+    _judge_telemetry(forged, {"lost_samples": 0, "refused_samples": 64,
+                              "refused": {"unknown_source": 1}}, False)
+    assert not forged["valid"] and "refused" in forged["explanations"]["telemetry_incomplete"]
+    allowed = fresh()
+    _judge_telemetry(allowed, {"lost_samples": 5, "refused": {}}, True)
+    assert allowed["valid"] and allowed["notes"] == ["telemetry_incomplete"]
