@@ -30,6 +30,30 @@ def _bad_rpdo(t: Tester, eds: EdsFile) -> emcy.Emergency:
     return found[0]
 
 
+def _second_error(t: Tester) -> str:
+    """A heartbeat-consumer error after the RPDO length error: 0x1003 must list
+    the newest first (CiA 301: sub1 is the newest, older ones move down)."""
+    from bench.conformance.checks.heartbeat import master_id
+    from protocols import nmt
+    from protocols.nmt import NmtState
+
+    master = master_id(t.node_id)
+    t0 = time.monotonic()
+    t.write_uint(0x1016, 1, master << 16 | 50, 4)
+    t.send(cob.heartbeat_id(master), nmt.encode_heartbeat(NmtState.OPERATIONAL))
+    rx = t.wait_for(lambda r: r.cob_id == t.emcy_id and r.data[:2] == b"\x30\x81", 1.0)
+    t.write_uint(0x1016, 1, 0, 4)
+    expect(rx is not None, "no EMCY 0x8130 after the master's heartbeat stopped")
+    codes = [e.error_code for e in t.emergencies_since(t0)]
+    count = t.read_uint(0x1003, 0)
+    newest, older = t.read_uint(0x1003, 1) & 0xFFFF, t.read_uint(0x1003, 2) & 0xFFFF
+    expect(count >= 2, f"0x1003:0 = {count} after two errors (EMCY {codes})")
+    expect((newest, older) == (emcy.HEARTBEAT_ERROR, emcy.PDO_LENGTH),
+           f"0x1003:1 = 0x{newest:04X}, 0x1003:2 = 0x{older:04X}: expected the newest "
+           "(0x8130) first, then 0x8210")
+    return "0x1003 lists 0x8130 then 0x8210 (newest first); "
+
+
 @check("emcy.cob_id", "EMCY", "0x1014: EMCY on 0x080 + node id, valid")
 def cob_id(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     if 0x1014 not in eds.od:
@@ -85,10 +109,13 @@ def error_history(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         return skip("the EDS has no pre-defined error field 0x1003")
     t = Tester(bus, node_id)
     t.pre_operational()
+    order = ""
     try:
         _bad_rpdo(t, eds)
         t.pre_operational()
         expect(t.read_uint(0x1003, 0) >= 1, "0x1003:0 = 0 after an EMCY")
+        if has(eds, 0x1003, 2) and has(eds, 0x1016, 1):
+            order = _second_error(t)
         code = t.try_abort(lambda: t.write_uint(0x1003, 0, 1, 1))
         expect(code == AbortCode.INVALID_VALUE,
                f"0x1003:0 = 1: {'accepted' if code is None else hex(code)}, expected 0x06090030")
@@ -99,4 +126,4 @@ def error_history(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
                f"0x1003:1 of an empty history: {'read' if code is None else hex(code)}")
     finally:
         t.reset_node()
-    return ok("history cleared by 0, 1 refused, empty sub1 answers 0x08000024")
+    return ok(f"{order}history cleared by 0, 1 refused, empty sub1 answers 0x08000024")

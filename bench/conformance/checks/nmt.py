@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import can
 
-from bench.conformance.checks._common import EdsFile, application_setting, encode, u
+from bench.conformance.checks._common import (
+    EdsFile,
+    application_setting,
+    encode,
+    u,
+    writable_variable,
+)
 from bench.conformance.client import SDO_RESPONSE_S, Tester
 from bench.conformance.registry import check
 from bench.conformance.result import Result, expect, ok
 from protocols import cob, sdo
 from protocols.nmt import NmtCommand, NmtState
+from protocols.od import Entry
 
 _FAST_HEARTBEAT_MS = 50
 
@@ -131,6 +138,7 @@ def reset_communication(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         if setting is not None:
             entry, value = setting
             t.download(entry.index, entry.sub, encode(entry, value))
+        text = _write_variable(t, eds)
         t.reset_node(NmtCommand.RESET_COMMUNICATION)
         hb = t.read_uint(0x1017)
         expect(hb == default_hb, f"0x1017 = {hb} after reset communication, default {default_hb}")
@@ -141,6 +149,12 @@ def reset_communication(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
             expect(back == encode(entry, value),
                    f"reset communication changed application object 0x{entry.index:04X}")
             kept = f"; application object 0x{entry.index:04X} kept"
+        if text is not None:
+            entry, written = text
+            back = t.upload(entry.index, entry.sub)
+            expect(back == written,
+                   f"reset communication changed application object 0x{entry.index:04X}")
+            kept += f"; 0x{entry.index:04X} kept"
     finally:
         t.reset_node()
     return ok(f"0x1017 back to {default_hb}{kept}")
@@ -157,6 +171,7 @@ def reset_node(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     if setting is not None:
         entry, value = setting
         t.download(entry.index, entry.sub, encode(entry, value))
+    text = _write_variable(t, eds)
     t.reset_node()
     hb = t.read_uint(0x1017)
     expect(hb == default_hb, f"0x1017 = {hb} after reset node, default {default_hb}")
@@ -167,4 +182,24 @@ def reset_node(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         expect(back == encode(entry, entry.default),
                f"0x{entry.index:04X} = {back.hex()} after reset node, default {entry.default!r}")
         restored = f" and 0x{entry.index:04X} = {entry.default!r}"
+    if text is not None:
+        entry, _ = text
+        back = t.upload(entry.index, entry.sub)
+        expect(back == encode(entry, entry.default),
+               f"0x{entry.index:04X} = {back!r} after reset node, default {entry.default!r}")
+        restored += f" and 0x{entry.index:04X}"
     return ok(f"0x1017 = {default_hb}{restored} after reset node")
+
+
+def _write_variable(t: Tester, eds: EdsFile) -> tuple[Entry, bytes] | None:
+    """Write a read-write string / domain of the application area (one the SDO
+    checks write too) to something other than its default, when the EDS has
+    one: the resets must treat it like any other application object."""
+    entry = writable_variable(eds)
+    if entry is None:
+        return None
+    written = b"nmt reset probe"
+    if written == encode(entry, entry.default):
+        written = written.upper()
+    t.download(entry.index, entry.sub, written)
+    return entry, written

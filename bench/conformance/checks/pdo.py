@@ -240,14 +240,27 @@ def cob_id_rules(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     return ok("COB-ID of a valid PDO fixed; restricted identifiers refused (0x06090030)")
 
 
-@check("pdo.map_only_when_invalid", "PDO", "the mapping of a valid PDO cannot change")
+@check("pdo.map_only_when_invalid", "PDO",
+       "the mapping of a valid PDO cannot change, its entries only with the count at 0")
 def map_only_when_invalid(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
     t.pre_operational()
     try:
         code = t.try_abort(lambda: t.write_uint(0x1A00, 0, 0, 1))
         expect(code is not None, "mapping count of a valid TPDO1 written")
+        # CiA 301 procedure, step 2: with the PDO invalid, the entries still
+        # change only after the count was set to 0.
+        count = t.read_uint(0x1A00, 0)
+        if count:
+            entry = t.read_uint(0x1A00, 1)
+            cob_id = t.read_uint(0x1800, 1)
+            t.write_uint(0x1800, 1, cob_id | _INVALID, 4)
+            entry_code = t.try_abort(lambda: t.write_uint(0x1A00, 1, entry, 4))
+            expect(entry_code is not None,
+                   f"0x1A00:01 written with the PDO invalid but 0x1A00:00 = {count}")
     finally:
         t.reset_node()
-    return ok(f"refused with abort 0x{code:08X}")
+    more = "" if not count else (
+        f"; entry with count {count} refused with abort 0x{entry_code:08X}")
+    return ok(f"count of a valid PDO refused with abort 0x{code:08X}{more}")
 

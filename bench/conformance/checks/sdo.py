@@ -329,6 +329,39 @@ def abort_timeout(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     return result
 
 
+@check("sdo.abort.crc", "SDO", "abort 0x05040004: block download with a wrong CRC")
+def abort_crc(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
+    e = writable_variable(eds)
+    if e is None:
+        return skip("the EDS has no writable entry of variable size")
+    t = _tester(bus, node_id)
+    if not _block_supported(t, e.index, e.sub):
+        return skip("the node does not offer block transfer")
+    old = t.upload(e.index, e.sub)
+    payload = b"crc?"
+    right = sdo.crc16_ccitt(payload)
+    try:
+        raw = t.sdo_raw(sdo.encode_block_download_request(e.index, e.sub, len(payload)))
+        expect(raw is not None, "no answer to the initiate block download")
+        assert raw is not None
+        first = sdo.decode_response(raw)
+        expect(isinstance(first, sdo.BlockDownloadResponse),
+               f"initiate block download answered {first}")
+        assert isinstance(first, sdo.BlockDownloadResponse)
+        if not first.crc:
+            t.send(t.sdo_rx, sdo.encode_abort(e.index, e.sub, AbortCode.GENERAL_ERROR))
+            return skip("the node does not use CRC in block downloads")
+        ack = t.sdo_raw(sdo.encode_block_segment(1, payload, last=True))
+        expect(ack is not None and isinstance(sdo.decode_response(ack), sdo.BlockAck),
+               f"the one-segment block answered {ack!r}")
+        code = t.abort_of(sdo.encode_block_download_end(7 - len(payload), right ^ 0xFFFF))
+        return _expect_abort(code, AbortCode.CRC_ERROR,
+                             f"{len(payload)} bytes to 0x{e.index:04X}:{e.sub:02X} ended with "
+                             f"CRC 0x{right ^ 0xFFFF:04X} (right: 0x{right:04X})")
+    finally:
+        t.download(e.index, e.sub, old)
+
+
 @check("sdo.abort.device_state", "SDO", "abort 0x08000022: the device state forbids it")
 def abort_state(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     # PDO mapping is a PRE-OPERATIONAL business: in OPERATIONAL the node refuses
