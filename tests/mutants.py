@@ -68,6 +68,13 @@ class Mutant:
         What the bug breaks, in CiA 301 / 402 terms (for the report).
     caught_by : tuple of str
         Checks that must fail against a drive with this bug.
+    whole_suite : bool
+        The bug is in what the suite relies on between categories (the
+        resets, the power-on values): run every category, not only those of
+        :attr:`caught_by` (see :func:`categories_to_run`).
+    needs : tuple of str
+        Categories that must run too, because the bug only shows after what
+        their checks leave behind.
     """
 
     name: str
@@ -76,6 +83,8 @@ class Mutant:
     new: str
     breaks: str
     caught_by: tuple[str, ...]
+    whole_suite: bool = False
+    needs: tuple[str, ...] = ()
 
     def _resolve(self) -> tuple[ModuleType, Any, str, Any, Any]:
         module_name, _, qualname = self.target.partition(":")
@@ -129,8 +138,9 @@ class Mutant:
         setattr(owner, attr, patched)
 
 
-def _m(name: str, target: str, old: str, new: str, breaks: str, *caught_by: str) -> Mutant:
-    return Mutant(name, target, old, new, breaks, caught_by)
+def _m(name: str, target: str, old: str, new: str, breaks: str, *caught_by: str,
+       whole_suite: bool = False, needs: tuple[str, ...] = ()) -> Mutant:
+    return Mutant(name, target, old, new, breaks, caught_by, whole_suite, needs)
 
 
 _OD = "protocols.od:ObjectDictionary"
@@ -140,10 +150,6 @@ _SM = "protocols.cia402:StateMachine"
 _DRIVE = "drive_emulator.cia402_drive:Cia402Drive"
 
 MUTANTS: tuple[Mutant, ...] = (
-    _m("od.node_id_not_substituted", "protocols.od:_Loader.integer",
-       "total += self.node_id", "total += 0",
-       "$NODEID in EDS values is taken as 0 (EMCY, PDO COB-IDs without the node id)",
-       "emcy.cob_id", "od.comm_defaults"),
     # -- SDO: abort codes and the transfer protocols --------------------------
     _m("sdo.abort_code.write_read_only", f"{_OD}.check_write",
        "sdo_abort(AbortCode.WRITE_OF_READ_ONLY)", "sdo_abort(AbortCode.UNSUPPORTED_ACCESS)",
@@ -237,19 +243,19 @@ MUTANTS: tuple[Mutant, ...] = (
     _m("nmt.reset_communication.resets_application", f"{_NODE}._reset_communication",
        "self.od.reset(0x1000, _COMM_END)", "self.od.reset()",
        "reset communication also restores 0x2000-0x9FFF (only 0x1000-0x1FFF)",
-       "nmt.reset_communication"),
+       "nmt.reset_communication", whole_suite=True),
     _m("nmt.reset_communication.keeps_communication", f"{_NODE}._reset_communication",
        "self.od.reset(0x1000, _COMM_END)", "self.od.reset(0x1000, 0x1000)",
        "reset communication leaves 0x1001-0x1FFF as written",
-       "nmt.reset_communication"),
+       "nmt.reset_communication", whole_suite=True),
     _m("nmt.reset_node.keeps_application", f"{_NODE}._reset_node",
        "self.od.reset()", "self.od.reset(0x1000, _COMM_END)",
        "reset node restores 0x1000-0x1FFF only, not 0x2000-0x9FFF",
-       "nmt.reset_node"),
+       "nmt.reset_node", whole_suite=True),
     _m("nmt.reset_node.keeps_manufacturer", f"{_NODE}._reset_node",
        "self.od.reset()", "self.od.reset(0x6000)",
        "reset node restores the profile area 0x6000-0x9FFF but not 0x2000-0x5FFF",
-       "nmt.reset_node"),
+       "nmt.reset_node", whole_suite=True),
     _m("nmt.broadcast_ignored", f"{_NODE}._on_nmt",
        "if target not in (0, self.node_id):", "if target != self.node_id:",
        "NMT commands to all nodes (node id 0) are ignored",
@@ -276,17 +282,17 @@ MUTANTS: tuple[Mutant, ...] = (
     _m("nmt.boot_into_operational", f"{_NODE}._reset_communication",
        "self.nmt_state = NmtState.PRE_OPERATIONAL", "self.nmt_state = NmtState.OPERATIONAL",
        "after boot-up the node is OPERATIONAL, not PRE-OPERATIONAL",
-       "nmt.boot_up"),
+       "nmt.boot_up", whole_suite=True),
     _m("nmt.reset_keeps_counts", f"{_OD}.reset",
        "for item in obj:\n                item.value = item.default",
        "for item in obj:\n                if item.sub:\n"
        "                    item.value = item.default",
        "the resets restore every sub-entry but sub0 (a cleared PDO mapping count stays 0)",
-       "pdo.default_mapping"),
+       "pdo.default_mapping", needs=("SDO",)),
     _m("nmt.power_on_heartbeat", f"{_NODE}._set_power_on_values",
        "(0x1017, 0): heartbeat_ms,", "(0x1017, 0): 2 * heartbeat_ms,",
        "the power-on value of 0x1017 is twice the configured heartbeat (not the EDS default)",
-       "od.comm_defaults"),
+       "od.comm_defaults", whole_suite=True),
     # -- SYNC ------------------------------------------------------------------
     _m("sync.rpdo_acts_on_reception", f"{_NODE}._rpdo_handler",
        "if rp.synchronous:", "if False:",
@@ -333,9 +339,10 @@ MUTANTS: tuple[Mutant, ...] = (
        "if count != 0:", "if count is None:",
        "mapping entries accept writes while sub0 is not 0 (CiA 301 procedure step 2 skipped)",
        "pdo.map_only_when_invalid"),
-    _m("pdo.remap_not_applied", f"{_NODE}._w_pdo_map",
-       "self._recompile(tpdo, entry.index - base + 1)", "pass",
-       "a new PDO mapping is stored but the PDO keeps its old layout",
+    _m("pdo.enable_not_applied", f"{_NODE}._w_pdo_comm",
+       "    self._recompile(tpdo, number)",
+       "    if entry.sub != 1:\n        self._recompile(tpdo, number)",
+       "a PDO made valid again (COB-ID bit 31 cleared) stays disabled until the next reset",
        "pdo.remap_tpdo", "pdo.remap_rpdo"),
     _m("pdo.restricted_cob_ids", "drive_emulator.pdo_engine:check_cob_id",
        "if cid in RESTRICTED_IDS or cid in own:", "if cid in own:",
@@ -490,6 +497,7 @@ NOT_REACHED: dict[str, str] = {
     "eds.canopen_import": "judges the EDS file, not the drive",
     "od.identity": "reads 0x1000 / 0x1018, constants of the EDS the drive serves unchanged",
     "sync.cob_id": "reads 0x1005, the EDS default the drive serves unchanged",
+    "emcy.cob_id": "reads 0x1014, the EDS default ($NODEID + 0x80) the drive serves unchanged",
 }
 
 BY_NAME: dict[str, Mutant] = {m.name: m for m in MUTANTS}
@@ -507,8 +515,10 @@ class MutantRun:
     ----------
     name : str
         The mutant (or :data:`NO_MUTANT`).
-    returncode : int
-        Exit code of ``hilbench conformance``.
+    only : tuple of str
+        The categories run (``--only``); empty: the whole suite.
+    returncode : int or None
+        Exit code of ``hilbench conformance``; None if it did not run to its end.
     checks : int
         Test cases in its JUnit report.
     failed : frozenset of str
@@ -522,7 +532,8 @@ class MutantRun:
     """
 
     name: str
-    returncode: int
+    only: tuple[str, ...]
+    returncode: int | None
     checks: int
     failed: frozenset[str]
     drive_alive: bool
@@ -530,10 +541,34 @@ class MutantRun:
     output: str
 
 
-def run_mutant(name: str, workdir: Path, node_id: int = 1, timeout_s: float = 240.0
-               ) -> MutantRun:
+def categories_to_run(name: str, whole: bool = False) -> tuple[str, ...]:
+    """The suite categories a mutant's run needs (empty: all of them).
+
+    The suite resets the node (NMT reset node, boot-up awaited) at the start
+    of every category, so the checks of a category meet the same freshly
+    reset node whether the categories before ran or not: running only the
+    categories of :attr:`Mutant.caught_by` runs those checks exactly as the
+    whole suite does. That does not hold for a bug in the reset or the
+    power-on values themselves (:attr:`Mutant.whole_suite`), nor for the
+    unmutated drive, which must pass everything: those run the whole suite,
+    as does every mutant with ``whole``. A bug that shows only after another
+    category's checks names that category in :attr:`Mutant.needs`.
+    """
+    from bench.conformance import CATEGORIES, all_checks
+
+    mutant = BY_NAME.get(name)
+    if whole or mutant is None or mutant.whole_suite:
+        return ()
+    category = {c.name: c.category for c in all_checks()}
+    wanted = {category[c] for c in mutant.caught_by} | set(mutant.needs)
+    return tuple(c for c in CATEGORIES if c in wanted)
+
+
+def run_mutant(name: str, workdir: Path, node_id: int = 1, only: tuple[str, ...] = (),
+               timeout_s: float = 240.0) -> MutantRun:
     """Start a broker and the drive with mutant ``name`` on a private embedded-bus
-    channel, run ``hilbench conformance --no-emulator`` against it, stop both.
+    channel, run ``hilbench conformance --no-emulator`` against it (the
+    categories ``only``, or all), stop both.
 
     Raises
     ------
@@ -559,6 +594,11 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, timeout_s: float = 24
                                      if env.get("PYTHONPATH") else "")
     log_path = workdir / "drive.log"
     junit = workdir / "conformance.xml"
+    suite_cmd = [sys.executable, "-m", "bench.cli", "conformance", "--no-emulator",
+                 *bus.to_args(), "--node", str(node_id), "--junit", str(junit)]
+    for category in only:
+        suite_cmd += ["--only", category]
+    returncode: int | None = None
     with BrokerProcess(BrokerConfig(channel=channel)), open(log_path, "wb") as log:
         drive = subprocess.Popen(drive_cmd, env=env, cwd=ROOT, stdout=log,
                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
@@ -569,11 +609,12 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, timeout_s: float = 24
             finally:
                 probe.shutdown()
             start = time.monotonic()
-            suite = subprocess.run(
-                [sys.executable, "-m", "bench.cli", "conformance", "--no-emulator",
-                 *bus.to_args(), "--node", str(node_id), "--junit", str(junit)],
-                env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
-                stdin=subprocess.DEVNULL)
+            try:
+                suite = subprocess.run(suite_cmd, env=env, cwd=ROOT, capture_output=True,
+                                       text=True, timeout=timeout_s, stdin=subprocess.DEVNULL)
+                returncode, output = suite.returncode, suite.stdout + suite.stderr
+            except subprocess.TimeoutExpired as err:
+                output = f"the suite did not end within {timeout_s:g} s: {err}"
             duration = time.monotonic() - start
             alive = drive.poll() is None
         finally:
@@ -588,21 +629,28 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, timeout_s: float = 24
     failed = frozenset(c.get("name", "?") for c in cases
                        if c.find("failure") is not None or c.find("error") is not None)
     tail = "\n".join(log_path.read_text(errors="replace").splitlines()[-10:])
-    return MutantRun(name, suite.returncode, len(cases), failed, alive, duration,
-                     suite.stdout + suite.stderr + "\n-- drive log --\n" + tail)
+    return MutantRun(name, only, returncode, len(cases), failed, alive, duration,
+                     output + "\n-- drive log --\n" + tail)
 
 
-def run_campaign(names: list[str], workdir: Path, workers: int = 2) -> dict[str, MutantRun]:
-    """:func:`run_mutant` for each name, ``workers`` at a time; a run that could not
-    start is reported as an exception in its place."""
+def run_campaign(names: list[str], workdir: Path, workers: int = 3, whole: bool = False
+                 ) -> dict[str, MutantRun | Exception]:
+    """:func:`run_mutant` for each name, ``workers`` at a time, each on the
+    categories :func:`categories_to_run` gives; a run that could not start
+    is reported as its exception in its place."""
     from concurrent.futures import ThreadPoolExecutor
 
     def one(k: int, name: str) -> MutantRun:
-        return run_mutant(name, workdir / f"{k:02d}-{name}")
+        return run_mutant(name, workdir / f"{k:02d}-{name}",
+                          only=categories_to_run(name, whole))
 
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mutant") as pool:
         futures = {name: pool.submit(one, k, name) for k, name in enumerate(names)}
-    return {name: f.result() for name, f in futures.items()}
+    results: dict[str, MutantRun | Exception] = {}
+    for name, future in futures.items():
+        error = future.exception()
+        results[name] = error if isinstance(error, Exception) else future.result()
+    return results
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,21 +8,29 @@ report says which checks failed. The test asserts that the checks the
 mutant names are among them. The unmutated drive, through the same
 launcher, must pass the whole suite: the harness itself adds no failure.
 
-The runs go ``HILBENCH_MUTANT_WORKERS`` at a time (default 3): a suite run
-mostly waits on the bus, so three share two cores without slowing the
-timing checks past their tolerances.
+A mutant's run covers the categories of the checks it names
+(:func:`tests.mutants.categories_to_run`: the suite resets the node at
+every category, so those checks run exactly as in the whole suite); bugs in
+the resets and power-on values, and the unmutated drive, run the whole
+suite; ``HILBENCH_MUTANT_WHOLE_SUITE=1`` runs the whole suite for every
+mutant. The runs go ``HILBENCH_MUTANT_WORKERS`` at a time (default 3): a
+suite run mostly waits on the bus, so three share two cores without slowing
+the timing checks past their tolerances. ``HILBENCH_MUTANT_REPORT=FILE``
+writes every run's failed checks as JSON (the table of docs/conformance.md).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
-from bench.conformance import all_checks
+from bench.conformance import all_checks, select
 from tests import mutants
 from tests.mutants import MUTANTS, NO_MUTANT, NOT_REACHED, Mutant, MutantError, MutantRun
 
@@ -30,12 +38,32 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 ROOT = Path(__file__).resolve().parents[1]
 WORKERS = int(os.environ.get("HILBENCH_MUTANT_WORKERS", "3"))
+WHOLE = os.environ.get("HILBENCH_MUTANT_WHOLE_SUITE") == "1"
 
 
 @pytest.fixture(scope="module")
-def campaign(tmp_path_factory: pytest.TempPathFactory) -> dict[str, MutantRun]:
+def campaign(tmp_path_factory: pytest.TempPathFactory) -> dict[str, MutantRun | Exception]:
     names = [NO_MUTANT, *(m.name for m in MUTANTS)]
-    return mutants.run_campaign(names, tmp_path_factory.mktemp("mutants"), workers=WORKERS)
+    start = time.monotonic()
+    runs = mutants.run_campaign(names, tmp_path_factory.mktemp("mutants"), workers=WORKERS,
+                                whole=WHOLE)
+    report = os.environ.get("HILBENCH_MUTANT_REPORT")
+    if report:
+        # What docs/conformance.md's detection table is made from.
+        Path(report).write_text(json.dumps({
+            "workers": WORKERS, "whole": WHOLE, "wall_s": round(time.monotonic() - start, 1),
+            "runs": {n: {"only": list(r.only), "returncode": r.returncode, "checks": r.checks,
+                         "failed": sorted(r.failed), "duration_s": round(r.duration_s, 1)}
+                     if isinstance(r, MutantRun) else {"error": repr(r)}
+                     for n, r in runs.items()}}, indent=1))
+    return runs
+
+
+def _run(campaign: dict[str, MutantRun | Exception], name: str) -> MutantRun:
+    run = campaign[name]
+    if isinstance(run, Exception):
+        raise run
+    return run
 
 
 # -- the table itself (no process) -------------------------------------------
@@ -97,19 +125,22 @@ def test_the_launcher_refuses_an_unknown_mutant() -> None:
 # -- the suite against each mutated drive ------------------------------------
 
 
-def test_the_unmutated_drive_passes_the_whole_suite(campaign: dict[str, MutantRun]) -> None:
-    run = campaign[NO_MUTANT]
+def test_the_unmutated_drive_passes_the_whole_suite(
+        campaign: dict[str, MutantRun | Exception]) -> None:
+    run = _run(campaign, NO_MUTANT)
+    assert run.only == ()
     assert run.returncode == 0, run.output
     assert run.checks == len(all_checks()) and not run.failed, run.output
     assert run.drive_alive, run.output
 
 
 @pytest.mark.parametrize("mutant", MUTANTS, ids=lambda m: m.name)
-def test_the_suite_catches_the_mutant(mutant: Mutant, campaign: dict[str, MutantRun]) -> None:
-    run = campaign[mutant.name]
+def test_the_suite_catches_the_mutant(
+        mutant: Mutant, campaign: dict[str, MutantRun | Exception]) -> None:
+    run = _run(campaign, mutant.name)
     # A drive that crashed would fail everything and prove nothing.
     assert run.drive_alive, f"the drive died under {mutant.name}:\n{run.output}"
-    assert run.checks == len(all_checks()), run.output
+    assert run.checks == len(select(all_checks(), run.only)), run.output
     assert run.returncode == 1, run.output
     missed = set(mutant.caught_by) - run.failed
     assert not missed, (f"{mutant.name} ({mutant.breaks}) survived {sorted(missed)}; "
