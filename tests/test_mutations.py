@@ -3,8 +3,8 @@
 Each mutant of :mod:`tests.mutants` runs as a real drive process (the
 launcher applies one patch, then ``drive_emulator``'s main) on a private
 embedded-bus channel with its broker; the real ``hilbench conformance``
-CLI runs the whole suite against it with ``--no-emulator`` and its JUnit
-report says which checks failed. The test asserts that the checks the
+CLI runs the suite against it with ``--no-emulator`` and its JUnit report
+says which checks failed. The test asserts that the checks the
 mutant names are among them. The unmutated drive, through the same
 launcher, must pass the whole suite: the harness itself adds no failure.
 
