@@ -140,6 +140,7 @@ def test_the_suite_catches_the_mutant(
     run = _run(campaign, mutant.name)
     # A drive that crashed would fail everything and prove nothing.
     assert run.drive_alive, f"the drive died under {mutant.name}:\n{run.output}"
+    assert run.returncode is not None, run.output  # the suite hung
     assert run.checks == len(select(all_checks(), run.only)), run.output
     assert run.returncode == 1, run.output
     missed = set(mutant.caught_by) - run.failed
