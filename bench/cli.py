@@ -13,7 +13,8 @@ import sys
 
 from protocols.errors import HilBenchError
 
-SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep")
+SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep",
+               "replay", "compare")
 
 
 def build_parser(commands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
