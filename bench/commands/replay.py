@@ -20,7 +20,8 @@ INPUTS = ("Input: a hilbench recording (.mcap, also one cut short: what is intac
 
 BUS_EPILOG = """exit codes:
   0  every frame was sent (and, with --max-p99-us, the timing held)
-  1  the bus refused frames, or the timing missed --max-p99-us
+  1  the bus could not be opened or refused frames, or the timing missed
+     --max-p99-us
   2  bad input: unknown format, unreadable or truncated trace (unless
      --accept-truncated), bad arguments; nothing is written
 """
@@ -157,8 +158,10 @@ def _bus(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     for r in results:
-        print(r.text() if not args.no_timing or r is not results[0] else
-              f"{r.player}: {r.frames} frames in {r.wall_s:.3f} s (no timing)")
+        if args.no_timing and r is results[0]:
+            print(f"{r.player}: {r.frames} frames in {r.wall_s:.3f} s (no timing)")
+        else:
+            print(r.text())
     ours = results[0].summary()
     code = 0
     if ours["send_errors"]:

@@ -1,0 +1,131 @@
+"""Timing of ``hilbench replay bus`` against python-can's own player loop, same trace, same bus.
+
+The trace is a recording of the default run (RPDO1 + SYNC + TPDO1 every
+250 us cycle, TPDO2 every 4th: 3.25 frames per cycle), made by running the
+bench for ``--seconds`` of simulated time (or ``--trace FILE``). It is
+played at ``--speed 1`` onto one embedded bus with a receiver process
+draining it, alternately by
+
+* **hilbench**: :func:`bench.replay.bus.play` (absolute deadlines, sleep then
+  a short spin, a cycle's frames in one ``send_batch``), and
+* **python-can**: ``can.io.player.MessageSync`` feeding ``bus.send``, the
+  loop of ``python -m can.player``,
+
+both measured the same way: per frame |sent - scheduled| (sent = when the
+send call returned) and the drift of the last frame. Printed per run and as
+medians; the machine's CPU model and load average go with the figures.
+
+Usage: python benchmarks/bench_replay.py [--seconds 10] [--trace FILE] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import can
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.config import BusConfig  # noqa: E402
+from bench.embedded_bus import BrokerConfig, BrokerProcess  # noqa: E402
+from bench.replay import bus as replay  # noqa: E402
+from bench.replay.trace import read_trace  # noqa: E402
+from bench.runner import Scenario, run  # noqa: E402
+
+
+def _drain(channel: str, runtime_dir: str, ready: Any, stop: Any) -> None:
+    bus = can.Bus(interface="hilbench", channel=channel, runtime_dir=runtime_dir, fd=True)
+    ready.set()
+    while bus.recv(timeout=0.1) is not None or not stop.is_set():
+        pass
+    bus.shutdown()
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def make_trace(seconds: float, out: Path) -> Path:
+    bus = BusConfig(channel=f"benchrec{os.getpid()}")
+    result = run(Scenario(duration_s=seconds), bus, out)
+    if result.exit_code != 0:
+        raise SystemExit(f"the recording run failed: {result.error}")
+    return out / "recording.mcap"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=10.0, help="simulated time of the trace")
+    p.add_argument("--trace", type=Path, help="play this trace instead of recording one")
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--json", type=Path, help="write the figures here")
+    args = p.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
+        path = args.trace or make_trace(args.seconds, Path(tmp) / "run")
+        trace = read_trace(path)
+        plan = replay.schedule(trace.frames)
+        messages = replay.messages_for(plan.frames, fd_bus=True)
+        print(f"trace {path.name}: {len(messages)} frames over {trace.span_s:.3f} s "
+              f"({len(messages) / max(trace.span_s, 1e-9):.0f} frames/s)")
+        print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; load average before "
+              f"{os.getloadavg()[0]:.2f}")
+        rt = os.path.join(tmp, "rt")
+        os.makedirs(rt)
+        results: dict[str, list[dict[str, Any]]] = {"hilbench": [], "python-can": []}
+        with BrokerProcess(BrokerConfig(channel="replay", runtime_dir=rt,
+                                        data_bitrate=5_000_000)):
+            ctx = mp.get_context("spawn")
+            ready, stop = ctx.Event(), ctx.Event()
+            drain = ctx.Process(target=_drain, args=("replay", rt, ready, stop))
+            drain.start()
+            ready.wait(30)
+            try:
+                with can.Bus(interface="hilbench", channel="replay", runtime_dir=rt,
+                             fd=True) as bus:
+                    for k in range(args.repeat):
+                        for name in ("hilbench", "python-can"):
+                            if name == "hilbench":
+                                stats = replay.play(bus, messages, plan.offsets_s)
+                            else:
+                                stats = replay.play_message_sync(bus, messages, plan.offsets_s)
+                            s = stats.summary() | {"load_avg_1min": os.getloadavg()[0]}
+                            results[name].append(s)
+                            print(f"run {k + 1} {stats.text()} (load {s['load_avg_1min']:.1f})")
+            finally:
+                stop.set()
+                drain.join(30)
+                if drain.is_alive():
+                    drain.kill()
+                    drain.join()
+    print()
+    print("| player | p50 us | p99 us | max us | end drift us |")
+    print("|---|---:|---:|---:|---:|")
+    for name, runs in results.items():
+        med = {k: statistics.median(r[k] for r in runs) for k in
+               ("abs_error_p50_us", "abs_error_p99_us", "abs_error_max_us", "end_drift_us")}
+        print(f"| {name} | {med['abs_error_p50_us']:.1f} | {med['abs_error_p99_us']:.1f} | "
+              f"{med['abs_error_max_us']:.1f} | {med['end_drift_us']:.1f} |")
+    print(f"load average after {os.getloadavg()[0]:.2f}")
+    if args.json:
+        args.json.write_text(json.dumps({"cpu": cpu_model(), "frames": len(messages),
+                                         "span_s": trace.span_s, "runs": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
