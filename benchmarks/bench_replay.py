@@ -74,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trace", type=Path, help="play this trace instead of recording one")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--json", type=Path, help="write the figures here")
+    p.add_argument("--bus", choices=["embedded", "virtual"], default="embedded",
+                   help="the embedded bus with a receiver process (default), or python-can's "
+                   "in-process virtual bus: the players alone, without a broker to compete with")
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
         path = args.trace or make_trace(args.seconds, Path(tmp) / "run")
@@ -87,31 +90,40 @@ def main(argv: list[str] | None = None) -> int:
         rt = os.path.join(tmp, "rt")
         os.makedirs(rt)
         results: dict[str, list[dict[str, Any]]] = {"hilbench": [], "python-can": []}
-        with BrokerProcess(BrokerConfig(channel="replay", runtime_dir=rt,
-                                        data_bitrate=5_000_000)):
-            ctx = mp.get_context("spawn")
-            ready, stop = ctx.Event(), ctx.Event()
-            drain = ctx.Process(target=_drain, args=("replay", rt, ready, stop))
-            drain.start()
-            ready.wait(30)
-            try:
-                with can.Bus(interface="hilbench", channel="replay", runtime_dir=rt,
-                             fd=True) as bus:
-                    for k in range(args.repeat):
-                        for name in ("hilbench", "python-can"):
-                            if name == "hilbench":
-                                stats = replay.play(bus, messages, plan.offsets_s)
-                            else:
-                                stats = replay.play_message_sync(bus, messages, plan.offsets_s)
-                            s = stats.summary() | {"load_avg_1min": os.getloadavg()[0]}
-                            results[name].append(s)
-                            print(f"run {k + 1} {stats.text()} (load {s['load_avg_1min']:.1f})")
-            finally:
-                stop.set()
-                drain.join(30)
-                if drain.is_alive():
-                    drain.kill()
-                    drain.join()
+
+        def rounds(bus: can.BusABC) -> None:
+            for k in range(args.repeat):
+                for name in ("hilbench", "python-can"):
+                    if name == "hilbench":
+                        stats = replay.play(bus, messages, plan.offsets_s)
+                    else:
+                        stats = replay.play_message_sync(bus, messages, plan.offsets_s)
+                    s = stats.summary() | {"load_avg_1min": os.getloadavg()[0]}
+                    results[name].append(s)
+                    print(f"run {k + 1} {stats.text()} (load {s['load_avg_1min']:.1f})")
+
+        if args.bus == "virtual":
+            with can.Bus(interface="virtual", channel="bench-replay",
+                         receive_own_messages=False) as bus:
+                rounds(bus)
+        else:
+            with BrokerProcess(BrokerConfig(channel="replay", runtime_dir=rt,
+                                            data_bitrate=5_000_000)):
+                ctx = mp.get_context("spawn")
+                ready, stop = ctx.Event(), ctx.Event()
+                drain = ctx.Process(target=_drain, args=("replay", rt, ready, stop))
+                drain.start()
+                ready.wait(30)
+                try:
+                    with can.Bus(interface="hilbench", channel="replay", runtime_dir=rt,
+                                 fd=True) as bus:
+                        rounds(bus)
+                finally:
+                    stop.set()
+                    drain.join(30)
+                    if drain.is_alive():
+                        drain.kill()
+                        drain.join()
     print()
     print("| player | p50 us | p99 us | max us | end drift us |")
     print("|---|---:|---:|---:|---:|")
@@ -120,9 +132,10 @@ def main(argv: list[str] | None = None) -> int:
                ("abs_error_p50_us", "abs_error_p99_us", "abs_error_max_us", "end_drift_us")}
         print(f"| {name} | {med['abs_error_p50_us']:.1f} | {med['abs_error_p99_us']:.1f} | "
               f"{med['abs_error_max_us']:.1f} | {med['end_drift_us']:.1f} |")
-    print(f"load average after {os.getloadavg()[0]:.2f}")
+    print(f"bus: {args.bus}; load average after {os.getloadavg()[0]:.2f}")
     if args.json:
-        args.json.write_text(json.dumps({"cpu": cpu_model(), "frames": len(messages),
+        args.json.write_text(json.dumps({"cpu": cpu_model(), "bus": args.bus,
+                                         "frames": len(messages),
                                          "span_s": trace.span_s, "runs": results}, indent=1))
     return 0
 

@@ -63,6 +63,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="shorten every pause longer than S seconds to S")
     b.add_argument("--no-timing", action="store_true",
                    help="send as fast as the bus takes the frames")
+    b.add_argument("--spin-us", type=float, default=bus_replay.SPIN_S * 1e6, metavar="US",
+                   help="busy-wait the last US microseconds before each deadline; more is more "
+                   "precise on an idle machine, worse on a loaded one (default: %(default)g)")
     b.add_argument("--include", default="", metavar="IDS",
                    help="play only these COB-IDs, e.g. 0x080,0x180-0x1FF")
     b.add_argument("--exclude", default="", metavar="IDS", help="do not play these COB-IDs")
@@ -142,6 +145,8 @@ def _bus(args: argparse.Namespace) -> int:
         frames = [f for f in trace.frames if keep(f)]
         if not frames:
             raise ConfigError(f"{args.file}: no frame passes the filters")
+        if args.spin_us < 0:
+            raise ConfigError(f"--spin-us {args.spin_us:g} must not be negative")
         plan = bus_replay.schedule(frames, args.speed, args.loop, args.skip_gaps)
         config = bus_config_from_args(args)
         messages = bus_replay.messages_for(plan.frames, config.fd)
@@ -151,7 +156,8 @@ def _bus(args: argparse.Namespace) -> int:
     try:
         with config.open() as bus:
             results.append(bus_replay.play(bus, messages, plan.offsets_s,
-                                           timing=not args.no_timing))
+                                           timing=not args.no_timing,
+                                           spin_s=args.spin_us * 1e-6))
             if args.baseline:
                 results.append(bus_replay.play_message_sync(bus, messages, plan.offsets_s))
     except BusError as err:

@@ -17,8 +17,10 @@ The error of a frame is ``sent - scheduled``, ``sent`` being when
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,11 +30,32 @@ import numpy as np
 from bench.replay.trace import TraceFrame
 from protocols.errors import BusError, ConfigError
 
-#: Spin (rather than sleep) for the last this much before a deadline (s). Longer
-#: spins win on an idle machine; on a loaded one the scheduler takes a spinning
-#: process off the CPU for milliseconds, so the spin is kept short
-#: (benchmarks/bench_replay.py).
-SPIN_S = 100e-6
+#: Spin (rather than sleep) for the last this much before a deadline (s). With the
+#: timer slack at 1 us a sleep ends a few us late, which the spin absorbs; a
+#: longer spin costs dearly on a loaded machine, where the scheduler then takes
+#: the process off the CPU for milliseconds (benchmarks/README.md).
+SPIN_S = 30e-6
+#: Timer slack while playing (ns): Linux lets a sleep end up to 50 us late by default.
+TIMER_SLACK_NS = 1000
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+
+
+@contextlib.contextmanager
+def fine_timer_slack(ns: int = TIMER_SLACK_NS) -> Iterator[None]:
+    """Lower the calling thread's timer slack for the block (Linux; elsewhere nothing)."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        old = int(libc.prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0))
+    except (OSError, AttributeError):
+        old = -1
+    if old < 0:
+        yield
+        return
+    libc.prctl(_PR_SET_TIMERSLACK, ns, 0, 0, 0)
+    try:
+        yield
+    finally:
+        libc.prctl(_PR_SET_TIMERSLACK, old, 0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -212,7 +235,8 @@ def play(bus: can.BusABC, messages: Sequence[can.Message], offsets_s: np.ndarray
     """Send ``messages`` at ``start + offsets_s`` (or as fast as the bus takes them).
 
     Frames due at the same time go out in one ``send_batch`` call where the
-    bus has one (the embedded bus: one system call for a cycle's frames).
+    bus has one (the embedded bus: one system call for a cycle's frames). The
+    thread's timer slack is lowered while it plays (:func:`fine_timer_slack`).
 
     Raises
     ------
@@ -225,7 +249,21 @@ def play(bus: can.BusABC, messages: Sequence[can.Message], offsets_s: np.ndarray
     send = bus.send
     send_batch = getattr(bus, "send_batch", None)
     offsets = offsets_s.tolist()
-    start = clock() + 0.001
+    with fine_timer_slack():
+        start = clock() + 0.001
+        _play(messages, offsets, timing, spin_s, clock, sleep, send, send_batch, start,
+              errors, stats)
+    stats.frames = n
+    stats.errors_s = errors if timing else np.zeros(0)
+    stats.wall_s = (clock() - start) if n else 0.0
+    return stats
+
+
+def _play(messages: Sequence[can.Message], offsets: list[float], timing: bool, spin_s: float,
+          clock: Callable[[], float], sleep: Callable[[float], None],
+          send: Callable[[can.Message], None], send_batch: Callable[..., None] | None,
+          start: float, errors: np.ndarray, stats: PlayStats) -> None:
+    n = len(messages)
     i = 0
     while i < n:
         j = i + 1
@@ -251,10 +289,6 @@ def play(bus: can.BusABC, messages: Sequence[can.Message], offsets_s: np.ndarray
                 raise BusError(f"the bus refuses every frame: {err}") from err
         errors[i:j] = clock() - due
         i = j
-    stats.frames = n
-    stats.errors_s = errors if timing else np.zeros(0)
-    stats.wall_s = (clock() - start) if n else 0.0
-    return stats
 
 
 def play_message_sync(bus: can.BusABC, messages: Sequence[can.Message],
