@@ -336,3 +336,37 @@ def test_compare_refuses_missing_and_truncated_recordings(runs: dict[str, Path],
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
     _bad(hilbench("compare", str(runs["base"]), str(cut)), "truncated")
+
+
+# -- the comparison itself -------------------------------------------------------
+
+
+def test_compare_matches_per_cob_id_and_counts_what_differs() -> None:
+    from bench.replay.compare import OutFrame, PdoDecoder, compare
+    from protocols import od as od_module
+
+    decoder = PdoDecoder(od_module.load_default(1))
+
+    def tpdo1(seq: int, motor: int, arm: int) -> OutFrame:
+        data = motor.to_bytes(4, "little", signed=True) + arm.to_bytes(4, "little", signed=True)
+        return OutFrame(TraceFrame(seq, seq * 250e-6, 0x181, data), seq,
+                        decoder.decode(0x181, data))
+
+    hb = OutFrame(TraceFrame(9, 0.0, 0x701, b"\x05"), 0)
+    expected = [tpdo1(1, 100, 10), hb, tpdo1(2, 200, 20), tpdo1(3, 300, 30)]
+    # Another interleaving of the identifiers is no difference.
+    assert compare(expected, [hb, *expected[:1], *expected[2:]]).verdict == "identical"
+    got = [tpdo1(1, 100, 10), hb, tpdo1(2, 203, 20), tpdo1(3, 300, 31), tpdo1(4, 1, 1)]
+    exact = compare(expected, got)
+    assert (exact.identical, exact.differing, exact.missing, exact.extra) == (2, 2, 0, 1)
+    assert exact.first is not None and exact.first.cycle == 2 and exact.first.what.startswith(
+        "0x6064") and (exact.first.expected, exact.first.got) == ("200", "203")
+    assert exact.signals["0x6064"].max_abs == 3 and exact.signals["0x60E4:01"].max_abs == 1
+    loose = compare(expected, got[:4], {"0x6064": 3, "0x60E4:01": 1})
+    assert loose.verdict == "within tolerance" and loose.ok
+    tight = compare(expected, got[:4], {"0x6064": 2.9, "0x60E4:01": 1})
+    assert tight.verdict == "divergent" and tight.differing == 1
+    short = compare(expected, got[:2])
+    assert short.missing == 2 and not short.ok
+    assert compare(expected, [*expected[:1], OutFrame(TraceFrame(9, 0.0, 0x701, b"\x7f"), 0),
+                              *expected[2:]]).first.what.startswith("heartbeat")

@@ -163,7 +163,8 @@ def _read_mcap(path: Path) -> Trace:
         raise TraceError(f"{path} is not an MCAP file")
     schemas: dict[int, StreamSchema] = {}
     channels: dict[int, StreamSchema] = {}
-    rows: list[tuple[int, int, TraceFrame]] = []
+    # Per channel: payloads and log times, decoded in one go at the end.
+    parts: dict[int, tuple[list[bytes], list[int]]] = {}
     metadata: dict[str, dict[str, Any]] = {}
     attachments: dict[str, bytes] = {}
     for rec in iter_intact_records(path):
@@ -173,25 +174,30 @@ def _read_mcap(path: Path) -> Trace:
         elif isinstance(rec, Channel):
             if rec.schema_id in schemas:
                 channels[rec.id] = schemas[rec.schema_id]
+                parts.setdefault(rec.id, ([], []))
         elif isinstance(rec, Message) and rec.channel_id in channels:
-            if rec.data[:4] != CDR_LE_HEADER:
-                continue
-            try:
-                row = np.frombuffer(rec.data, dtype=channels[rec.channel_id].dtype, count=1,
-                                    offset=4)[0]
-            except ValueError:
-                continue
-            dlc = int(row["dlc"])
-            frame = TraceFrame(
-                0, rec.log_time * 1e-9, int(row["id"]), bytes(row["data"][:dlc]),
-                bool(row["is_rx"]), bool(row["is_fd"]), bool(row["bitrate_switch"]),
-                bool(row["is_extended_id"]), bool(row["is_remote_frame"]),
-                bool(row["is_error_frame"]))
-            rows.append((int(row["seq"]), len(rows), frame))
+            size = channels[rec.channel_id].dtype.itemsize
+            if rec.data[:4] == CDR_LE_HEADER and len(rec.data) >= 4 + size:
+                data, times = parts[rec.channel_id]
+                data.append(rec.data[4:4 + size])
+                times.append(rec.log_time)
         elif isinstance(rec, Metadata):
             metadata[rec.name] = {k: _json_or_text(v) for k, v in rec.metadata.items()}
         elif isinstance(rec, Attachment):
             attachments[rec.name] = rec.data
+    rows: list[tuple[int, int, TraceFrame]] = []
+    for cid, (data, times) in parts.items():
+        arr = np.frombuffer(b"".join(data), dtype=channels[cid].dtype)
+        cols = {name: arr[name].tolist() for name in (
+            "seq", "id", "dlc", "is_rx", "is_fd", "bitrate_switch", "is_extended_id",
+            "is_remote_frame", "is_error_frame")}
+        payload = arr["data"]
+        for i, t in enumerate(times):
+            rows.append((cols["seq"][i], len(rows), TraceFrame(
+                0, t * 1e-9, cols["id"][i], payload[i, :cols["dlc"][i]].tobytes(),
+                cols["is_rx"][i], cols["is_fd"][i], cols["bitrate_switch"][i],
+                cols["is_extended_id"][i], cols["is_remote_frame"][i],
+                cols["is_error_frame"][i])))
     rows.sort(key=lambda r: (r[0], r[1]))
     frames = tuple(replace(fr, seq=i) for i, (_, _, fr) in enumerate(rows))
     # A complete file ends with the magic after its footer; anything else was cut short.
