@@ -23,7 +23,8 @@ from bench.commands._args import (
 )
 from protocols.errors import ConfigError, HilBenchError
 
-SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep")
+SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep",
+               "replay", "compare")
 
 
 def build_parser(commands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
