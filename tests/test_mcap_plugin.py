@@ -150,5 +150,5 @@ def test_inspect_names_the_formats_it_reads(tmp_path: Path) -> None:
     out = subprocess.run([sys.executable, "-m", "bench.cli", "inspect", str(path)],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode != 0
-    assert "not a format hilbench inspect reads" in out.stderr and ".blf" in out.stderr
+    assert "not an MCAP file, nor a CAN trace" in out.stderr and ".blf" in out.stderr
     assert "Traceback" not in out.stderr

@@ -52,8 +52,11 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 def _inspect(args: argparse.Namespace) -> int:
     path: Path = args.file
     existing_file(path, "recording")
-    if path.suffix.lower() != ".mcap":
+    if _is_trace(path):
         return _inspect_trace(path, args)
+    if path.suffix.lower() != ".mcap" and not _has_mcap_magic(path):
+        raise ConfigError(f"{path}: not an MCAP file, nor a CAN trace python-can reads "
+                          f"({', '.join(trace_formats())})")
     if args.plot:
         writable_dir(args.plot, "plot directory")
     if args.recover:
@@ -97,6 +100,31 @@ def trace_formats() -> list[str]:
     return [*sorted(set(MESSAGE_READERS) - {".mcap"}), "(each also .gz)"]
 
 
+def _is_trace(path: Path) -> bool:
+    """Whether ``path`` is to be read as a CAN trace rather than an MCAP recording.
+
+    A file that starts with the MCAP magic is a recording whatever its name; so
+    is a ``.mcap`` file. Anything else is a trace when python-can has a reader
+    for its suffix; otherwise the MCAP reader says what is wrong with it.
+    """
+    from can.io.player import MESSAGE_READERS
+
+    if _has_mcap_magic(path):
+        return False
+    suffixes = [x.lower() for x in path.suffixes[-2:]]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    return bool(suffixes) and suffixes[-1] != ".mcap" and suffixes[-1] in MESSAGE_READERS
+
+
+def _has_mcap_magic(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(8) == b"\x89MCAP0\r\n"
+    except OSError:
+        return False
+
+
 def describe_trace(path: Path) -> dict[str, Any]:
     """Frame counts of a CAN trace in a format python-can reads.
 
@@ -108,8 +136,8 @@ def describe_trace(path: Path) -> dict[str, Any]:
     import can
 
     suffix = "".join(path.suffixes[-2:]) if path.suffix.lower() == ".gz" else path.suffix
-    unknown = ConfigError(f"{path}: not a format hilbench inspect reads (MCAP, or a CAN "
-                          f"trace python-can reads: {', '.join(trace_formats())})")
+    unknown = ConfigError(f"{path}: not an MCAP file, nor a CAN trace python-can reads "
+                          f"({', '.join(trace_formats())})")
     # python-can's readers raise what their parsers raise on a damaged file.
     damaged = (ValueError, OSError, EOFError, IndexError, KeyError, struct.error)
     try:
