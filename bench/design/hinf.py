@@ -33,6 +33,14 @@ checked on the continuous loop with the bench's delay (Pade) and on the exact
 sampled loop. Every reported gamma is re-evaluated on the closed loop, never
 taken from the optimizer.
 
+The problem has several local optima, and which one a start reaches depends
+on rounding: the same seed on another BLAS kernel (``OPENBLAS_CORETYPE``)
+can take Table 4's start to gamma 1.20 instead of 1.0098. So the starts are
+followed by polish rounds, restarts from random perturbations of the best
+controller so far, which bring the result back into the best basin found;
+what repeats across machines is gamma (to a fraction of a percent), not the
+coefficients.
+
 Delay
 -----
 The design model is the three-mass arm with the bench's loop delay
@@ -544,6 +552,12 @@ class SynthesisOptions:
     seed : seed of the starts
     grid_points : log-spaced frequencies of the design grid (besides the
         points around the modes)
+    polish_rounds : rounds of restarts from perturbations of the best
+        controller so far, after the random starts
+    polish_batch : restarts per round; the best of a round, if it improves,
+        is the centre of the next
+    polish_step : standard deviation of the perturbations (of the
+        logarithmic parameters)
     """
 
     load_kg: float = 15.0
@@ -556,6 +570,9 @@ class SynthesisOptions:
     starts: int = 12
     seed: int = 0
     grid_points: int = 300
+    polish_rounds: int = 2
+    polish_batch: int = 4
+    polish_step: float = 0.3
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (for provenance)."""
@@ -567,11 +584,23 @@ class SynthesisOptions:
 
 @dataclass(frozen=True)
 class StartResult:
-    """One start of the synthesis: its gamma on the design grid, whether it was kept."""
+    """One start of the synthesis.
+
+    Attributes
+    ----------
+    gamma : the criterion on the design grid where the start ended
+    feasible : whether it ended stable on every model, sampled loop included
+    seconds : wall time of the start (s)
+    criterion : the criterion re-evaluated on the dense grid (inf if infeasible);
+        the synthesis keeps the start with the least
+    stage : "start" (a random start) or "polish" (a perturbation of the best)
+    """
 
     gamma: float
     feasible: bool
     seconds: float
+    criterion: float = math.inf
+    stage: str = "start"
 
 
 @dataclass(frozen=True)
@@ -606,7 +635,8 @@ class HinfResult:
         """What a controller file records about this design."""
         return {
             "method": "fixed-structure H-inf (K1, K2 stable 3rd order), seeded multi-start "
-                      "L-BFGS-B + trust-region SLP on a refined frequency grid",
+                      "L-BFGS-B + trust-region SLP on a refined frequency grid, then "
+                      "restarts from perturbations of the best",
             "criterion": "||[Ws S, Wt T, Wd1 Gd1, Wd2 Gd2]||_inf < 1 (eq 20)",
             "weights": paper_weights().to_dict(),
             "model": {"plant": "three-mass arm, Table 2 / Table 3",
@@ -705,10 +735,17 @@ def _initial(rng: np.random.Generator, first: bool, structure: Structure) -> np.
     return np.clip(theta, lo + 1e-6, hi - 1e-6)
 
 
-def _smooth_stage(prob: _Problem, theta: np.ndarray) -> np.ndarray:
+#: Sharpness of the log-sum-exp stages: from a random start, and from a
+#: perturbation of a good controller (which should stay near it).
+SHARPNESS = (5.0, 20.0, 80.0, 300.0, 1000.0, 3000.0, 10000.0)
+POLISH_SHARPNESS = (300.0, 1000.0, 3000.0, 10000.0)
+
+
+def _smooth_stage(prob: _Problem, theta: np.ndarray,
+                  sharpness: Sequence[float] = SHARPNESS) -> np.ndarray:
     """Minimize a log-sum-exp of the grid values with rising sharpness."""
     bounds = list(zip(prob.lo, prob.hi, strict=True))
-    for sharp in (5.0, 20.0, 80.0, 300.0, 1000.0, 3000.0, 10000.0):
+    for sharp in sharpness:
         def f(x: np.ndarray, sharp: float = sharp) -> tuple[float, np.ndarray]:
             if not prob.feasible(x):
                 # A wall: L-BFGS-B's line search backs off from it.
@@ -775,8 +812,9 @@ def _active(g: np.ndarray, f: float) -> np.ndarray:
     return np.nonzero(near)[0]
 
 
-def _one_start(prob: _Problem, theta: np.ndarray) -> tuple[np.ndarray, float]:
-    theta = _smooth_stage(prob, theta)
+def _one_start(prob: _Problem, theta: np.ndarray,
+               sharpness: Sequence[float] = SHARPNESS) -> tuple[np.ndarray, float]:
+    theta = _smooth_stage(prob, theta, sharpness)
     theta, f = _slp_stage(prob, theta, 100)
     # Grid refinement: peaks between grid points go into the grid.
     for _ in range(4):
@@ -788,16 +826,25 @@ def _one_start(prob: _Problem, theta: np.ndarray) -> tuple[np.ndarray, float]:
     return theta, f
 
 
-def _run_start(opts: SynthesisOptions, weights: Weights,
-               theta: np.ndarray) -> tuple[np.ndarray, float, bool, float]:
-    """One start on a fresh problem (so that starts do not depend on each other)."""
+#: What one start returns: parameters, grid criterion, feasible, seconds, true criterion.
+Outcome = tuple[np.ndarray, float, bool, float, float]
+
+
+def _run_start(opts: SynthesisOptions, weights: Weights, theta: np.ndarray,
+               sharpness: Sequence[float] = SHARPNESS) -> Outcome:
+    """One start on a fresh problem (so that starts do not depend on each other).
+
+    The start is judged by the criterion on the dense grid, not by the value
+    on its own design grid: two starts' grids differ where they were refined.
+    """
     t0 = time.perf_counter()
     prob = _Problem(opts, weights)
-    theta, gamma = _one_start(prob, theta)
+    theta, gamma = _one_start(prob, theta, sharpness)
     ok = prob.feasible(theta)
     if ok and opts.timing is not None:
         ok = _worst_sampled_radius(prob.structure.controller(theta), opts) < 1.0
-    return theta, float(gamma), bool(ok), time.perf_counter() - t0
+    value = prob.criterion(prob.structure.controller(theta))[0] if ok else math.inf
+    return theta, float(gamma), bool(ok), time.perf_counter() - t0, float(value)
 
 
 def _worst_sampled_radius(controller: HinfController, opts: SynthesisOptions) -> float:
@@ -811,7 +858,14 @@ def _worst_sampled_radius(controller: HinfController, opts: SynthesisOptions) ->
 
 def synthesize(opts: SynthesisOptions | None = None, progress: bool = True,
                weights: Weights | None = None, jobs: int = 1) -> HinfResult:
-    """Synthesize K1, K2 (seeded, reproducible).
+    """Synthesize K1, K2 (seeded).
+
+    Random starts, then rounds of restarts from perturbations of the best
+    controller so far (basin hopping). Which local optimum one start reaches
+    depends on rounding (the BLAS kernels of the CPU change the path), so no
+    single start is trusted: the polish rounds bring a start that stopped in
+    a poorer basin back to the best one, and the result's gamma, not its
+    coefficients, is what repeats across machines.
 
     Parameters
     ----------
@@ -819,14 +873,15 @@ def synthesize(opts: SynthesisOptions | None = None, progress: bool = True,
     progress : show a tqdm progress bar over the starts (on stderr)
     weights : the weights; the paper's by default
     jobs : starts run in parallel in this many processes; the result does
-        not depend on it (all starts are drawn first, from the seed)
+        not depend on it (the starts of each stage are drawn before they run,
+        from the seed)
 
     Raises
     ------
     RuntimeError
         If no start ends in a controller whose sampled bench loop is stable.
     """
-    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures import Executor, ProcessPoolExecutor
 
     from tqdm import tqdm
 
@@ -841,38 +896,56 @@ def synthesize(opts: SynthesisOptions | None = None, progress: bool = True,
         while not prob.feasible(theta) and tries < 50:
             theta, tries = _initial(rng, False, prob.structure), tries + 1
         thetas.append(theta)
+    total = opts.starts + opts.polish_rounds * opts.polish_batch
     # No tqdm object at all without progress: even a disabled one may start
     # tqdm's monitor thread, which outlives the call.
-    bar = tqdm(total=opts.starts, desc="H-inf starts", unit="start", file=sys.stderr,
+    bar = tqdm(total=total, desc="H-inf starts", unit="start", file=sys.stderr,
                dynamic_ncols=True) if progress else None
-    outcomes: list[tuple[np.ndarray, float, bool, float]] = []
-    best = math.inf
+    outcomes: list[tuple[Outcome, str]] = []
+    best: Outcome | None = None
 
-    def done(outcome: tuple[np.ndarray, float, bool, float]) -> None:
+    def run(pool: Executor | None, starts: list[np.ndarray], sharpness: Sequence[float],
+            stage: str) -> None:
         nonlocal best
-        outcomes.append(outcome)
-        if outcome[2]:
-            best = min(best, outcome[1])
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(best=f"{best:.4f}")
+        if pool is not None:
+            futures = [pool.submit(_run_start, opts, wts, th, sharpness) for th in starts]
+            results = (f.result() for f in futures)
+        else:
+            results = (_run_start(opts, wts, th, sharpness) for th in starts)
+        for outcome in results:
+            outcomes.append((outcome, stage))
+            # Strictly less: of equal values the earlier start wins, so the
+            # order of the starts (not of their completion) decides ties.
+            if outcome[2] and (best is None or outcome[4] < best[4]):
+                best = outcome
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(best=f"{best[4]:.4f}" if best else "-")
 
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(_run_start, opts, wts, th) for th in thetas]
-            for fut in futures:
-                done(fut.result())
-    else:
-        for th in thetas:
-            done(_run_start(opts, wts, th))
-    if bar is not None:
-        bar.close()
-    feasible = [o for o in outcomes if o[2]]
-    if not feasible:
+    def stages(pool: Executor | None) -> None:
+        run(pool, thetas, SHARPNESS, "start")
+        polish_rng = np.random.default_rng([opts.seed, 1])
+        for _ in range(opts.polish_rounds):
+            if best is None:
+                break
+            center = best[0]
+            trials = [np.clip(center + polish_rng.normal(0.0, opts.polish_step, center.size),
+                              prob.lo + 1e-6, prob.hi - 1e-6)
+                      for _ in range(opts.polish_batch)]
+            run(pool, [th for th in trials if prob.feasible(th)], POLISH_SHARPNESS, "polish")
+
+    try:
+        if jobs > 1:
+            with ProcessPoolExecutor(max_workers=jobs) as pool:
+                stages(pool)
+        else:
+            stages(None)
+    finally:
+        if bar is not None:
+            bar.close()
+    if best is None:
         raise RuntimeError("no start gave a controller whose sampled loop is stable")
-    # min() keeps the first of equal gammas: the order of the starts decides ties.
-    theta = min(feasible, key=lambda o: o[1])[0]
-    controller = prob.structure.controller(theta)
+    controller = prob.structure.controller(best[0])
     gamma, w_peak = hinf_norm(controller, prob.p, opts.timing, wts)
     return HinfResult(
         controller=controller,
@@ -884,7 +957,7 @@ def synthesize(opts: SynthesisOptions | None = None, progress: bool = True,
         abscissa=continuous_abscissa(controller, prob.p, opts.timing),
         sampled_radius=_worst_sampled_radius(controller, opts),
         options=opts,
-        starts=tuple(StartResult(o[1], o[2], o[3]) for o in outcomes),
+        starts=tuple(StartResult(o[1], o[2], o[3], o[4], stage) for o, stage in outcomes),
     )
 
 
