@@ -2,22 +2,25 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import subprocess
+import sys
 import warnings
-from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import control
 import numpy as np
 import pytest
 
 from bench.controller.laws import CascadeLaw, ControllerSpec
+from bench.design import analysis as an
 from bench.design import catalog
 from bench.design.hinf import (
     HinfController,
     Structure,
-    SynthesisOptions,
     closed_loop_tzw,
     hinf_norm,
     input_sensitivity_peak,
@@ -29,6 +32,16 @@ from bench.design.loop import LoopTiming
 from drive_emulator.plant import Load, arm_params
 
 DATA = Path(__file__).parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The least gamma any synthesis of the default problem has reached (seed 0,
+#: OpenBLAS's Katmai kernels: tests/data/hinf-best-known.json; docs/design.md),
+#: and how far above it a design may land.
+BEST_KNOWN_GAMMA = 1.0010
+GAMMA_TOLERANCE = 0.01
+#: The short design of the kernel test: one random start (Table 4's) and the
+#: polish round of two restarts.
+SHORT_OPTIONS = {"starts": 1, "polish_rounds": 1, "polish_batch": 2}
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +90,7 @@ def test_gamma_reverified_and_its_shortfall(controller: HinfController,
     design = committed.provenance["design"]
     p = arm_params()
     gamma, _ = hinf_norm(controller, p, LoopTiming())
-    assert gamma == pytest.approx(design["gamma"], rel=1e-9)
+    assert gamma == pytest.approx(design["gamma"], rel=1e-6)
     # The shipped design is 1 % short of gamma < 1 (docs/design.md says why:
     # stability on every load and a bounded plant-input sensitivity cost it).
     assert 1.0 < gamma < 1.011
@@ -142,21 +155,42 @@ def test_structure_bounds_are_the_root_bounds() -> None:
             assert np.all(np.abs(r) <= st.w_max_rad_s * (1 + 1e-6))
 
 
-def test_committed_file_matches_a_fresh_short_design(committed: ControllerSpec) -> None:
-    # One start is the Table 4 start of the default design, whose best start
-    # it is: the fresh result must be the committed controller, and the
-    # provenance the same but for the number of starts.
-    design = committed.provenance["design"]
-    fresh = synthesize(replace(SynthesisOptions(), starts=1), progress=False)
-    prov = fresh.provenance()
-    for key in ("method", "criterion", "weights", "model"):
-        assert prov[key] == design[key], key
-    assert {**prov["options"], "starts": design["options"]["starts"]} == design["options"]
-    assert fresh.gamma == pytest.approx(design["gamma"], rel=1e-6)
-    ours, theirs = fresh.controller.to_dict(), design["k1_k2"]
-    for k in ("k1", "k2"):
-        for part in ("num", "den"):
-            assert np.allclose(ours[k][part], theirs[k][part], rtol=1e-6)
+def _check_design(design: dict[str, Any]) -> None:
+    """What every H-inf design of the default problem must be, on any CPU.
+
+    Properties, not coefficients: which of several equally good optima a
+    synthesis reaches depends on floating-point rounding (the BLAS kernels),
+    so two machines may give controllers that differ in the third digit and
+    are both right.
+    """
+    c = HinfController.from_dict(design["k1_k2"])
+    p = arm_params()
+    gamma, _ = hinf_norm(c, p, LoopTiming())
+    # The file reports the gamma of its own controller.
+    assert gamma == pytest.approx(design["gamma"], rel=1e-6)
+    assert gamma <= BEST_KNOWN_GAMMA * (1 + GAMMA_TOLERANCE), gamma
+    # |S_u| <= 6 dB is part of the criterion, max(||T_zw||, ||S_u|| / 2):
+    # it holds up to the same factor as gamma < 1 does.
+    su, _ = input_sensitivity_peak(c, p, LoopTiming())
+    assert su <= 2.0 * max(gamma, 1.0) * (1 + 1e-6), 20 * math.log10(su)
+    # Stable on the bench's sampled loop at every load and dead time, with and
+    # without AFB, and on the corners of the (Jl, K2) box.
+    for load in Load:
+        for dead_time_us in (0.0, 250.0, 500.0):
+            timing = LoopTiming(dead_time_s=dead_time_us * 1e-6)
+            assert sampled_spectral_radius(c, arm_params(load), timing) < 1.0, (load, dead_time_us)
+            assert sampled_spectral_radius(c, arm_params(load), timing, afb_gain=5.6e-4) < 1.0
+    for jl, k2 in design["options"]["robust_models"]:
+        assert sampled_spectral_radius(c, arm_params(Load.KG15, jl_kgm2=jl, k2_nm_per_rad=k2)) < 1
+    # The margins docs/design.md states, at the nominal load with the bench's delay.
+    r = an.robustness(an.hinf_candidate(design))
+    assert r.arm.gm_db > 15.0 and r.arm.pm_deg > 70.0, r.arm
+    assert r.s_max_db < 2.5 and r.t_max_db < 0.01
+    assert r.plant_input.gm_db > 5.5 and r.plant_input.pm_deg > 28.0, r.plant_input
+
+
+def test_committed_design_has_the_properties(committed: ControllerSpec) -> None:
+    _check_design(committed.provenance["design"])
     # The shipped law is the committed file.
     again = catalog.build("hinf")
     for a, b in ((again.cp, committed.cp), (again.cv, committed.cv), (again.ff, committed.ff)):
@@ -164,13 +198,62 @@ def test_committed_file_matches_a_fresh_short_design(committed: ControllerSpec) 
         assert np.allclose(a.a, b.a) and np.allclose(a.c, b.c) and np.allclose(a.d, b.d)
 
 
-@pytest.mark.slow  # the full 12-start synthesis: about 30 s on 2 cores
-def test_full_default_design_reproduces_the_committed_file(committed: ControllerSpec) -> None:
+def test_best_known_design_has_the_properties() -> None:
+    # A design of the same problem in another basin than the committed one,
+    # with a lower gamma and larger margins (docs/design.md).
+    design = ControllerSpec.load(DATA / "hinf-best-known.json").provenance["design"]
+    _check_design(design)
+    gamma, _ = hinf_norm(HinfController.from_dict(design["k1_k2"]), arm_params(), LoopTiming())
+    assert gamma == pytest.approx(BEST_KNOWN_GAMMA, abs=1e-4)
+
+
+_SHORT_DESIGN = """
+import json, sys
+from dataclasses import replace
+from bench.design.hinf import SynthesisOptions, synthesize
+opts = replace(SynthesisOptions(), **json.loads(sys.argv[1]))
+json.dump(synthesize(opts, progress=False).provenance(), sys.stdout)
+"""
+
+
+@pytest.mark.slow  # two short designs in parallel: about 1 min on 2 idle cores
+@pytest.mark.timeout(900)  # ... and several times that on a loaded CI machine
+def test_short_design_meets_the_properties_on_two_blas_kernels(
+        committed: ControllerSpec) -> None:
+    # OpenBLAS reads OPENBLAS_CORETYPE when it loads, so each kernel needs
+    # its own process. Haswell is the kernel of CI's AMD EPYC; from the same
+    # seed, Table 4's start ends at gamma 1.20 there and at 1.0098 on
+    # Sandybridge (docs/design.md), so the polish round is what this tests.
+    procs = {
+        core: subprocess.Popen(
+            [sys.executable, "-c", _SHORT_DESIGN, json.dumps(SHORT_OPTIONS)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+            env={**os.environ, "OPENBLAS_CORETYPE": core})
+        for core in ("Haswell", "Sandybridge")
+    }
+    designs = {}
+    try:
+        for core, proc in procs.items():
+            out, err = proc.communicate(timeout=850)
+            assert proc.returncode == 0, (core, err[-2000:])
+            designs[core] = json.loads(out)
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    prov = committed.provenance["design"]
+    for core, design in designs.items():
+        for key in ("criterion", "weights", "model"):
+            assert design[key] == prov[key], (core, key)
+        _check_design(design)
+
+
+@pytest.mark.slow  # the full default synthesis: about 2 min on 2 idle cores
+@pytest.mark.timeout(900)
+def test_full_default_design_has_the_properties() -> None:
     fresh = synthesize(progress=False, jobs=os.cpu_count() or 1)
-    ours, theirs = fresh.controller.to_dict(), committed.provenance["design"]["k1_k2"]
-    for k in ("k1", "k2"):
-        for part in ("num", "den"):
-            assert np.allclose(ours[k][part], theirs[k][part], rtol=1e-6)
+    _check_design(fresh.provenance())
 
 
 def test_controller_file_runs_in_the_cascade(committed: ControllerSpec) -> None:
