@@ -33,6 +33,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from bench.atomic import write_whole
 from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK, integer, number
 from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
@@ -376,12 +377,9 @@ def _reason(text: list[str], lines: int = 5) -> str:
 def _write_output(path: Path, write: Any) -> None:
     """Write one of the run's outputs through a temporary file: on a full disk the
     output is absent rather than half written, and the error names the file."""
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")  # matplotlib goes by the suffix
     try:
-        write(tmp)
-        tmp.replace(path)
+        write_whole(path, write)
     except OSError as err:
-        tmp.unlink(missing_ok=True)
         raise RunError(f"cannot write {path}: {err.strerror or err}") from err
 
 

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
+from bench.atomic import write_whole
 from drive_emulator.node import DriveNode, NodeClock
 from protocols.errors import BusError
 
@@ -163,11 +164,5 @@ def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None
     arrays = {k: np.asarray(v) for k, v in asdict(node.record).items()}
     # The CPU times go with the counters: both differ from run to run.
     arrays["stats_json"] = np.asarray(json.dumps({**node.stats, "serve_cpu": cpu or {}}))
-    tmp = path.with_suffix(".tmp.npz")
-    try:
-        np.savez(tmp, **arrays)  # type: ignore[arg-type]
-        tmp.replace(path)
-    except BaseException:
-        # A full disk must not leave a 0-byte temporary file that looks like a record.
-        tmp.unlink(missing_ok=True)
-        raise
+    # A full disk must not leave a 0-byte temporary file that looks like a record.
+    write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]

@@ -17,7 +17,7 @@ from bench.replay.compare import (
     OutFrame,
     PdoDecoder,
     compare,
-    normalize_key,
+    parse_tolerances,
 )
 from bench.replay.report import check_writable, plot_overlay, write_json
 from bench.replay.trace import Trace, TraceError, read_trace
@@ -94,17 +94,7 @@ def _resolve(path: Path) -> tuple[Path, Path | None]:
 
 
 def _tolerances(items: list[str]) -> dict[str, float]:
-    out: dict[str, float] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        try:
-            tol = float(value)
-        except ValueError:
-            tol = -1.0
-        if not sep or not key or not tol >= 0:
-            raise ConfigError(f"--tol {item!r}: expected KEY=VALUE with VALUE >= 0")
-        out[normalize_key(key)] = tol
-    return out
+    return parse_tolerances(items, "KEY=VALUE (a field, an object or a metric)")
 
 
 def _streams(path: Path) -> dict[str, str]:

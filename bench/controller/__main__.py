@@ -18,6 +18,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from bench.atomic import write_whole
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.laws import CascadeLaw, ChirpExcitation, ControllerSpec, Law
@@ -133,13 +134,7 @@ def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     OSError
         If the file cannot be written (disk full: ENOSPC, file size limit: EFBIG, ...).
     """
-    tmp = path.with_suffix(".tmp.npz")
-    try:
-        np.savez(tmp, **arrays)  # type: ignore[arg-type]
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -255,7 +255,9 @@ class Comparison:
         }
 
 
-def parse_tolerances(items: Sequence[str]) -> dict[str, float]:
+def parse_tolerances(items: Sequence[str],
+                     example: str = "OBJECT=VALUE, e.g. 0x6064=2 or 0x60E4:01=4"
+                     ) -> dict[str, float]:
     """``["0x6064=2", "0x60e4:1=4"]`` -> ``{"0x6064": 2.0, "0x60E4:01": 4.0}``.
 
     Raises
@@ -271,8 +273,7 @@ def parse_tolerances(items: Sequence[str]) -> dict[str, float]:
         except ValueError:
             tol = -1.0
         if not sep or not key or not tol >= 0:
-            raise ConfigError(f"--tol {item!r}: expected OBJECT=VALUE with VALUE >= 0, "
-                              "e.g. 0x6064=2 or 0x60E4:01=4")
+            raise ConfigError(f"--tol {item!r}: expected {example} (VALUE >= 0)")
         out[normalize_key(key)] = tol
     return out
 
