@@ -645,7 +645,11 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
 
 @contextlib.contextmanager
 def _bus_service(bus: BusConfig) -> Iterator[None]:
-    """Own the embedded bus's broker for the run; other interfaces need nothing."""
+    """Own the embedded bus's broker for the run; other interfaces need nothing.
+
+    A process failure while the broker is gone is the broker's: the drive and the
+    controller only lost their bus, and the error says so.
+    """
     if bus.interface != "hilbench":
         yield
         return
@@ -653,8 +657,15 @@ def _bus_service(bus: BusConfig) -> Iterator[None]:
 
     config = BrokerConfig(channel=bus.channel, bitrate=bus.bitrate,
                           data_bitrate=bus.data_bitrate if bus.fd else None)
-    with BrokerProcess(config):
-        yield
+    with BrokerProcess(config) as broker:
+        try:
+            yield
+        except RunError as err:
+            code = broker.exit_code()
+            if code is None:
+                raise
+            raise RunError(f"embedded bus broker exited with code {code} (so the drive "
+                           f"and the controller lost their bus): {err}") from err
 
 
 def summary(metrics: dict[str, Any]) -> str:

@@ -194,3 +194,29 @@ def test_a_process_that_dies_mid_run_fails_the_run_cleanly(victim: str, tmp_path
     time.sleep(0.5)
     leftovers = subprocess.run(["pgrep", "-f", str(out)], capture_output=True)
     assert leftovers.stdout == b""
+
+
+def test_a_broker_that_dies_mid_run_is_named_as_the_cause(tmp_path: Path) -> None:
+    out = tmp_path / "x"
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "run", "--out", str(out),
+                             "--duration", "60"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    pid = None
+    deadline = time.monotonic() + 60
+    while pid is None and time.monotonic() < deadline:
+        found = subprocess.run(["pgrep", "-P", str(proc.pid), "-f", "bench.embedded_bus"],
+                               capture_output=True, text=True).stdout.split()
+        pid = int(found[0]) if found else None
+        time.sleep(0.1)
+    assert pid is not None, "the run's broker never appeared"
+    recording = out / "recording.mcap"
+    while time.monotonic() < deadline and not (
+            recording.exists() and recording.stat().st_size > 200_000):
+        time.sleep(0.1)  # until the loop cycles (telemetry beyond the EDS and metadata)
+    os.kill(pid, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    assert "embedded bus broker exited with code -9" in stdout + stderr, stdout + stderr
+    time.sleep(0.5)
+    leftovers = subprocess.run(["pgrep", "-f", str(out)], capture_output=True)
+    assert leftovers.stdout == b""

@@ -130,6 +130,10 @@ class BrokerProcess:
         self._proc = proc
         return self
 
+    def exit_code(self) -> int | None:
+        """The broker's exit code if it has exited on its own, else None."""
+        return None if self._proc is None else self._proc.poll()
+
     def stop(self, timeout_s: float = 5.0) -> int:
         """Stop the broker (SIGTERM, then SIGKILL after ``timeout_s``); return its exit code.
 
