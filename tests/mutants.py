@@ -599,7 +599,9 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, only: tuple[str, ...]
     for category in only:
         suite_cmd += ["--only", category]
     returncode: int | None = None
-    with BrokerProcess(BrokerConfig(channel=channel)), open(log_path, "wb") as log:
+    broker = BrokerConfig(channel=channel, bitrate=bus.bitrate,
+                          data_bitrate=bus.data_bitrate if bus.fd else None)
+    with BrokerProcess(broker), open(log_path, "wb") as log:
         drive = subprocess.Popen(drive_cmd, env=env, cwd=ROOT, stdout=log,
                                  stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:

@@ -276,8 +276,11 @@ def test_a_stopped_recorder_never_stalls_the_loop_and_the_gap_is_counted(
         if run.poll() is None:
             run.kill()
             run.communicate()
-    assert run.returncode == 0, stdout + stderr
+    # Loss is loud: the run completed, but its recording is not complete.
+    assert run.returncode == 3, stdout + stderr
+    assert b"samples lost" in stdout and b"--allow-loss" in stdout, stdout
     m = json.loads((out / "metrics.json").read_text())
+    assert m["verdict"]["reasons"] == ["telemetry_incomplete"]
     # The loop went on: no cycle took anywhere near the 1 s the recorder was stopped.
     assert m["loop_timing"]["max_us"] < 500_000, m["loop_timing"]
     assert m["cycles"] == 12000 and m["late_cycles"] == 0

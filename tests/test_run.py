@@ -94,7 +94,7 @@ def test_the_default_run_fits_its_bus_with_headroom(runs: dict[str, tuple[Path, 
 def test_a_bus_that_does_not_fit_still_warns(tmp_path: Path) -> None:
     # The same process data on classic CAN at 1 Mbit/s: 221-265 us for SYNC,
     # RPDO1 and TPDO1 alone, more than Ts = 250 us with TPDO2.
-    m = run_ok(tmp_path / "classic", "--no-fd", "--duration", "0.05")
+    m = run_ok(tmp_path / "classic", "--no-fd", "--duration", "0.15")
     assert not m["bus"]["fd"]
     load = m["bus_load"]
     assert load["mean_pct"] > 95 and load["max_pct"] > 100
