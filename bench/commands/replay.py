@@ -1,4 +1,9 @@
-"""``hilbench replay bus|drive``: play a trace onto a bus; re-simulate the drive against it."""
+"""``hilbench replay bus|drive``: play a trace onto a bus; re-simulate the drive against it.
+
+``replay drive GOLDEN --update`` makes a golden recording again with the
+command its manifest gives and shows what changed: the way to accept an
+intended change to the physics, the protocol or a law.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,7 @@ from pathlib import Path
 
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.replay import bus as bus_replay
+from bench.replay import golden as golden_module
 from bench.replay.compare import parse_tolerances
 from bench.replay.drive import DRIVE, DriveSetup, replay_drive, select_node
 from bench.replay.report import check_writable, plot_signals, write_json
@@ -38,6 +44,12 @@ exit codes:
   2  bad input: unknown format, another EDS / PDO mapping, no SYNC, frames of
      several nodes without --node, a truncated recording (unless
      --accept-truncated), bad arguments; nothing is written
+
+golden recordings (recordings/, listed in recordings/golden.json):
+  --update re-runs the recording's command (a real, lockstep bench run),
+  prints what changed against the old file (bus frames per COB-ID, stream
+  fields), replaces the file and replays the new one: exit 0 when it replays
+  identical. A run that is not valid leaves the old file as it was (exit 1).
 """
 
 
@@ -111,6 +123,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="overlay plot of every mapped object, recorded and replayed")
     d.add_argument("--accept-truncated", action="store_true",
                    help="replay what is intact of a truncated recording and exit 0 / 1")
+    d.add_argument("--update", action="store_true",
+                   help="a golden recording: make it again with the command of its manifest, "
+                   "show what changed, replace it (to accept an intended change)")
     d.set_defaults(func=_drive)
 
 
@@ -188,7 +203,24 @@ def _bus(args: argparse.Namespace) -> int:
     return code
 
 
+_DRIVE_FLAGS = ("node", "eds", "load_kg", "dead_time_us", "coulomb_nm", "max_torque_nm",
+                "substeps", "ts_us", "heartbeat_ms", "accept_truncated")
+
+
 def _drive(args: argparse.Namespace) -> int:
+    if args.update:
+        given = [name for name in _DRIVE_FLAGS if getattr(args, name) not in (None, False)]
+        if given or args.tol:
+            flag = "--" + (given[0].replace("_kg", "").replace("_", "-") if given else "tol")
+            return _fail(ConfigError(f"--update re-runs the recorded command; {flag} does not "
+                                     "apply to it"), args.debug)
+        try:
+            golden = golden_module.find(args.file)
+        except ConfigError as err:
+            return _fail(err, args.debug)
+        code = _update(golden)
+        if code:
+            return code
     try:
         check_writable(args.json, args.plot)
         tolerances = parse_tolerances(args.tol)
@@ -224,3 +256,37 @@ def _drive(args: argparse.Namespace) -> int:
         plot_signals(args.plot, cmp.signals, f"replay drive {args.file.name}: {cmp.verdict}")
         print(f"plot written to {args.plot}")
     return 0 if cmp.ok else 1
+
+
+def _update(golden: golden_module.Golden) -> int:
+    """Re-record a golden recording and print what changed; 0 when it was replaced."""
+    from bench.commands.compare import compare_frames, compare_streams
+
+    print(f"re-recording {golden.path}: {golden.command}")
+    with golden_module.temporary_workdir() as work:
+        try:
+            new = golden_module.rerecord(golden, Path(work))
+        except ConfigError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        if golden.path.is_file():
+            try:
+                old_trace, new_trace = read_trace(golden.path), read_trace(new)
+                frames = compare_frames(old_trace, new_trace, {})
+                fields = compare_streams(golden.path, new, {})
+            except ConfigError as err:
+                # An old file that no longer reads is replaced all the same: that is
+                # what --update is for; say so.
+                print(f"warning: the old recording does not compare: {err}", file=sys.stderr)
+                frames, fields = None, []
+            if frames is not None:
+                print("bus frames (old -> new): " + frames.report().replace("\n", "\n  "))
+            changed = [f for f in fields if f.max_abs]
+            print(f"streams (old -> new): {len(fields)} fields, {len(changed)} changed")
+            for f in changed:
+                print(f"  {f.key}  max |d| {f.max_abs:.6g}  rms {f.rms:.4g}")
+        else:
+            print(f"{golden.path} is new")
+        golden_module.replace_with(golden, new)
+    print(f"{golden.path} replaced ({golden.path.stat().st_size} bytes); replaying it:")
+    return 0

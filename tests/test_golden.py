@@ -1,0 +1,144 @@
+"""Golden recordings: every one replays identical drive-side against today's code.
+
+The recordings in ``recordings/`` were made by real bench runs (lockstep) with
+the commands of ``recordings/golden.json``. A failure here is an unintended
+change to the drive's physics or protocol, reported as the replay's first
+divergence; an intended one is accepted with
+``hilbench replay drive recordings/FILE --update`` (see recordings/README.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from bench import cli
+from bench.design.catalog import LAWS
+from bench.replay.drive import DriveSetup, replay_drive, select_node
+from bench.replay.golden import MANIFEST, Golden, load_manifest
+from bench.replay.trace import Trace, read_trace
+from drive_emulator.node import NodeClock
+
+ROOT = Path(__file__).resolve().parents[1]
+RECORDINGS = ROOT / "recordings"
+GOLDEN = load_manifest(RECORDINGS)
+#: The S-curve move ends 110 ms after the drive is enabled (10 ms start, 100 ms).
+MOVE_END_S = 0.11
+MAX_BYTES = 400_000
+
+
+def _arg(golden: Golden, flag: str) -> str:
+    args = list(golden.run_args)
+    return args[args.index(flag) + 1]
+
+
+def _replay(trace: Trace, **overrides: object) -> tuple[str, bool, int]:
+    setup = DriveSetup.from_recording(trace, select_node(trace, None), overrides)
+    result = replay_drive(trace, setup)
+    return result.comparison.report(), result.comparison.verdict == "identical", result.cycles
+
+
+def test_every_shipped_law_has_a_golden_recording_at_15kg() -> None:
+    assert sorted(_arg(g, "--law") for g in GOLDEN) == sorted(LAWS)
+    assert {float(_arg(g, "--load")) for g in GOLDEN} == {15.0}
+    for g in GOLDEN:
+        assert g.path.is_file(), f"{g.path} is listed in {MANIFEST} but missing"
+        assert g.path.stat().st_size <= MAX_BYTES, f"{g.path} is not small"
+        assert g.purpose
+
+
+@pytest.mark.parametrize("golden", GOLDEN, ids=[g.path.stem for g in GOLDEN])
+def test_golden_recording_replays_identical_drive_side(golden: Golden) -> None:
+    trace = read_trace(golden.path)
+    assert not trace.truncated
+    scenario = trace.metadata["scenario"]
+    # The file is what the manifest says made it, and lockstep (deterministic).
+    assert scenario["law"] == _arg(golden, "--law")
+    assert scenario["load_kg"] == float(_arg(golden, "--load"))
+    assert trace.metadata["drive1"]["clock"] == NodeClock.LOCKSTEP.value
+    report, identical, cycles = _replay(trace)
+    assert identical, f"{golden.path.name} diverges drive-side:\n{report}"
+    assert cycles * scenario["ts_us"] * 1e-6 >= MOVE_END_S
+
+
+def test_a_changed_drive_fails_with_the_divergence_report() -> None:
+    trace = read_trace(GOLDEN[0].path)
+    report, identical, _ = _replay(trace, dead_time_us=500.0)
+    assert not identical
+    assert "first divergence: cycle" in report and "0x181" in report
+
+
+def test_run_specific_metadata_does_not_take_part() -> None:
+    trace = read_trace(GOLDEN[0].path)
+    meta = {k: v for k, v in trace.metadata.items() if k not in ("run", "recorder", "bus")}
+    meta["scenario"] = {**meta["scenario"], "seed": 12345}
+    _, identical, _ = _replay(replace(trace, metadata=meta))
+    assert identical
+
+
+# -- --update: re-recording on purpose ---------------------------------------------
+
+
+def hilbench(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "bench.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ})
+
+
+def _golden_copy(tmp: Path, golden: Golden, run_args: list[str]) -> Path:
+    shutil.copyfile(golden.path, tmp / golden.path.name)
+    (tmp / MANIFEST).write_text(json.dumps({"recordings": {
+        golden.path.name: {"run": run_args, "purpose": golden.purpose}}}))
+    return tmp / golden.path.name
+
+
+@pytest.mark.slow
+def test_update_of_an_unchanged_bench_gives_the_same_frames(tmp_path: Path) -> None:
+    golden = next(g for g in GOLDEN if _arg(g, "--law") == "ppi")
+    path = _golden_copy(tmp_path, golden, list(golden.run_args))
+    before = path.read_bytes()
+    proc = hilbench("replay", "drive", str(path), "--update")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "bus frames (old -> new): identical" in proc.stdout, proc.stdout
+    assert "identical: " in proc.stdout.rsplit("replaying it:", 1)[1]
+    # A new recording of the same run: other run metadata, the same frames.
+    assert path.read_bytes() != before
+    assert not list(tmp_path.glob(".*tmp*"))
+
+
+@pytest.mark.slow
+def test_update_of_an_intended_change_shows_it_and_accepts_it(tmp_path: Path) -> None:
+    golden = next(g for g in GOLDEN if _arg(g, "--law") == "ppi")
+    path = _golden_copy(tmp_path, golden, [*golden.run_args, "--dead-time-us", "500"])
+    assert hilbench("replay", "drive", str(path)).returncode == 0
+    proc = hilbench("replay", "drive", str(path), "--update")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    changes, after = proc.stdout.split("replaying it:", 1)
+    assert "bus frames (old -> new): divergent" in changes
+    assert "first divergence" in changes and "drive1/state.theta_l" in changes
+    assert "identical: " in after
+    assert read_trace(path).metadata["drive1"]["dead_time_us"] == 500.0
+
+
+def test_update_refuses_a_file_without_a_command_and_drive_flags(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    golden = GOLDEN[0]
+    shutil.copyfile(golden.path, tmp_path / "x.mcap")
+    assert cli.main(["replay", "drive", str(tmp_path / "x.mcap"), "--update"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and f"has no {MANIFEST}" in err
+    (tmp_path / MANIFEST).write_text(json.dumps({"recordings": {}}))
+    assert cli.main(["replay", "drive", str(tmp_path / "x.mcap"), "--update"]) == 2
+    assert "is not listed in" in capsys.readouterr().err
+    before = golden.path.read_bytes()
+    assert cli.main(["replay", "drive", str(golden.path), "--update", "--load", "10"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "error: --update re-runs the recorded command; --load does not apply to it")
+    assert golden.path.read_bytes() == before
