@@ -1,9 +1,9 @@
-"""Golden recordings: every one replays identical drive-side against today's code.
+"""Golden recordings: every one replays identical drive- and controller-side today.
 
 The recordings in ``recordings/`` were made by real bench runs (lockstep) with
 the commands of ``recordings/golden.json``. A failure here is an unintended
-change to the drive's physics or protocol, reported as the replay's first
-divergence; an intended one is accepted with
+change to the drive's physics or protocol (drive side) or to the master or a
+law (controller side), reported as the replay's first divergence; an intended one is accepted with
 ``hilbench replay drive recordings/FILE --update`` (see recordings/README.md).
 """
 
@@ -21,6 +21,7 @@ import pytest
 
 from bench import cli
 from bench.design.catalog import LAWS
+from bench.replay.controller import replay_controller
 from bench.replay.drive import DriveSetup, replay_drive, select_node
 from bench.replay.golden import MANIFEST, Golden, load_manifest
 from bench.replay.trace import Trace, read_trace
@@ -66,6 +67,25 @@ def test_golden_recording_replays_identical_drive_side(golden: Golden) -> None:
     report, identical, cycles = _replay(trace)
     assert identical, f"{golden.path.name} diverges drive-side:\n{report}"
     assert cycles * scenario["ts_us"] * 1e-6 >= MOVE_END_S
+
+
+@pytest.mark.parametrize("golden", GOLDEN, ids=[g.path.stem for g in GOLDEN])
+def test_golden_recording_replays_identical_controller_side(golden: Golden) -> None:
+    trace = read_trace(golden.path)
+    result = replay_controller(trace, select_node(trace, None))
+    assert result.law == _arg(golden, "--law")
+    assert result.comparison.verdict == "identical", (
+        f"{golden.path.name} diverges controller-side:\n{result.comparison.report()}")
+    assert not result.notes and result.outputs_got == result.outputs_expected > 0
+
+
+def test_a_changed_law_fails_with_the_divergence_report() -> None:
+    golden = next(g for g in GOLDEN if _arg(g, "--law") == "2dof-ppi")
+    result = replay_controller(read_trace(golden.path), 1, law="ppi")
+    report = result.comparison.report()
+    assert not result.comparison.ok
+    # The feedforward is what 2dof-ppi adds: the torque parts at the start of the move.
+    assert "first divergence: cycle" in report and "0x6071 Target torque" in report
 
 
 def test_a_changed_drive_fails_with_the_divergence_report() -> None:
