@@ -24,7 +24,7 @@ from bench.design.catalog import LAWS
 from bench.replay.controller import replay_controller
 from bench.replay.drive import DriveSetup, replay_drive, select_node
 from bench.replay.golden import MANIFEST, Golden, load_manifest
-from bench.replay.trace import Trace, read_trace
+from bench.replay.trace import Trace, TraceError, read_trace
 from drive_emulator.node import NodeClock
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,3 +162,16 @@ def test_update_refuses_a_file_without_a_command_and_drive_flags(
     assert capsys.readouterr().err.strip() == (
         "error: --update re-runs the recorded command; --load does not apply to it")
     assert golden.path.read_bytes() == before
+
+
+def test_replay_controller_command(capsys: pytest.CaptureFixture[str]) -> None:
+    golden = next(g for g in GOLDEN if _arg(g, "--law") == "2dof-ppi")
+    assert cli.main(["replay", "controller", str(golden.path)]) == 0
+    assert "law 2dof-ppi" in capsys.readouterr().out
+    assert cli.main(["replay", "controller", str(golden.path), "--law", "ppi"]) == 1
+    assert "first divergence: cycle" in capsys.readouterr().out
+    trace = read_trace(golden.path)
+    realtime = replace(trace, metadata={**trace.metadata, "scenario": {
+        **trace.metadata["scenario"], "clock": "realtime"}})
+    with pytest.raises(TraceError, match="recorded in real time"):
+        replay_controller(realtime, 1)

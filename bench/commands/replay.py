@@ -1,4 +1,4 @@
-"""``hilbench replay bus|drive``: play a trace onto a bus; re-simulate the drive against it.
+"""``hilbench replay bus|drive|controller``: play a trace onto a bus; re-simulate a side.
 
 ``replay drive GOLDEN --update`` makes a golden recording again with the
 command its manifest gives and shows what changed: the way to accept an
@@ -13,9 +13,12 @@ from dataclasses import asdict
 from pathlib import Path
 
 from bench.config import add_bus_arguments, bus_config_from_args
+from bench.controller.laws import ControllerSpec
+from bench.design import catalog
 from bench.replay import bus as bus_replay
 from bench.replay import golden as golden_module
 from bench.replay.compare import parse_tolerances
+from bench.replay.controller import CONTROLLER, replay_controller
 from bench.replay.drive import DRIVE, DriveSetup, replay_drive, select_node
 from bench.replay.report import check_writable, plot_signals, write_json
 from bench.replay.trace import Trace, TraceError, read_trace
@@ -50,6 +53,18 @@ golden recordings (recordings/, listed in recordings/golden.json):
   prints what changed against the old file (bus frames per COB-ID, stream
   fields), replaces the file and replays the new one: exit 0 when it replays
   identical. A run that is not valid leaves the old file as it was (exit 1).
+"""
+
+CONTROLLER_EPILOG = f"""process config:
+  inputs:   {CONTROLLER.inputs}
+  outputs:  {CONTROLLER.outputs}
+  compared: {CONTROLLER.compared}
+
+exit codes:
+  0  identical, or within the --tol tolerances
+  1  divergence (the first is named: cycle, COB-ID, object, expected vs got)
+  2  bad input: not a lockstep hilbench recording, another PDO mapping, no
+     SYNC, an unreadable controller file, bad arguments; nothing is written
 """
 
 
@@ -127,6 +142,27 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="a golden recording: make it again with the command of its manifest, "
                    "show what changed, replace it (to accept an intended change)")
     d.set_defaults(func=_drive)
+
+    c = rsub.add_parser(
+        "controller", help="re-run the controller open loop on the trace's drive frames",
+        description="Feed the recorded drive frames (boot-up, heartbeats, SDO answers, TPDOs) "
+        "to today's master and a law in this process (no bus, no clock: a drive frame is "
+        "handed over once the master has sent the NMT, SYNC and SDO frames the recorded one "
+        "had), and compare every frame it sends (NMT, SYNC, controlword and target torque) "
+        "with the recorded one: bit for bit, or per mapped object within --tol. The loop is "
+        "open. Needs a lockstep hilbench recording (its scenario gives the reference and "
+        "the duration).",
+        epilog=CONTROLLER_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("file", type=Path, help="the recording")
+    c.add_argument("--node", type=int, help="the node (default: the only drive)")
+    which = c.add_mutually_exclusive_group()
+    which.add_argument("--law", choices=catalog.LAWS + catalog.EXCITATIONS,
+                       help="a shipped law, built today (default: the recording's)")
+    which.add_argument("--controller", type=Path, help="a controller file (hilbench design)")
+    c.add_argument("--tol", action="append", default=[], metavar="OBJECT=VALUE",
+                   help="tolerance of a mapped object in its unit, e.g. 0x6071=1 (repeat)")
+    c.add_argument("--json", type=Path, metavar="FILE", help="write the comparison here")
+    c.set_defaults(func=_controller)
 
 
 def _read(path: Path, accept_truncated: bool) -> Trace:
@@ -290,3 +326,28 @@ def _update(golden: golden_module.Golden) -> int:
         golden_module.replace_with(golden, new)
     print(f"{golden.path} replaced ({golden.path.stat().st_size} bytes); replaying it:")
     return 0
+
+
+def _controller(args: argparse.Namespace) -> int:
+    try:
+        check_writable(args.json)
+        tolerances = parse_tolerances(args.tol)
+        spec = ControllerSpec.load(args.controller) if args.controller else None
+        trace = _read(args.file, False)
+        node = select_node(trace, args.node)
+        result = replay_controller(trace, node, args.law, spec, tolerances)
+    except (ConfigError, ValueError) as err:
+        return _fail(err, args.debug)
+    cmp = result.comparison
+    print(f"{args.file}: node {node}, law {result.law}, {result.inputs} drive frames in, "
+          f"{result.outputs_got} out (recorded {result.outputs_expected})")
+    for note in result.notes:
+        print(f"note: {note}")
+    print(cmp.report())
+    if args.json:
+        write_json(args.json, {"file": str(args.file), "node": node, "law": result.law,
+                               "inputs": result.inputs,
+                               "outputs_expected": result.outputs_expected,
+                               "outputs_got": result.outputs_got, "notes": result.notes,
+                               **cmp.to_json()})
+    return 0 if cmp.ok else 1
