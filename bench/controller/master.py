@@ -9,8 +9,23 @@ One cycle in lockstep (DESIGN "Time")::
     compute the torque for the next cycle
 
 so the torque computed from the samples of SYNC k acts over [k+1, k+2]: one
-cycle of compute delay, as on a real SYNC-driven drive. In real time, SYNC is
-paced on the wall clock and TPDOs that miss their cycle are counted as late.
+cycle of compute delay, as on a real SYNC-driven drive.
+
+In real time, SYNC k is sent at ``t0 + k Ts`` on the wall clock, and cycle k
+ends at the instant of SYNC k+1. A TPDO belongs to SYNC k when it arrives
+after SYNC k was sent and before that instant (matched by arrival: the drive
+answers each SYNC at once, and a frame of an earlier SYNC that is still on its
+way when SYNC k leaves is taken for SYNC k's, which costs at most that one
+sample's age). The newest of each wins. What arrives after its cycle is never
+used: TPDOs still queued when the next SYNC is due are dropped and counted
+(``stale_frames``). A cycle whose TPDOs did not all arrive in time is late
+(``late_cycles``). When it brought no encoder counts (TPDO1), the master holds
+its last command: the law is not stepped on an old sample and no RPDO is
+sent, so the drive keeps the torque it latched last and counts the cycle as a
+missing RPDO (CiA 301: synchronous RPDO data stays in force until new data
+comes). The RPDO leaves as soon as the law
+has computed it, the SYNC at its instant: an RPDO that misses the SYNC is the
+drive's to count.
 
 Which TPDOs a SYNC brings follows from their transmission types (CiA 301:
 type n = at every n-th SYNC), which the master reads from the EDS with the
@@ -238,6 +253,8 @@ class Master:
         self._arm_scale = 2.0 * math.pi * self.cfg.gear_ratio / self.cfg.arm_counts_per_rev
         self._cycle = 0
         self.late_cycles = 0
+        #: TPDOs dropped because they arrived after their cycle (real time).
+        self.stale_frames = 0
         self.statusword = 0
         self._motor = self._arm = 0
         self._torque_actual = 0
@@ -317,25 +334,61 @@ class Master:
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
 
     # -- cycles ------------------------------------------------------------
-    def _exchange(self, controlword: int, torque_per_mille: int, deadline: float | None) -> bool:
-        """One cycle on the bus; True if the TPDOs due at this SYNC arrived in time."""
+    def _exchange(self, controlword: int, torque_per_mille: int) -> None:
+        """One lockstep cycle: RPDO and SYNC, then wait for the TPDOs due at that SYNC.
+
+        Raises
+        ------
+        DriveTimeoutError
+            If they do not come within ``frame_timeout_s``.
+        """
         rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
         self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
         self._have = 0
         due = self.process_data.due(self._cycle)
         bus = self.bus
-        if deadline is None:
-            limit = time.monotonic() + self.cfg.frame_timeout_s
-            while self._have & due != due:
-                msg = bus.recv(timeout=self.cfg.frame_timeout_s)
-                if msg is None or time.monotonic() > limit:
-                    raise DriveTimeoutError(
-                        f"node {self.cfg.node_id}: no TPDOs for SYNC {self._cycle} within "
-                        f"{self.cfg.frame_timeout_s:g} s (drive stopped or died?)"
-                    )
+        limit = time.monotonic() + self.cfg.frame_timeout_s
+        while self._have & due != due:
+            msg = bus.recv(timeout=self.cfg.frame_timeout_s)
+            if msg is None or time.monotonic() > limit:
+                raise DriveTimeoutError(
+                    f"node {self.cfg.node_id}: no TPDOs for SYNC {self._cycle} within "
+                    f"{self.cfg.frame_timeout_s:g} s (drive stopped or died?)"
+                )
+            self._dispatch(msg)
+
+    def _drop_stale(self) -> None:
+        """Empty the receive queue before a SYNC: its TPDOs missed their cycle."""
+        stale = (self._tpdo1, self._tpdo2)
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            if msg.arbitration_id in stale:
+                self.stale_frames += 1
+                if self.log_frames:
+                    self.record.frames.append(
+                        (self._cycle, "rx", msg.arbitration_id, bytes(msg.data)))
+            else:
                 self._dispatch(msg)
-            return True
+
+    def _exchange_realtime(self, controlword: int, torque_per_mille: int | None,
+                           sync_at: float) -> bool:
+        """One real-time cycle: the RPDO now (none when ``torque_per_mille`` is
+        None: the command is held), SYNC at ``sync_at`` (perf_counter s), then the
+        TPDOs of that SYNC until the next one is due. True if they all came."""
+        if torque_per_mille is not None:
+            rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
+            self._send((self._rpdo1, rpdo, self._cycle))
+        while (now := time.perf_counter()) < sync_at:
+            # Sleep in short naps, spin the last 0.6 ms: sleep overshoots by ~0.1 ms.
+            time.sleep(min(sync_at - now, 0.0005) if sync_at - now > 0.0006 else 0)
+        self._drop_stale()
+        self._send((cob.SYNC_ID, b"", self._cycle + 1))
+        self._cycle += 1
+        self._have = 0
+        self._fresh = False
+        due = self.process_data.due(self._cycle)
+        deadline = sync_at + self.cfg.ts_s
+        bus = self.bus
         while self._have & due != due:
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
@@ -343,6 +396,9 @@ class Master:
             msg = bus.recv(timeout=remaining)
             if msg is not None:
                 self._dispatch(msg)
+        # A frame of the previous SYNC may have come first: take the newest queued.
+        while (msg := bus.recv(timeout=0)) is not None:
+            self._dispatch(msg)
         return True
 
     def run(self, duration_s: float) -> ControllerRecord:
@@ -358,25 +414,14 @@ class Master:
         cfg, rec = self.cfg, self.record
         self.boot_node()
         realtime = cfg.clock == Clock.REALTIME
-        t0 = time.perf_counter()
         tick = 0
-
-        def deadline() -> float | None:
-            if not realtime:
-                return None
-            # Sleep to this cycle's SYNC instant, then allow one cycle for the TPDOs.
-            target = t0 + tick * cfg.ts_s
-            while (now := time.perf_counter()) < target:
-                time.sleep(min(target - now, 0.0005) if target - now > 0.0006 else 0)
-            return target + cfg.ts_s
-
         controlword = cia402.CONTROLWORD_SHUTDOWN
         enable_cycles = cfg.enable_timeout_cycles * self.process_data.tpdo2_every
         for _ in range(enable_cycles):
             # The enable sequence waits for each SYNC's TPDOs, even in real time:
             # each step depends on the statusword the previous one produced, so
             # the controlword only moves on when a new statusword came.
-            self._exchange(controlword, 0, None)
+            self._exchange(controlword, 0)
             if not self._have & 2:
                 continue
             state = cia402.state_from_statusword(self.statusword)
@@ -396,7 +441,7 @@ class Master:
         self._fresh = True
         acc = ArmAccelerationEstimator(cfg.ts_s, cfg.gear_ratio, cfg.arm_counts_per_rev)
         acc.reset(self._arm)
-        tau_cmd = 0.0
+        torque = 0
         law, ref = self.law, self.reference
         controlword = cia402.CONTROLWORD_ENABLE_OPERATION
         loop_start = t0 = time.perf_counter()
@@ -404,16 +449,19 @@ class Master:
             t = k * cfg.ts_s
             # The samples of this SYNC pair with the reference at the same instant.
             r = ref(t)
-            if self._fresh:
+            held = not self._fresh
+            if not held:
                 # Backward difference over the cycles since the last sample
-                # (more than one when TPDOs were late in real time).
+                # (more than one after late cycles in real time).
                 dm = wrap_int32(self._motor - prev_motor)
                 prev_motor = self._motor
                 w_m = dm * self._motor_scale / (cfg.ts_s * (self._cycle - sample_cycle))
                 sample_cycle = self._cycle
                 self._fresh = False
-            tau_cmd = law.update(t, r, self._arm * self._arm_scale, w_m, acc.update(self._arm))
-            torque = nm_to_per_mille(tau_cmd)
+                tau_cmd = law.update(t, r, self._arm * self._arm_scale, w_m,
+                                     acc.update(self._arm))
+                torque = nm_to_per_mille(tau_cmd)
+            # else (real time, no counts for this SYNC): hold the last command.
             rec.time_s.append(t)
             rec.ref_deg.append(math.degrees(r / cfg.gear_ratio))
             rec.ref_ff_deg.append(math.degrees(law.r_arm / cfg.gear_ratio))
@@ -424,7 +472,12 @@ class Master:
             rec.tau_actual_nm.append(per_mille_to_nm(self._torque_actual))
             rec.statusword.append(self.statusword)
             tick += 1
-            on_time = self._exchange(controlword, torque, deadline())
+            if realtime:
+                on_time = self._exchange_realtime(
+                    controlword, None if held else torque, t0 + tick * cfg.ts_s)
+            else:
+                self._exchange(controlword, torque)
+                on_time = True
             rec.late.append(0 if on_time else 1)
             if not on_time:
                 self.late_cycles += 1
@@ -437,7 +490,10 @@ class Master:
                 )
         rec.loop_wall_s = time.perf_counter() - loop_start
         # Leave the drive safe: disable operation, and stop the node.
-        self._exchange(cia402.CONTROLWORD_SHUTDOWN, 0, None if not realtime else deadline())
+        if realtime:
+            self._exchange_realtime(cia402.CONTROLWORD_SHUTDOWN, 0, t0 + (tick + 1) * cfg.ts_s)
+        else:
+            self._exchange(cia402.CONTROLWORD_SHUTDOWN, 0)
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.STOP, cfg.node_id), self._cycle))
         return rec
 
