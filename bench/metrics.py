@@ -3,7 +3,8 @@
 A run is a valid measurement unless the loop ran away from the target
 (``diverged``), the torque sat at its limit for most of the run
 (``saturated_fraction`` above :data:`MAX_SATURATED_FRACTION`), too many cycles
-ran on late samples (``late_cycles``, real time, above :data:`MAX_LATE_FRACTION`)
+ran late (``late_cycles``, real time: without their samples, or without their
+command at the drive; above :data:`MAX_LATE_FRACTION` unless configured)
 or the samples are not finite: then its numbers describe the limit, not the controller, and
 ``hilbench run`` exits with 3. A run that never reaches the band or does not
 settle within its duration is a valid measurement of a slow loop and is only
@@ -21,9 +22,10 @@ import numpy as np
 BAND_DEG = 0.02
 #: Above this share of cycles with the torque at its limit a run measures the limit.
 MAX_SATURATED_FRACTION = 0.5
-#: Above this share of late cycles (real time: samples that missed their cycle) the
-#: loop ran on stale data and the run measures the host, not the controller.
-MAX_LATE_FRACTION = 0.05
+#: Above this share of late cycles (real time: samples that missed their cycle at
+#: the master, or commands that missed their SYNC at the drive) the loop ran on
+#: held data and the run measures the host, not the controller.
+MAX_LATE_FRACTION = 0.01
 #: A torque within this share of the limit counts as at the limit (the drive's
 #: per-mille quantization of 0x6071 puts a clamped command just below it).
 SATURATION_MARGIN = 1e-3
@@ -149,7 +151,8 @@ def move_metrics(
 
 def verdict(m: MoveMetrics, closed_loop: bool = True,
             max_saturated_fraction: float = MAX_SATURATED_FRACTION,
-            late_fraction: float = 0.0) -> dict[str, Any]:
+            late_fraction: float = 0.0,
+            max_late_fraction: float = MAX_LATE_FRACTION) -> dict[str, Any]:
     """Whether the run is a valid measurement, and why not.
 
     Returns ``{"valid": bool, "reasons": [code, ...], "notes": [code, ...],
@@ -157,7 +160,7 @@ def verdict(m: MoveMetrics, closed_loop: bool = True,
     (``diverged``, ``saturated_fraction``), ``notes`` do not (``never_reached_band``,
     ``not_settled``). An open-loop run (``closed_loop`` false: an identification
     chirp) is judged on saturation and lateness alone. ``late_fraction`` is the share
-    of cycles whose samples came late (``late_cycles``, above :data:`MAX_LATE_FRACTION`).
+    of cycles that ran late (``late_cycles``, above ``max_late_fraction``).
     """
     reasons: list[str] = []
     notes: list[str] = []
@@ -171,10 +174,10 @@ def verdict(m: MoveMetrics, closed_loop: bool = True,
         text["saturated_fraction"] = (f"torque at its limit in {100 * m.saturated_fraction:.1f} "
                                       f"% of the cycles (more than "
                                       f"{100 * max_saturated_fraction:.0f} %)")
-    if late_fraction > MAX_LATE_FRACTION:
+    if late_fraction > max_late_fraction:
         reasons.append("late_cycles")
-        text["late_cycles"] = (f"{100 * late_fraction:.1f} % of the cycles ran on late "
-                               f"samples (more than {100 * MAX_LATE_FRACTION:.0f} %)")
+        text["late_cycles"] = (f"{100 * late_fraction:.2f} % of the cycles ran late "
+                               f"(more than {100 * max_late_fraction:g} %; --max-late-pct)")
     if closed_loop and not m.reached_band:
         notes.append("never_reached_band")
         text["never_reached_band"] = (f"the arm never came within ±{BAND_DEG} deg of the "

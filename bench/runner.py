@@ -37,7 +37,7 @@ from bench.atomic import write_whole
 from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK, integer, number
 from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
-from bench.metrics import move_metrics, verdict
+from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
 from bench.telemetry.config import (
     PublishOptions,
@@ -509,8 +509,15 @@ def bus_load(ctrl: dict[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[s
 
 def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
             recording: RecorderOutcome | None = None,
-            allow_loss: bool = False) -> dict[str, Any]:
+            allow_loss: bool = False,
+            max_late_fraction: float = MAX_LATE_FRACTION) -> dict[str, Any]:
     """Turn the processes' records into metrics.json and run.png.
+
+    A cycle is late when the master got no samples for it (``late_cycles``) or
+    the drive no command before its SYNC (``missing_rpdo_cycles``); the larger
+    of the two, as a share of the cycles, above ``max_late_fraction`` makes the
+    verdict ``late_cycles`` (not valid). ``sync_period`` is the deviation of the
+    SYNC period from Ts as the drive saw it on arrival (real time).
 
     The recording itself was written live by the recorder; its per-stream counts
     and gaps (or why it failed) go into the metrics under ``telemetry``. Lost or
@@ -537,22 +544,28 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     beyond_true = float(np.max(arm_true_deg - ref[-1])) if m.overshoot_deg is not None else None
     stats = json.loads(str(drive["stats_json"]))
     load = bus_load(ctrl, bus, ts_s)
+    late = int(meta.get("late_cycles", 0))
+    missing = int(stats.get("rpdo_missed", 0))
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
         "bus": asdict(bus),
-        "verdict": verdict(m, closed_loop,
-                           late_fraction=int(meta.get("late_cycles", 0)) / max(1, n)),
+        "verdict": verdict(m, closed_loop, late_fraction=max(late, missing) / max(1, n),
+                           max_late_fraction=max_late_fraction),
         **m.to_dict(),
         "overshoot_true_deg": None if beyond_true is None else max(0.0, beyond_true),
         "peak_torque_applied_nm": float(np.max(np.abs(applied))),
         "cycles": n,
         "enable_cycle": enable,
-        "late_cycles": int(meta.get("late_cycles", 0)),
+        "late_cycles": late,
+        "stale_frames": int(meta.get("stale_frames", 0)),
+        "held_cycles": int(meta.get("held_cycles", 0)),
+        "max_late_fraction": max_late_fraction,
         "loop_wall_s": float(ctrl["loop_wall_s"]),
         "sim_per_wall": float(n * ts_s / float(ctrl["loop_wall_s"]) if ctrl["loop_wall_s"] else 0),
         "loop_timing": meta.get("loop_timing", {}),
         "drive_cpu": _drive_cpu(drive),
-        "missing_rpdo_cycles": int(stats.get("rpdo_missed", 0)),
+        "missing_rpdo_cycles": missing,
+        "sync_period": stats.get("sync_period", {}) if s.clock == "realtime" else {},
         "malformed_frames": int(sum(v for k, v in stats.items() if k.startswith("malformed"))),
         "emergencies": ctrl["emergencies"].tolist(),
         "bus_load": load,
@@ -622,7 +635,8 @@ def _telemetry_metrics(outcome: RecorderOutcome | None,
 
 
 def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
-        recording: RecordingPlan | None = None) -> RunResult:
+        recording: RecordingPlan | None = None,
+        max_late_fraction: float = MAX_LATE_FRACTION) -> RunResult:
     """Execute and collect one scenario. Starts (and stops) an embedded bus if needed.
 
     ``RunResult.error`` is set (exit code 1) when the recording failed; metrics.json
@@ -634,7 +648,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     with _bus_service(bus):
         outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
     metrics = collect(s, bus, out_dir, run_name, outcome,
-                      allow_loss=recording is not None and recording.allow_loss)
+                      allow_loss=recording is not None and recording.allow_loss,
+                      max_late_fraction=max_late_fraction)
     files = {k: str(out_dir / k) for k in ("metrics.json", "run.png")}
     if outcome.path is not None and outcome.path.exists():
         files["recording.mcap"] = str(outcome.path)
@@ -682,7 +697,9 @@ def summary(metrics: dict[str, Any]) -> str:
     sat = metrics.get("saturated_fraction")
     lines = [
         f"cycles {metrics['cycles']}, late {metrics['late_cycles']}, "
-        f"missing RPDO {metrics['missing_rpdo_cycles']}",
+        f"missing RPDO {metrics['missing_rpdo_cycles']}"
+        + (f", stale TPDOs dropped {metrics['stale_frames']}"
+           if metrics.get("stale_frames") else ""),
         f"{overshoot}, settling into ±0.02 deg: {settling}",
         f"IAE {metrics['iae_deg_s'] * 1000:.2f} mdeg·s, peak torque "
         f"{metrics['peak_torque_nm']:.3f} Nm"
@@ -699,6 +716,11 @@ def summary(metrics: dict[str, Any]) -> str:
             rate = f"CAN FD {rate}, data {load['data_bitrate'] // 1000} kbit/s"
         lines.append(f"bus load {load['mean_pct']:.1f} % mean, {load['max_pct']:.1f} % max on "
                      f"{rate}")
+    sync = metrics.get("sync_period") or {}
+    if sync.get("count"):
+        lines.append(f"SYNC period off Ts by {sync['p50_us']:.0f} us p50, "
+                     f"{sync['p99_us']:.0f} us p99, {sync['max_us']:.0f} us max "
+                     f"(at the drive, {sync['count']} periods)")
     lines += metrics.get("warnings", [])
     return "\n".join(lines)
 

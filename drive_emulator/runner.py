@@ -18,6 +18,8 @@ import numpy as np
 
 from bench.atomic import write_whole
 from drive_emulator.node import DriveNode, NodeClock
+from protocols import cob
+from protocols.cia402 import State
 from protocols.errors import BusError
 
 if TYPE_CHECKING:
@@ -80,6 +82,9 @@ def serve(
     realtime = node.clock is NodeClock.REALTIME
     clock = time.monotonic
     now: float | None = clock() if realtime else None
+    # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
+    # run really got, seen from the drive, whatever paced it.
+    sync_arrivals: list[float] = []
     timeout, nap = 0.5, 0.0
     try:
         for cob_id, data in node.boot(now):
@@ -106,6 +111,8 @@ def serve(
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 node.stats["ignored_frames"] += 1
                 continue
+            if msg.arbitration_id == cob.SYNC_ID and node.drive.state == State.OPERATION_ENABLED:
+                sync_arrivals.append(clock())
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
                                    clock() if realtime else None)
             if len(frames) > 1 and send_batch is not None:
@@ -130,7 +137,8 @@ def serve(
                "process_cpu_s": time.process_time() - cpu0[1]}
         if record_path is not None and node.record is not None:
             try:
-                save_record(record_path, node, cpu)
+                save_record(record_path, node, cpu,
+                            sync_period(sync_arrivals, node.axis.config.ts_s))
             except OSError as err:
                 log.error("cannot write the drive's record %s: %s", record_path,
                           err.strerror or err)
@@ -157,12 +165,30 @@ def _wait(deadline: float | None, now: float) -> tuple[float, float]:
     return 0.0, max(0.0, min(_NAP_S, left))
 
 
-def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None) -> None:
-    """Write the node's cycle record, counters and the serve loop's CPU time (s)
-    (numpy .npz, written atomically)."""
+def sync_period(arrivals_s: list[float], ts_s: float) -> dict[str, float | int]:
+    """How far the SYNC periods seen on arrival strayed from ``ts_s``.
+
+    The first period is left out: it follows the enable sequence, which a
+    real-time master runs unpaced. Returns ``count`` (periods) and the median,
+    99th percentile and maximum of ``|period - ts_s|`` in us (0 without periods).
+    """
+    periods = np.diff(np.asarray(arrivals_s, dtype=float))[1:]
+    if not len(periods):
+        return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "max_us": 0.0}
+    dev_us = np.abs(periods - ts_s) * 1e6
+    return {"count": len(periods), "p50_us": float(np.percentile(dev_us, 50)),
+            "p99_us": float(np.percentile(dev_us, 99)), "max_us": float(dev_us.max())}
+
+
+def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None,
+                sync: dict[str, float | int] | None = None) -> None:
+    """Write the node's cycle record, counters, the serve loop's CPU time (s)
+    and the SYNC period deviation (:func:`sync_period`) (numpy .npz, written
+    atomically)."""
     assert node.record is not None
     arrays = {k: np.asarray(v) for k, v in asdict(node.record).items()}
-    # The CPU times go with the counters: both differ from run to run.
-    arrays["stats_json"] = np.asarray(json.dumps({**node.stats, "serve_cpu": cpu or {}}))
+    # The CPU times and SYNC timing go with the counters: all differ from run to run.
+    arrays["stats_json"] = np.asarray(json.dumps(
+        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}}))
     # A full disk must not leave a 0-byte temporary file that looks like a record.
     write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]

@@ -44,11 +44,14 @@ def test_controller_without_a_drive_fails_cleanly(tmp_path: Path) -> None:
 def test_realtime_run_completes_and_counts_late_cycles(tmp_path: Path) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "bench.cli", "run", "--clock", "realtime", "--duration", "0.25",
-         "--out", str(tmp_path / "rt")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+         "--max-late-pct", "2.5", "--out", str(tmp_path / "rt")], cwd=ROOT,
+        capture_output=True, text=True, timeout=120)
     m = json.loads((tmp_path / "rt" / "metrics.json").read_text())
+    assert m["max_late_fraction"] == 0.025
     # On a busy machine real time may fall behind: then the run says it is not valid.
-    if m["late_cycles"] > 0.05 * m["cycles"]:
+    if max(m["late_cycles"], m["missing_rpdo_cycles"]) > 0.025 * m["cycles"]:
         assert proc.returncode == 3 and "late_cycles" in m["verdict"]["reasons"], proc.stdout
+        assert "NOT VALID (exit code 3)" in proc.stdout and "--max-late-pct" in proc.stdout
     else:
         assert proc.returncode == 0, proc.stdout + proc.stderr
     assert m["cycles"] == 1000

@@ -20,6 +20,7 @@ from bench.commands._args import (
 )
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
+from bench.metrics import MAX_LATE_FRACTION
 from bench.runner import (
     RunError,
     Scenario,
@@ -45,8 +46,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "argument, the controller file and the output directory are checked before any "
         "process starts. The result is judged from the drive's side: a run that diverges, "
         "holds the torque at its limit for most of the run or (real time) runs more than "
-        "5 %% of its cycles on late samples is not a valid result "
-        "(metrics.json 'verdict'); one that merely does not settle within the run is.",
+        "--max-late-pct of its cycles late (the master had no samples of that SYNC, or the "
+        "drive no command before it) is not a valid result (metrics.json 'verdict', exit "
+        "code 3); one that merely does not settle within the run is.",
         epilog=EXIT_CODES_HELP,
     )
     add_bus_arguments(p)
@@ -62,6 +64,12 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--out", type=Path,
                    help="output directory (default: runs/<time>-<law>-<load>kg)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of a summary")
+    p.add_argument("--max-late-pct", type=number(ge=0, le=100, unit=" %"),
+                   default=100 * MAX_LATE_FRACTION,
+                   help="real time: the share of late cycles (no samples at the master, "
+                   "or no command at the drive before its SYNC) above which the run is "
+                   "not valid, exit code 3; 100 keeps going whatever the lateness "
+                   "(default: %(default)g)")
     add_recording_arguments(p)
     p.set_defaults(func=_run)
 
@@ -130,7 +138,8 @@ def _run(args: argparse.Namespace) -> int:
     if plan.path is not None and inside:
         writable_file(plan.path, "recording")
     try:
-        result = run(scenario, bus, out, recording=plan)
+        result = run(scenario, bus, out, recording=plan,
+                     max_late_fraction=args.max_late_pct / 100.0)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")

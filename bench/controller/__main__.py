@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.record:
             meta = {"controller": spec.to_dict(), "law": args.law if not args.controller
                     else str(args.controller), "late_cycles": master.late_cycles,
-                    "stale_frames": master.stale_frames,
+                    "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
                     "reference": {"kind": "quintic S-curve", "amplitude_deg": ref.amplitude_deg,
                                   "start_s": ref.start_s, "duration_s": ref.duration_s},
                     "exit_code": code, "loop_timing": timer.summary(),

@@ -255,6 +255,8 @@ class Master:
         self.late_cycles = 0
         #: TPDOs dropped because they arrived after their cycle (real time).
         self.stale_frames = 0
+        #: Cycles without encoder counts, in which the command was held (real time).
+        self.held_cycles = 0
         self.statusword = 0
         self._motor = self._arm = 0
         self._torque_actual = 0
@@ -461,7 +463,9 @@ class Master:
                 tau_cmd = law.update(t, r, self._arm * self._arm_scale, w_m,
                                      acc.update(self._arm))
                 torque = nm_to_per_mille(tau_cmd)
-            # else (real time, no counts for this SYNC): hold the last command.
+            else:
+                # Real time, no counts for this SYNC: hold the last command.
+                self.held_cycles += 1
             rec.time_s.append(t)
             rec.ref_deg.append(math.degrees(r / cfg.gear_ratio))
             rec.ref_ff_deg.append(math.degrees(law.r_arm / cfg.gear_ratio))
