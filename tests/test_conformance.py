@@ -171,9 +171,9 @@ def test_a_type_n_tpdo_with_stale_values_fails_the_sampling_check(
     result = run_suite(bus, NODE, only=["sync.tpdo_sampled_at_sync"])
     (case,) = result.cases
     assert not case.result.passed
-    # The first transmission has nothing older to send; the second carries the
-    # state of the first step, not the new one.
-    assert "TPDO2 after the state changed carries READY_TO_SWITCH_ON" in case.result.reason
+    # The state changes right before the SYNC the TPDO answers: a TPDO with the
+    # values of its previous period still carries the old state.
+    assert "TPDO2 after the state changed carries SWITCH_ON_DISABLED" in case.result.reason
 
 
 def test_the_suite_measures_against_the_eds_it_is_given(

@@ -179,10 +179,11 @@ class StallingDrive:
 
 
 def test_after_a_stall_the_master_acts_on_current_samples_again(channel: str) -> None:
-    from bench.config import timing_slack
     from bench.controller.master import Clock
 
-    ts_s = 0.02 * timing_slack()
+    # Long enough for scheduling jitter, and not scaled by the slack: the law's 15 Hz
+    # low-pass needs a sampling rate above 30 Hz.
+    ts_s = 0.025
     # After SYNC 13 the drive is busy for 2.5 cycles: SYNCs 13 and 14 get no
     # answer in their cycle, and 13, 14, 15 come together half-way through 15's.
     # After SYNC 22, 1.5 cycles: 22 is late, 22 and 23 come in 23's cycle.

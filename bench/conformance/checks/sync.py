@@ -79,9 +79,10 @@ def tpdo_sampled(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         t.drain()
         for cw, wanted in ((CONTROLWORD_SHUTDOWN, State.READY_TO_SWITCH_ON),
                            (CONTROLWORD_DISABLE_VOLTAGE, State.SWITCH_ON_DISABLED)):
-            t.controlword(cw)  # by SDO: in force before the next SYNC
-            t.drain(0.0)
-            # Type n: the TPDO answers one of the next n SYNCs, with that SYNC's values.
+            # Type n: the TPDO answers every n-th SYNC. Find the phase (SYNC until it
+            # answers), send the n - 1 SYNCs it does not answer, then change the state
+            # right before the SYNC it answers: only a TPDO sampled at that very SYNC
+            # carries the new state (one sampled a SYNC earlier still has the old one).
             rx = None
             for _ in range(every):
                 t.sync()
@@ -89,6 +90,14 @@ def tpdo_sampled(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
                 if rx is not None:
                     break
             expect(rx is not None, f"no TPDO{n} (type {every}) in {every} SYNCs")
+            for _ in range(every - 1):
+                t.sync()
+                t.drain()
+            t.controlword(cw)  # by SDO: in force before the next SYNC
+            t.drain(0.0)
+            t.sync()
+            rx = t.wait_for(lambda r: r.cob_id == tpdo, _RESPONSE_S)
+            expect(rx is not None, f"no TPDO{n} at its {every}-th SYNC (type {every})")
             assert rx is not None
             word = tpdo_value(eds, n, rx.data, 0x6041)
             assert word is not None
