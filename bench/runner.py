@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -39,6 +39,7 @@ from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
+from bench.records import Record, load_record
 from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
@@ -49,6 +50,10 @@ from bench.telemetry.config import (
 )
 from drive_emulator.axis import PEAK_TORQUE_NM
 from protocols.errors import ConfigError, HilBenchError, PeerLostError
+
+#: The processes' per-cycle records in a run's directory (see :mod:`bench.records`).
+DRIVE_RECORD = "drive.rec"
+CONTROLLER_RECORD = "controller.rec"
 
 
 @dataclass(frozen=True)
@@ -423,10 +428,11 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
                                   plan.net.zenoh_config)
             telemetry = [*net.to_args(), *PublishOptions(
                 run_name, plan.batch_cycles, plan.queue_batches, wait_s).to_args()]
-        drive = tees["drive"].start(_drive_args(s, bus, out_dir / "drive.npz", telemetry), env)
+        drive = tees["drive"].start(_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
+                                    env)
         procs.append(drive)
         ctrl = tees["controller"].start(
-            _controller_args(s, bus, out_dir / "controller.npz", telemetry), env)
+            _controller_args(s, bus, out_dir / CONTROLLER_RECORD, telemetry), env)
         procs.append(ctrl)
         try:
             _wait_for(drive, ctrl, tees, timeout)
@@ -465,32 +471,59 @@ def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
                        f"{tees['drive'].reason()}")
 
 
-def _load_npz(path: Path, who: str) -> dict[str, np.ndarray]:
-    if not path.exists():
-        raise PeerLostError(f"{who} wrote no record ({path})")
-    with np.load(path) as data:
-        return {k: data[k] for k in data.files}
+def _load_record(path: Path, who: str) -> Record:
+    try:
+        return load_record(path)
+    except FileNotFoundError as err:
+        raise PeerLostError(f"{who} wrote no record ({path})") from err
 
 
-def bus_load(ctrl: dict[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[str, Any]:
+#: Frames handled at once by :func:`bus_load` (bounds its memory on long runs).
+_LOAD_CHUNK = 1 << 18
+
+
+def bus_load(ctrl: Mapping[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[str, Any]:
     """Bus load per cycle from the frames the master saw and sent.
 
     Every frame on the bus passes the master (it receives all others' and logs
     its own), so its log gives each cycle's frames; their wire time comes from
-    the embedded bus's frame model (bit stuffing included).
+    the embedded bus's frame model (bit stuffing included), computed once per
+    distinct frame of each chunk of the log.
     """
     from bench.embedded_bus.wire import frame_bits
 
     cycles = ctrl["frame_cycle"]
     if len(cycles) == 0:
         return {"cycles": 0}
-    seconds = np.array([
-        frame_bits(int(i), bytes(d[:n]), fd=bus.fd, brs=bus.fd).duration_s(
-            bus.bitrate, bus.data_bitrate)
-        for i, d, n in zip(ctrl["frame_id"], ctrl["frame_data"], ctrl["frame_len"], strict=True)
-    ])
-    n_cycles = int(cycles.max()) + 1
-    per_cycle_s = np.bincount(cycles, weights=seconds, minlength=n_cycles)
+    n_cycles = int(np.max(cycles)) + 1
+    per_cycle_s = np.zeros(n_cycles)
+    frames_per_cycle = np.zeros(n_cycles, dtype=np.int64)
+    cache: dict[bytes, float] = {}
+    for lo in range(0, len(cycles), _LOAD_CHUNK):
+        hi = lo + _LOAD_CHUNK
+        c = np.asarray(cycles[lo:hi])
+        key = np.concatenate([np.asarray(ctrl["frame_id"][lo:hi], dtype="<i8").view(np.uint8)
+                              .reshape(-1, 8),
+                              np.asarray(ctrl["frame_len"][lo:hi], dtype="<i8").view(np.uint8)
+                              .reshape(-1, 8),
+                              np.asarray(ctrl["frame_data"][lo:hi], dtype=np.uint8)], axis=1)
+        rows = np.ascontiguousarray(key).view(np.dtype((np.void, key.shape[1]))).ravel()
+        uniq, inverse = np.unique(rows, return_inverse=True)
+        seconds = np.empty(len(uniq))
+        for i, u in enumerate(uniq):
+            raw = u.tobytes()
+            hit = cache.get(raw)
+            if hit is None:
+                cob_id = int.from_bytes(raw[:8], "little")
+                n = int.from_bytes(raw[8:16], "little")
+                hit = cache[raw] = frame_bits(cob_id, raw[16:16 + n], fd=bus.fd,
+                                              brs=bus.fd).duration_s(bus.bitrate,
+                                                                     bus.data_bitrate)
+            seconds[i] = hit
+        if len(cache) > 1 << 16:
+            cache.clear()
+        per_cycle_s += np.bincount(c, weights=seconds[inverse.ravel()], minlength=n_cycles)
+        frames_per_cycle += np.bincount(c, minlength=n_cycles)
     load = per_cycle_s / ts_s
     first = int(ctrl["enable_cycle"]) if "enable_cycle" in ctrl else 0
     steady = load[max(first, 1):]
@@ -502,7 +535,7 @@ def bus_load(ctrl: dict[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[s
         "max_pct": float(100 * steady.max()) if len(steady) else 0.0,
         "overloaded_cycles": int(np.count_nonzero(steady > 1.0)),
         "cycles_counted": len(steady),
-        "frames_per_cycle": float(np.bincount(cycles)[max(first, 1):].mean()) if len(steady)
+        "frames_per_cycle": float(frames_per_cycle[max(first, 1):].mean()) if len(steady)
         else 0.0,
     }
 
@@ -524,8 +557,8 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     refused samples make the verdict ``telemetry_incomplete`` (not valid) unless
     ``allow_loss``, which turns it into a note.
     """
-    drive = _load_npz(out_dir / "drive.npz", "drive emulator")
-    ctrl = _load_npz(out_dir / "controller.npz", "controller")
+    drive = _load_record(out_dir / DRIVE_RECORD, "drive emulator")
+    ctrl = _load_record(out_dir / CONTROLLER_RECORD, "controller")
     meta = json.loads(str(ctrl["meta_json"]))
     ts_s = s.ts_us * 1e-6
     enable = int(ctrl["enable_cycle"])
@@ -609,7 +642,7 @@ def _judge_telemetry(v: dict[str, Any], telemetry: dict[str, Any], allow_loss: b
     v["valid"] = not v["reasons"]
 
 
-def _drive_cpu(drive: dict[str, np.ndarray]) -> dict[str, float]:
+def _drive_cpu(drive: Mapping[str, np.ndarray]) -> dict[str, float]:
     """CPU per SYNC (us) of the drive's serve loop thread and of its whole process."""
     cpu = json.loads(str(drive["stats_json"])).get("serve_cpu", {})
     n = len(drive["time_s"])

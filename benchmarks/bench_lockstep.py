@@ -32,13 +32,13 @@ import time
 from pathlib import Path
 
 import can
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.config import BusConfig  # noqa: E402
 from bench.embedded_bus import BrokerConfig, BrokerProcess  # noqa: E402
+from bench.records import load_record  # noqa: E402
 from bench.runner import RecordingPlan, Scenario, execute  # noqa: E402
 
 TS_S = 250e-6
@@ -100,7 +100,7 @@ def bench_cycles_per_s(channel: str, cycles: int, workdir: Path, telemetry: bool
     out = workdir / f"run-{time.monotonic_ns()}"
     execute(Scenario(duration_s=cycles * TS_S), bus, out,
             recording=RecordingPlan(telemetry=telemetry, recorder=telemetry))
-    with np.load(out / "controller.npz") as ctrl:
+    with load_record(out / "controller.rec") as ctrl:
         return float(len(ctrl["time_s"]) / float(ctrl["loop_wall_s"]))
 
 

@@ -60,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
     p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
-    p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz) on exit")
+    p.add_argument("--record", type=Path,
+                   help="write the per-cycle record into this directory as the run goes "
+                   "(see bench.records)")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")

@@ -8,16 +8,16 @@ import os
 import signal
 import threading
 import time
-from dataclasses import asdict
+from dataclasses import fields
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
 
-from bench.atomic import write_whole
-from drive_emulator.node import DriveNode, NodeClock
+from bench.records import SPILL_ROWS, RecordError, RecordWriter, take
+from drive_emulator.node import CycleRecord, DriveNode, NodeClock
 from protocols import cob
 from protocols.cia402 import State
 from protocols.errors import BusError
@@ -49,7 +49,11 @@ def serve(
 
     Returns the process exit code: 0 after a requested stop, 3 if the parent
     process went away, 4 if the bus failed, 5 if the record could not be
-    written (the reason is logged with the file's name; no partial file is left).
+    written (the reason is logged with the file's name; no partial record is left).
+
+    With ``record_path`` the node's cycle record goes to that record directory
+    (:mod:`bench.records`) every :data:`~bench.records.SPILL_ROWS` SYNCs as the
+    run goes, so memory stays flat; the exit writes only the last rows.
 
     With ``telemetry`` the node's cycle record is published as
     ``drive<id>/state`` (:func:`bench.telemetry.sources.drive_tap`): a length
@@ -84,8 +88,26 @@ def serve(
     now: float | None = clock() if realtime else None
     # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
     # run really got, seen from the drive, whatever paced it.
-    sync_arrivals: list[float] = []
+    sync = SyncPeriods(node.axis.config.ts_s)
     timeout, nap = 0.5, 0.0
+    writer: RecordWriter | None = None
+    spill = None
+    if record_path is not None and node.record is not None:
+        try:
+            writer = RecordWriter(record_path)
+        except RecordError as err:
+            log.error("cannot write the drive's record: %s", err)
+            bus.shutdown()
+            if telemetry is not None:
+                telemetry.close(timeout_s=5.0)
+            return 5
+        columns = _columns(node.record)
+        release = tap.release if tap is not None else None
+        time_s = node.record.time_s
+
+        def spill() -> None:
+            assert writer is not None
+            take(writer, columns, release)
     try:
         for cob_id, data in node.boot(now):
             send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
@@ -112,7 +134,7 @@ def serve(
                 node.stats["ignored_frames"] += 1
                 continue
             if msg.arbitration_id == cob.SYNC_ID and node.drive.state == State.OPERATION_ENABLED:
-                sync_arrivals.append(clock())
+                sync.arrival(clock())
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
                                    clock() if realtime else None)
             if len(frames) > 1 and send_batch is not None:
@@ -124,8 +146,14 @@ def serve(
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             if tap is not None:
                 tap.poll()
+            if spill is not None and len(time_s) >= SPILL_ROWS:
+                spill()
     except StopRequested as why:
         log.info("stop requested (%s)", why)
+    except RecordError as err:
+        log.error("cannot write the drive's record: %s", err)
+        code = 5
+        writer = None
     except (can.CanError, BusError, OSError) as err:
         log.error("bus failed: %s", err)
         code = 4
@@ -135,17 +163,15 @@ def serve(
             signal.signal(signal.SIGINT, signal.SIG_DFL)
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
-        if record_path is not None and node.record is not None:
-            try:
-                save_record(record_path, node, cpu,
-                            sync_period(sync_arrivals, node.axis.config.ts_s))
-            except OSError as err:
-                log.error("cannot write the drive's record %s: %s", record_path,
-                          err.strerror or err)
-                code = code or 5
         bus.shutdown()
         if telemetry is not None:
             telemetry.close(timeout_s=5.0)
+        if writer is not None:
+            try:
+                save_record(writer, node, cpu, sync.summary())
+            except RecordError as err:
+                log.error("cannot write the drive's record: %s", err)
+                code = code or 5
     return code
 
 
@@ -180,15 +206,69 @@ def sync_period(arrivals_s: list[float], ts_s: float) -> dict[str, float | int]:
             "p99_us": float(np.percentile(dev_us, 99)), "max_us": float(dev_us.max())}
 
 
-def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None,
+class SyncPeriods:
+    """The SYNC period deviation of :func:`sync_period`, accumulated as SYNCs arrive
+    (constant memory: a histogram of 0.1 us bins up to 100 ms, the maximum exact)."""
+
+    _BIN_US = 0.1
+    _BINS = 1_000_000
+
+    def __init__(self, ts_s: float) -> None:
+        self.ts_s = ts_s
+        self._last: float | None = None
+        self._seen = 0
+        self._counts = np.zeros(self._BINS + 1, dtype=np.int64)
+        self._max_us = 0.0
+        self._pending: list[float] = []
+
+    def arrival(self, t_s: float) -> None:
+        """A SYNC arrived at ``t_s`` (monotonic s)."""
+        last, self._last = self._last, t_s
+        if last is None:
+            return
+        self._seen += 1
+        if self._seen == 1:
+            return  # the first period follows the enable sequence
+        self._pending.append(abs(t_s - last - self.ts_s) * 1e6)
+        if len(self._pending) >= 4096:
+            self._fold()
+
+    def _fold(self) -> None:
+        dev = np.asarray(self._pending)
+        self._pending.clear()
+        if len(dev):
+            self._max_us = max(self._max_us, float(dev.max()))
+            idx = np.minimum((dev / self._BIN_US).astype(np.int64), self._BINS)
+            self._counts += np.bincount(idx, minlength=self._BINS + 1)
+
+    def summary(self) -> dict[str, float | int]:
+        """``count``, ``p50_us``, ``p99_us``, ``max_us`` (0 without periods)."""
+        self._fold()
+        n = int(self._counts.sum())
+        if not n:
+            return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "max_us": 0.0}
+        cum = np.cumsum(self._counts)
+
+        def pct(q: float) -> float:
+            k = int(np.searchsorted(cum, q / 100.0 * (n - 1) + 1))
+            return min(self._max_us, (k + 0.5) * self._BIN_US)
+
+        return {"count": n, "p50_us": pct(50), "p99_us": pct(99), "max_us": self._max_us}
+
+
+def _columns(record: CycleRecord) -> dict[str, list[Any]]:
+    return {f.name: getattr(record, f.name) for f in fields(record)}
+
+
+def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | None = None,
                 sync: dict[str, float | int] | None = None) -> None:
-    """Write the node's cycle record, counters, the serve loop's CPU time (s)
-    and the SYNC period deviation (:func:`sync_period`) (numpy .npz, written
-    atomically)."""
+    """Write the rest of the node's cycle record, its counters, the serve loop's CPU
+    time (s) and the SYNC period deviation (:func:`sync_period`), and close the
+    record (a directory of :mod:`bench.records`)."""
     assert node.record is not None
-    arrays = {k: np.asarray(v) for k, v in asdict(node.record).items()}
+    take(writer, _columns(node.record))
     # The CPU times and SYNC timing go with the counters: all differ from run to run.
-    arrays["stats_json"] = np.asarray(json.dumps(
-        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}}))
-    # A full disk must not leave a 0-byte temporary file that looks like a record.
-    write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
+    empty = {f.name: (np.float64 if "float" in str(f.type) else np.int64, ())
+             for f in fields(node.record)}
+    writer.close({"stats_json": json.dumps(
+        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}})}, empty)

@@ -9,10 +9,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
 from bench.embedded_bus import BrokerConfig, BrokerProcess
+from bench.records import load_record
 from protocols import cia402, emcy, pdo
 from protocols.cia402 import State
 
@@ -24,7 +24,7 @@ class Drive:
 
     def __init__(self, tmp_path: Path) -> None:
         self.channel = "drvtest"
-        self.record = tmp_path / "drive.npz"
+        self.record = tmp_path / "drive.rec"
         self.broker = BrokerProcess(BrokerConfig(channel=self.channel, runtime_dir=str(tmp_path)))
         self.broker.start()
         # A classic CAN client, so the drive is told classic CAN too (its default is FD).
@@ -128,6 +128,6 @@ def test_drive_writes_its_record_on_sigterm(drive: Drive) -> None:
     for _ in range(5):
         sync(drive.bus)
     assert drive.stop() == 0
-    with np.load(drive.record) as data:
+    with load_record(drive.record) as data:
         assert len(data["time_s"]) == 5
         assert data["time_s"][-1] == pytest.approx(5 * 250e-6)

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from bench.recording import read_columns, read_metadata, read_series
+from bench.records import load_record
 from bench.telemetry.config import PublishOptions, TelemetryConfig
 from bench.telemetry.publisher import ColumnTap, Publisher
 
@@ -77,7 +78,7 @@ def recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Pat
 
 
 def npz(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path) as data:
+    with load_record(path) as data:
         return {k: data[k] for k in data.files}
 
 
@@ -85,7 +86,7 @@ def test_a_lockstep_run_is_recorded_with_zero_loss(recorded_run: tuple[Path, dic
     d, m = recorded_run
     tel = m["telemetry"]
     assert tel["error"] is None and tel["lost_samples"] == 0 and tel["gaps"] == 0
-    drive, ctrl = npz(d / "drive.npz"), npz(d / "controller.npz")
+    drive, ctrl = npz(d / "drive.rec"), npz(d / "controller.rec")
     expected = {"drive1/state": len(drive["time_s"]), "controller/state": m["cycles"],
                 "bus/frames": len(ctrl["frame_id"]),
                 "bus/load": int(ctrl["frame_cycle"].max()) + 1}
@@ -101,7 +102,7 @@ def test_a_lockstep_run_is_recorded_with_zero_loss(recorded_run: tuple[Path, dic
 
 def test_the_recording_equals_what_was_published(recorded_run: tuple[Path, dict]) -> None:
     d, _ = recorded_run
-    drive, ctrl = npz(d / "drive.npz"), npz(d / "controller.npz")
+    drive, ctrl = npz(d / "drive.rec"), npz(d / "controller.rec")
     # 1. The mcap reader with the ROS 2 CDR decoder Foxglove's format is defined by;
     #    none of the writer's code is involved.
     got: dict[str, list[Any]] = {}

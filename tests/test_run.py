@@ -16,6 +16,7 @@ import pytest
 
 from bench.identify import frequency_response, modes
 from bench.recording import read_series
+from bench.records import load_record
 from drive_emulator.plant import Load, arm_params
 from tests.test_plant import table2_modes
 
@@ -108,7 +109,7 @@ def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
     for i in range(2):
         d = tmp_path / f"r{i}"
         run_ok(d, "--load", "12.5", "--duration", "0.3")
-        with np.load(d / "drive.npz") as drive, np.load(d / "controller.npz") as ctrl:
+        with load_record(d / "drive.rec") as drive, load_record(d / "controller.rec") as ctrl:
             arrays.append({**{f"drive.{k}": drive[k] for k in drive.files if k != "stats_json"},
                            **{f"ctrl.{k}": ctrl[k] for k in ctrl.files
                               if k not in ("meta_json", "loop_wall_s")}})
@@ -127,7 +128,7 @@ def test_modes_through_the_whole_loop_match_table2(load: Load, tmp_path: Path) -
     # the controller received.
     d = tmp_path / "chirp"
     run_ok(d, "--law", "chirp", "--load", str(load.kg), "--duration", "2.0")
-    with np.load(d / "controller.npz") as ctrl:
+    with load_record(d / "controller.rec") as ctrl:
         # The torque command of cycle k acts one cycle (SYNC latch) + L later; a
         # delay is only phase, so magnitudes stay as they are.
         tau = ctrl["tau_cmd_nm"][:-2]

@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 from bench import cli
+from bench.records import load_record
 from protocols import cia402
 from protocols.cia402 import State
 from tests.vcan_support import needs_socketcan
@@ -214,7 +215,7 @@ class Run:
 def hilbench_run(out: Path, *bus: str) -> Run:
     proc = hilbench("run", *bus, "--duration", str(DURATION_S), "--out", str(out))
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    with np.load(out / "drive.npz") as drive, np.load(out / "controller.npz") as ctrl:
+    with load_record(out / "drive.rec") as drive, load_record(out / "controller.rec") as ctrl:
         return Run(out, json.loads((out / "metrics.json").read_text()),
                    {k: drive[k] for k in drive.files}, {k: ctrl[k] for k in ctrl.files})
 

@@ -12,13 +12,12 @@ import json
 import logging
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import can
 import numpy as np
 
-from bench.atomic import write_whole
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.laws import CascadeLaw, ChirpExcitation, ControllerSpec, Law
@@ -31,6 +30,7 @@ from bench.controller.master import (
 )
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
+from bench.records import SPILL_ROWS, RecordError, RecordWriter, take
 from bench.reference import SCurve
 from bench.telemetry.config import (
     add_publish_arguments,
@@ -64,7 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cycle time in microseconds")
     p.add_argument("--eds", type=Path,
                    help="the drive's EDS, for its process data layout (default: the emulator's)")
-    p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
+    p.add_argument("--record", type=Path,
+                   help="write the per-cycle record into this directory as the run goes "
+                   "(see bench.records)")
     p.add_argument("--boot-timeout", type=number(gt=0, unit=" s"), default=20.0,
                    help="seconds to wait for the drive's boot-up (default: %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -74,67 +76,134 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class CycleTimer:
-    """Wall time between consecutive control cycles, for the loop's timing figures."""
+    """Wall time between consecutive control cycles, for the loop's timing figures.
+
+    Constant memory however long the run: intervals go into a histogram of 1 us
+    bins up to 1 s (the mean and the maximum are exact).
+    """
+
+    _BINS = 1_000_000
 
     def __init__(self) -> None:
         self._last: float | None = None
         self._cpu0 = (0.0, 0.0)
-        self.intervals_s: list[float] = []
+        self._pending: list[float] = []
+        self._counts = np.zeros(self._BINS + 1, dtype=np.int64)
+        self._n = 0
+        self._sum_us = 0.0
+        self._max_us = 0.0
 
     def on_cycle(self, cycle: int) -> None:
         """Per-cycle hook (``Master.on_cycle``)."""
         now = time.perf_counter()
         if self._last is not None:
-            self.intervals_s.append(now - self._last)
+            self._pending.append(now - self._last)
+            if len(self._pending) >= 4096:
+                self._fold()
         else:
             self._cpu0 = (time.thread_time(), time.process_time())
         self._last = now
 
+    def _fold(self) -> None:
+        x = np.asarray(self._pending) * 1e6
+        self._pending.clear()
+        if len(x):
+            self._n += len(x)
+            self._sum_us += float(x.sum())
+            self._max_us = max(self._max_us, float(x.max()))
+            self._counts += np.bincount(np.minimum(x.astype(np.int64), self._BINS),
+                                        minlength=self._BINS + 1)
+
     def summary(self) -> dict[str, float]:
         """Interval mean, median, 99th percentile and maximum (us); CPU per cycle (us) of
         the loop's thread and of the whole process (publisher thread included)."""
-        if not self.intervals_s:
+        self._fold()
+        n = self._n
+        if not n:
             return {}
-        x = np.asarray(self.intervals_s) * 1e6
-        n = len(x)
-        return {"cycles": n, "mean_us": float(x.mean()),
-                "p50_us": float(np.percentile(x, 50)), "p99_us": float(np.percentile(x, 99)),
-                "max_us": float(x.max()),
+        cum = np.cumsum(self._counts)
+
+        def pct(q: float) -> float:
+            k = int(np.searchsorted(cum, q / 100.0 * (n - 1) + 1))
+            return min(self._max_us, k + 0.5)
+
+        return {"cycles": n, "mean_us": self._sum_us / n,
+                "p50_us": pct(50), "p99_us": pct(99), "max_us": self._max_us,
                 "loop_thread_cpu_us": (time.thread_time() - self._cpu0[0]) * 1e6 / n,
                 "process_cpu_us": (time.process_time() - self._cpu0[1]) * 1e6 / n}
 
 
-def save_record(path: Path, rec: ControllerRecord, meta: dict[str, object]) -> None:
-    """Write the master's record (numpy .npz, atomically)."""
-    data = asdict(rec)
-    frames = data.pop("frames")
-    emergencies = data.pop("emergencies")
-    arrays = {k: np.asarray(v) for k, v in data.items()}
-    arrays["frame_cycle"] = np.asarray([f[0] for f in frames], dtype=np.int64)
-    arrays["frame_tx"] = np.asarray([f[1] == "tx" for f in frames], dtype=bool)
-    arrays["frame_id"] = np.asarray([f[2] for f in frames], dtype=np.int64)
-    payload = np.zeros((len(frames), 8), dtype=np.uint8)
-    lengths = np.zeros(len(frames), dtype=np.int64)
-    for i, f in enumerate(frames):
-        payload[i, : len(f[3])] = np.frombuffer(f[3], dtype=np.uint8)[:8]
-        lengths[i] = len(f[3])
-    arrays["frame_data"] = payload
-    arrays["frame_len"] = lengths
-    arrays["emergencies"] = np.asarray(emergencies, dtype=np.int64).reshape(-1, 3)
-    arrays["meta_json"] = np.asarray(json.dumps(meta))
-    write_npz(path, arrays)
+#: Payload bytes kept per frame in the record (classic CAN; FD frames are cut).
+_FRAME_BYTES = 8
 
 
-def write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write ``arrays`` to ``path`` (.npz) through a temporary file: ``path`` is either
-    complete or absent, and no temporary file is left behind when the write fails.
+def frame_columns(frames: list[tuple[int, str, int, bytes]]) -> dict[str, np.ndarray]:
+    """The record's frame columns of logged frames (cycle, "rx"/"tx", COB-ID, payload)."""
+    n = len(frames)
+    return {
+        "frame_cycle": np.fromiter((f[0] for f in frames), dtype=np.int64, count=n),
+        "frame_tx": np.fromiter((f[1] == "tx" for f in frames), dtype=bool, count=n),
+        "frame_id": np.fromiter((f[2] for f in frames), dtype=np.int64, count=n),
+        "frame_data": np.frombuffer(b"".join(
+            f[3][:_FRAME_BYTES].ljust(_FRAME_BYTES, b"\0") for f in frames),
+            dtype=np.uint8).reshape(n, _FRAME_BYTES),
+        "frame_len": np.fromiter((len(f[3]) for f in frames), dtype=np.int64, count=n),
+    }
 
-    Raises
-    ------
-    OSError
-        If the file cannot be written (disk full: ENOSPC, file size limit: EFBIG, ...).
+
+_FRAME_EMPTY = {"frame_cycle": (np.int64, ()), "frame_tx": (np.bool_, ()),
+                "frame_id": (np.int64, ()), "frame_data": (np.uint8, (_FRAME_BYTES,)),
+                "frame_len": (np.int64, ())}
+
+
+class RecordSpool:
+    """The master's record, to a record directory (:mod:`bench.records`) as the run goes.
+
+    Every :data:`~bench.records.SPILL_ROWS` cycles the per-cycle lists and the
+    frames of the cycles before the current one go to disk and leave memory
+    (telemetry, if any, hands over what it holds first).
     """
-    write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
+
+    def __init__(self, path: Path, rec: ControllerRecord,
+                 telemetry: ControllerTelemetry | None) -> None:
+        self.writer = RecordWriter(path)
+        self.rec = rec
+        self.telemetry = telemetry
+        self.lists = {f.name: getattr(rec, f.name) for f in fields(rec)
+                      if f.name not in ("frames", "emergencies")
+                      and isinstance(getattr(rec, f.name), list)}
+
+    def on_cycle(self, cycle: int) -> None:
+        """Per-cycle hook (after telemetry's)."""
+        if len(self.rec.time_s) >= SPILL_ROWS:
+            self.spill(cycle)
+
+    def spill(self, cycle: int | None) -> None:
+        """Write every row, and the frames of cycles before ``cycle`` (None: all)."""
+        frames = self.rec.frames
+        k = len(frames)
+        if cycle is not None:
+            while k and frames[k - 1][0] >= cycle:
+                k -= 1
+        self.writer.append(frame_columns(frames[:k]))
+        before = len(frames)
+        tel = self.telemetry
+        take(self.writer, self.lists,
+             (lambda: tel.release(cycle)) if tel is not None and cycle is not None else None)
+        # The telemetry's release may have dropped some of the k frames written.
+        del frames[:k - (before - len(frames))]
+
+    def close(self, meta: dict[str, object]) -> None:
+        """Write the rest and the record's summary; make the record visible."""
+        self.spill(None)
+        rec = self.rec
+        emergencies = np.asarray(rec.emergencies, dtype=np.int64).reshape(-1, 3)
+        self.writer.close({"meta_json": json.dumps(meta), "enable_cycle": rec.enable_cycle,
+                           "loop_wall_s": rec.loop_wall_s,
+                           "emergencies": emergencies.tolist()},
+                          {**{name: (np.float64 if "float" in str(f.type) else np.int64, ())
+                              for f in fields(rec) if (name := f.name) in self.lists},
+                           **_FRAME_EMPTY})
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -180,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                     process_data=process_data)
     timer = CycleTimer()
     tap = None
+    spool: RecordSpool | None = None
     if telemetry is not None:
         tap = ControllerTelemetry(telemetry, master, bus_config.bitrate,
                                   bus_config.data_bitrate, bus_config.fd,
@@ -192,11 +262,22 @@ def main(argv: list[str] | None = None) -> int:
                           "start_s": ref.start_s, "duration_s": ref.duration_s}},
             [("controller.json", "application/json", json.dumps(spec.to_dict(), indent=1))])
         telemetry.config("bus", asdict(bus_config))
+    if args.record is not None:
+        try:
+            spool = RecordSpool(args.record, master.record, tap)
+        except RecordError as err:
+            print(f"error: cannot write the controller's record: {err}", file=sys.stderr)
+            bus.shutdown()
+            if telemetry is not None:
+                telemetry.close()
+            return EXIT_RECORD
 
     def on_cycle(cycle: int) -> None:
         timer.on_cycle(cycle)
         if tap is not None:
             tap.on_cycle(cycle)
+        if spool is not None:
+            spool.on_cycle(cycle)
 
     master.on_cycle = on_cycle
     code = 0
@@ -205,6 +286,10 @@ def main(argv: list[str] | None = None) -> int:
     except DriveError as err:
         print(f"error: {err}", file=sys.stderr)
         code = 1
+    except RecordError as err:
+        print(f"error: cannot write the controller's record: {err}", file=sys.stderr)
+        code = EXIT_RECORD
+        spool = None
     except (BusError, can.CanError, OSError) as err:
         print(f"error: bus failed: {err}", file=sys.stderr)
         code = 4
@@ -214,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         bus.shutdown()
         telemetry_stats = telemetry.close().to_dict() if telemetry is not None else None
-        if args.record:
+        if spool is not None:
             meta = {"controller": spec.to_dict(), "law": args.law if not args.controller
                     else str(args.controller), "late_cycles": master.late_cycles,
                     "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
@@ -223,10 +308,9 @@ def main(argv: list[str] | None = None) -> int:
                     "exit_code": code, "loop_timing": timer.summary(),
                     "telemetry": telemetry_stats}
             try:
-                save_record(args.record, master.record, meta)
-            except OSError as err:
-                print(f"error: cannot write the controller's record {args.record}: "
-                      f"{err.strerror or err}", file=sys.stderr)
+                spool.close(meta)
+            except RecordError as err:
+                print(f"error: cannot write the controller's record: {err}", file=sys.stderr)
                 code = code or EXIT_RECORD
     return code
 

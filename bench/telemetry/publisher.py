@@ -287,6 +287,14 @@ class ColumnTap:
         if n > 0:
             self._handoff(n)
 
+    def release(self) -> None:
+        """Hand over every complete row, then drop them from the lists (the record's
+        owner has saved them elsewhere and is about to empty the lists)."""
+        self.flush()
+        for lst in (self._time, *self._columns.values()):
+            del lst[:self._done]
+        self._done = 0
+
     def _handoff(self, n: int) -> None:
         lo = self._done
         # Rows are complete once every column has them (a record may append in steps).
@@ -359,6 +367,14 @@ class FrameTap:
         """Hand over every frame logged so far."""
         if len(self._frames) > self._done:
             self._handoff(self._frames[-1][0] + 1)
+
+    def release(self, cycle: int) -> None:
+        """Hand over the frames of cycles before ``cycle``, then drop them from the log
+        (its owner has saved them elsewhere)."""
+        if cycle > self._next_cycle:
+            self._handoff(cycle)
+        del self._frames[:self._done]
+        self._done = 0
 
     def _handoff(self, upto: int) -> None:
         frames, hi = self._frames, len(self._frames)

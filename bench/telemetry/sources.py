@@ -154,3 +154,9 @@ class ControllerTelemetry:
             sig[name].append(st.x)  # steppers replace x each step, never mutate it
         self.state.poll()
         self.bus.poll(cycle)
+
+    def release(self, cycle: int) -> None:
+        """Hand over and drop every row and the frames of cycles before ``cycle``: the
+        record's owner saved them and empties the record (see :func:`bench.records.take`)."""
+        self.state.release()
+        self.bus.release(cycle)
