@@ -33,10 +33,10 @@ import numpy as np
 
 from protocols.errors import HilBenchError
 
-__all__ = ["Record", "RecordError", "RecordWriter", "load_record"]
+__all__ = ["Record", "RecordError", "RecordWriter", "load_record", "peak_rss_mib"]
 
 #: Rows a process keeps in its lists before they go to disk.
-SPILL_ROWS = 8192
+SPILL_ROWS = 2048
 
 _MAGIC = b"\x93NUMPY\x01\x00"
 #: Fixed length of the header we write (magic + length + dict, padded): room for
@@ -202,6 +202,13 @@ class Record(Mapping[str, np.ndarray]):
     def __exit__(self, kind: type[BaseException] | None, err: BaseException | None,
                  tb: TracebackType | None) -> None:
         return None
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident set size so far (MiB), as the kernel counts it."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def load_record(path: Path | str) -> Record:

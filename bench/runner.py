@@ -39,7 +39,7 @@ from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
-from bench.records import Record, load_record
+from bench.records import Record, load_record, peak_rss_mib
 from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
@@ -605,6 +605,10 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         "telemetry": _telemetry_metrics(recording, meta.get("telemetry")),
     }
     _judge_telemetry(metrics["verdict"], metrics["telemetry"], allow_loss)
+    # Peak resident memory of each process (MiB): flat however long the run.
+    metrics["peak_rss_mib"] = {"drive": stats.get("peak_rss_mib"),
+                               "controller": meta.get("peak_rss_mib"),
+                               "runner": peak_rss_mib()}
     if load.get("overloaded_cycles"):
         kind = f"CAN FD {bus.bitrate}/{bus.data_bitrate}" if bus.fd else f"CAN {bus.bitrate}"
         need_us = load["max_pct"] * s.ts_us / 100.0
@@ -620,9 +624,32 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
     title = (f"{meta['controller']['name']}, {s.load_kg:g} kg load, "
              f"{s.amplitude_deg:g} deg S-curve")
+    # A long run is drawn from each pixel column's extremes: no peak is lost and
+    # matplotlib never holds millions of points.
+    k = envelope(n, [arm_meas_deg, ctrl["tau_cmd_nm"], applied])
     _write_output(out_dir / "run.png", lambda tmp: plot_run(
-        tmp, t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], applied, title))
+        tmp, t[k], arm_meas_deg[k], ref[k], ctrl["tau_cmd_nm"][k], applied[k], title))
     return metrics
+
+
+def envelope(n: int, series: list[np.ndarray], buckets: int = 4000) -> np.ndarray:
+    """Indices of at most ``4 * buckets * len(series)`` samples of ``n`` that keep, in
+    each of ``buckets`` spans, the first, last, smallest and largest sample of every
+    series (all indices when ``n`` is small)."""
+    if n <= 4 * buckets:
+        return np.arange(n)
+    edges = np.linspace(0, n, buckets + 1).astype(np.int64)
+    keep = [edges[:-1], edges[1:] - 1]
+    for y in series:
+        y = np.asarray(y[:n])
+        for agg in (np.minimum, np.maximum):
+            # Index of each span's extreme: reduceat gives the value, a match its place.
+            ext = agg.reduceat(y, edges[:-1])
+            hit = np.flatnonzero(y == np.repeat(ext, np.diff(edges)))
+            span = np.searchsorted(edges, hit, side="right") - 1
+            first = np.unique(span, return_index=True)[1]
+            keep.append(hit[first])
+    return np.unique(np.concatenate(keep))
 
 
 def _judge_telemetry(v: dict[str, Any], telemetry: dict[str, Any], allow_loss: bool) -> None:

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import can
 import numpy as np
 
-from bench.records import SPILL_ROWS, RecordError, RecordWriter, take
+from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
 from drive_emulator.node import CycleRecord, DriveNode, NodeClock
 from protocols import cob
 from protocols.cia402 import State
@@ -271,4 +271,5 @@ def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | N
     empty = {f.name: (np.float64 if "float" in str(f.type) else np.int64, ())
              for f in fields(node.record)}
     writer.close({"stats_json": json.dumps(
-        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}})}, empty)
+        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {},
+         "peak_rss_mib": peak_rss_mib()})}, empty)

@@ -30,7 +30,7 @@ from bench.controller.master import (
 )
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
-from bench.records import SPILL_ROWS, RecordError, RecordWriter, take
+from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
 from bench.reference import SCurve
 from bench.telemetry.config import (
     add_publish_arguments,
@@ -306,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
                     "reference": {"kind": "quintic S-curve", "amplitude_deg": ref.amplitude_deg,
                                   "start_s": ref.start_s, "duration_s": ref.duration_s},
                     "exit_code": code, "loop_timing": timer.summary(),
+                    "peak_rss_mib": peak_rss_mib(),
                     "telemetry": telemetry_stats}
             try:
                 spool.close(meta)
