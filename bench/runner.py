@@ -557,6 +557,7 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     refused samples make the verdict ``telemetry_incomplete`` (not valid) unless
     ``allow_loss``, which turns it into a note.
     """
+    t0 = time.perf_counter()
     drive = _load_record(out_dir / DRIVE_RECORD, "drive emulator")
     ctrl = _load_record(out_dir / CONTROLLER_RECORD, "controller")
     meta = json.loads(str(ctrl["meta_json"]))
@@ -609,6 +610,10 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     metrics["peak_rss_mib"] = {"drive": stats.get("peak_rss_mib"),
                                "controller": meta.get("peak_rss_mib"),
                                "runner": peak_rss_mib()}
+    # What the end of the run cost beyond the loop (s): the last rows of each record,
+    # and these metrics (run.png follows).
+    metrics["save_s"] = {"drive": stats.get("save_s"), "controller": meta.get("save_s"),
+                         "metrics": time.perf_counter() - t0}
     if load.get("overloaded_cycles"):
         kind = f"CAN FD {bus.bitrate}/{bus.data_bitrate}" if bus.fd else f"CAN {bus.bitrate}"
         need_us = load["max_pct"] * s.ts_us / 100.0

@@ -1,7 +1,12 @@
 """Lockstep loop speed over the embedded bus, against a raw python-can ping-pong.
 
-Figures, all measured in the same run on the same bus:
+Figures, all measured in the same run on the same machine:
 
+* **floor**: two plain processes (the second one a small program that imports
+  nothing from hilbench) exchanging the same four frames per cycle as 80-byte
+  records (the embedded bus's frame size), one message per side per cycle, over
+  a ``SOCK_SEQPACKET`` socketpair: what two Python processes on this machine
+  can do at all, with no bus model and no CANopen.
 * **raw**: two processes doing nothing but the bench's frame pattern with
   python-can: A sends RPDO1 (4 bytes) + SYNC, B answers with TPDO1 (8 bytes) +
   TPDO2 (4 bytes). This is the floor the bus and python-can set (the bench
@@ -13,9 +18,10 @@ Figures, all measured in the same run on the same bus:
 * **bench + telemetry**: the same with the Zenoh publishers and the recorder
   process, as ``hilbench run`` does by default.
 
-Printed: cycles/s, simulated seconds per wall second at Ts = 250 us, and
-bench / raw (the share of the raw rate the bench keeps; 1 - it is the bench's
-own overhead). Target: bench >= 2x real time (8,000 cycles/s).
+Printed: cycles/s, simulated seconds per wall second at Ts = 250 us, each
+figure's ratio to the floor, and bench / raw (the share of the raw rate the
+bench keeps). Targets: bench >= 0.25 x floor, bench + telemetry >= 0.2 x floor.
+Also the CPU and ``uptime``: on a shared machine the figures say how loaded it was.
 
 Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K]
 """
@@ -23,9 +29,13 @@ Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing as mp
 import os
+import platform
+import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -38,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.config import BusConfig  # noqa: E402
 from bench.embedded_bus import BrokerConfig, BrokerProcess  # noqa: E402
+from bench.lifeline import child_env  # noqa: E402
 from bench.records import load_record  # noqa: E402
 from bench.runner import RecordingPlan, Scenario, execute  # noqa: E402
 
@@ -59,6 +70,56 @@ def _responder(channel: str, cycles: int, ready: mp.synchronize.Event) -> None:
             bus.send(tpdo2)
             seen += 1
     bus.shutdown()
+
+
+#: The floor's other side: answers each 160-byte message (RPDO1 + SYNC) with one
+#: 160-byte message (TPDO1 + TPDO2). Plain Python, no hilbench.
+_FLOOR_PEER = """
+import socket, sys
+s = socket.socket(fileno=int(sys.argv[1]))
+reply = bytes(160)
+while True:
+    m = s.recv(4096)
+    if not m:
+        break
+    s.send(reply)
+"""
+
+
+def floor_cycles_per_s(cycles: int) -> float:
+    """Two processes, one 2-record message each way per cycle, in cycles per second."""
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    peer = subprocess.Popen([sys.executable, "-c", _FLOOR_PEER, str(b.fileno())],
+                            pass_fds=[b.fileno()], env=child_env())
+    b.close()
+    msg = bytes(160)
+    try:
+        for _ in range(200):  # warm-up
+            a.send(msg)
+            a.recv(4096)
+        t0 = time.perf_counter()
+        for _ in range(cycles):
+            a.send(msg)
+            a.recv(4096)
+        dt = time.perf_counter() - t0
+    finally:
+        a.close()
+        peer.wait(10)
+    return cycles / dt
+
+
+def cpu_model() -> str:
+    """The CPU's model name and count (Linux), else the platform's processor string."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip() + f" x {os.cpu_count()}"
+    return platform.processor() or "unknown CPU"
+
+
+def uptime() -> str:
+    """``uptime``'s load averages."""
+    return subprocess.run(["uptime"], capture_output=True, text=True, check=False).stdout.strip()
 
 
 def raw_cycles_per_s(channel: str, cycles: int) -> float:
@@ -111,22 +172,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=3, help="measurements of each (median kept)")
     args = p.parse_args(argv)
     channel = f"benchlock{os.getpid()}"
-    raw, bench, tele = [], [], []
+    floor: list[float] = []
+    raw: list[float] = []
+    bench: list[float] = []
+    tele: list[float] = []
+    load_before = uptime()
     with tempfile.TemporaryDirectory() as tmp, BrokerProcess(BrokerConfig(channel=channel)):
         for _ in range(args.repeat):
             # Interleaved, so drift of the machine hits all alike.
+            floor.append(floor_cycles_per_s(args.cycles))
             raw.append(raw_cycles_per_s(channel, args.cycles))
             bench.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), False))
             tele.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), True))
-    r, b, t = statistics.median(raw), statistics.median(bench), statistics.median(tele)
-    print(f"raw python-can 4-frame cycle : {r:8.0f} cycles/s  ({r * TS_S:.2f} x real time)")
-    print(f"bench lockstep loop          : {b:8.0f} cycles/s  ({b * TS_S:.2f} x real time)")
-    print(f"bench + telemetry + recorder : {t:8.0f} cycles/s  ({t * TS_S:.2f} x real time)")
-    print(f"bench / raw                  : {b / r:8.2f}")
-    print(f"bench+telemetry / raw        : {t / r:8.2f}")
-    print(f"target 8000 cycles/s (loop)  : {'met' if b >= 8000 else 'NOT met'}")
-    print(f"(median of {args.repeat}; raw {[round(x) for x in raw]}, "
-          f"bench {[round(x) for x in bench]}, with telemetry {[round(x) for x in tele]})")
+    f, r = statistics.median(floor), statistics.median(raw)
+    b, t = statistics.median(bench), statistics.median(tele)
+    print(f"CPU: {cpu_model()}")
+    print(f"load before: {load_before}")
+    print(f"load after : {uptime()}")
+    for name, x in (("(a) floor: socketpair, 2 procs ", f), ("(b) raw python-can 4-frame    ", r),
+                    ("(c) bench lockstep loop       ", b), ("(d) bench + telemetry + rec.  ", t)):
+        print(f"{name}: {x:8.0f} cycles/s  ({x * TS_S:5.2f} x real time)  {x / f:5.3f} x floor")
+    print(f"bench / raw                     : {b / r:8.2f}")
+    print(f"bench+telemetry / raw           : {t / r:8.2f}")
+    print(f"target (c) >= 0.25 x floor      : {'met' if b >= 0.25 * f else 'NOT met'}")
+    print(f"target (d) >= 0.20 x floor      : {'met' if t >= 0.2 * f else 'NOT met'}")
+    print(f"(median of {args.repeat}; floor {[round(x) for x in floor]}, raw "
+          f"{[round(x) for x in raw]}, bench {[round(x) for x in bench]}, with telemetry "
+          f"{[round(x) for x in tele]})")
     return 0
 
 

@@ -266,10 +266,11 @@ def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | N
     time (s) and the SYNC period deviation (:func:`sync_period`), and close the
     record (a directory of :mod:`bench.records`)."""
     assert node.record is not None
+    t0 = time.perf_counter()
     take(writer, _columns(node.record))
     # The CPU times and SYNC timing go with the counters: all differ from run to run.
     empty = {f.name: (np.float64 if "float" in str(f.type) else np.int64, ())
              for f in fields(node.record)}
     writer.close({"stats_json": json.dumps(
         {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {},
-         "peak_rss_mib": peak_rss_mib()})}, empty)
+         "peak_rss_mib": peak_rss_mib(), "save_s": time.perf_counter() - t0})}, empty)

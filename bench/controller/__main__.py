@@ -194,9 +194,14 @@ class RecordSpool:
         del frames[:k - (before - len(frames))]
 
     def close(self, meta: dict[str, object]) -> None:
-        """Write the rest and the record's summary; make the record visible."""
+        """Write the rest and the record's summary; make the record visible.
+
+        ``meta`` gains ``save_s``: the wall time (s) this took, up to the summary.
+        """
+        t0 = time.perf_counter()
         self.spill(None)
         rec = self.rec
+        meta = {**meta, "save_s": time.perf_counter() - t0}
         emergencies = np.asarray(rec.emergencies, dtype=np.int64).reshape(-1, 3)
         self.writer.close({"meta_json": json.dumps(meta), "enable_cycle": rec.enable_cycle,
                            "loop_wall_s": rec.loop_wall_s,
