@@ -129,7 +129,8 @@ def raw_cycles_per_s(channel: str, cycles: int) -> float:
     child = ctx.Process(target=_responder, args=(channel, cycles + 200, ready))
     child.start()
     bus = can.Bus(interface="hilbench", channel=channel)
-    ready.wait(10)
+    if not ready.wait(300):  # a spawned interpreter starts slowly on a loaded machine
+        raise TimeoutError("responder did not start")
     rpdo = can.Message(arbitration_id=0x201, data=bytes(4), is_extended_id=False)
     sync = can.Message(arbitration_id=0x080, is_extended_id=False)
 

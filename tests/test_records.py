@@ -141,3 +141,19 @@ def test_spilled_records_are_whole_and_memory_does_not_grow(
     # 450 B per cycle (frames included), 0.55 MB for the 1200 extra cycles.
     grow = peaks[1600] - peaks[400]
     assert grow < 100_000, peaks
+
+
+def test_sync_periods_in_constant_memory_match_the_exact_figures() -> None:
+    ts = 250e-6
+    rng = np.random.default_rng(7)
+    arrivals = np.cumsum(ts + rng.normal(0, 20e-6, size=20_000))
+    exact = drive_runner.sync_period(arrivals.tolist(), ts)
+    acc = drive_runner.SyncPeriods(ts)
+    for t in arrivals:
+        acc.arrival(float(t))
+    got = acc.summary()
+    assert got["count"] == exact["count"]
+    assert got["max_us"] == pytest.approx(exact["max_us"], abs=1e-9)
+    for k in ("p50_us", "p99_us"):
+        assert abs(got[k] - exact[k]) <= 0.1, k  # the histogram's bin
+    assert drive_runner.SyncPeriods(ts).summary()["count"] == 0
