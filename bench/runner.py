@@ -566,7 +566,10 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     t = ctrl["time_s"]
     n = len(t)
     # Controller sample k is the drive's sample of SYNC enable + k (record index - 1).
-    idx = np.arange(n) + enable - 1
+    idx = slice(enable - 1, enable - 1 + n)  # a view of the mapped column, not a copy
+    if len(drive["time_s"]) < enable - 1 + n:
+        raise PeerLostError(f"the drive's record ends before the controller's "
+                            f"({len(drive['time_s'])} SYNCs for {enable - 1 + n})")
     arm_true_deg = np.degrees(drive["theta_a"][idx])
     arm_meas_deg = ctrl["arm_counts"] * 360.0 / 2**20
     ref = ctrl["ref_deg"]
