@@ -60,9 +60,10 @@ Object dictionary effects
   at the next SYNC. 0x6060 refuses an unsupported mode with abort 0x06090030.
 - PDO mapping (0x1600-0x17FF, 0x1A00-0x1BFF) only in PRE-OPERATIONAL
   (0x08000022 otherwise), by the CiA 301 procedure the dictionary enforces.
-  PDO COB-IDs that CiA 301 restricts or another PDO of the node uses are
-  refused (0x06090030), as are the RTR-only TPDO types 252 / 253 and a
-  change of the inhibit time of a valid PDO.
+  PDO, SYNC (0x1005) and EMCY (0x1014) COB-IDs that CiA 301 restricts or
+  another of the node's objects uses are refused (0x06090030), as are the
+  RTR-only TPDO types 252 / 253 and a change of the inhibit time of a valid
+  PDO. 0x1014 changes its CAN-ID only while bit 31 (invalid) is set.
 - 0x2000-0x2003 (load case, dead time, encoder resolutions, Coulomb
   friction) change the plant at once, but only while the power stage is off
   (0x08000022 otherwise), i.e. between two cycles and without torque in the
@@ -72,7 +73,12 @@ Object dictionary effects
 Errors and EMCY
 ---------------
 Every error sends an EMCY (error code, 0x1001, five zero bytes), sets its bits
-in 0x1001 and is recorded in 0x1003 (newest in sub1). Faults (heartbeat
+in 0x1001 (bit 0, generic error, with any error) and is recorded in 0x1003
+(newest in sub1). The EMCY inhibit time 0x1015 (units of 100 us, CiA 301)
+spaces the EMCY frames: one inside it waits (a short queue, in order, each
+with the 0x1001 of its error), and an error whose code is already waiting is
+not queued nor recorded again (counted in ``stats["emcy_coalesced"]``), so a
+flood of bad RPDOs neither floods the bus nor fills 0x1003 with one error. Faults (heartbeat
 consumer timeout 0x8130) also set 0x603F and start the CiA 402 fault
 reaction; warnings (RPDO length 0x8210, RPDO timeout 0x8250) leave the state
 as it is and set statusword bit 7. A rising edge of controlword bit 7 (fault
@@ -148,6 +154,8 @@ LOAD_CASES = (Load.KG15, Load.KG12_5, Load.KG10)
 
 _COMM_END = 0x1FFF
 _STANDSTILL = STANDSTILL_RAD_S
+#: EMCY frames that may wait for the inhibit time (0x1015); more are dropped and counted.
+_EMCY_QUEUE = 8
 #: Targets the node mirrors in attributes, since they are read every SYNC.
 _TARGETS = {0x6071: "_target_torque", 0x607A: "_target_position", 0x60FF: "_target_velocity"}
 #: Statusword bits of each state, with "remote" (the controlword is obeyed).
@@ -243,6 +251,10 @@ class DriveNode:
         self._power_on_max_torque_nm = axis.max_torque_nm
         self._set_power_on_values(heartbeat_ms)
         self._emcy_id = cob.emcy_id(node_id)
+        self._emcy_valid = True
+        self._emcy_inhibit_s = 0.0
+        self._emcy_next_s = -math.inf
+        self._emcy_queue: list[tuple[int, int]] = []  # (error code, 0x1001) waiting
         self._hb_id = cob.heartbeat_id(node_id)
         self._sdo_tx = self.sdo.tx_cob_id
         self._sdo_rx = self.sdo.rx_cob_id
@@ -376,6 +388,8 @@ class DriveNode:
         times = [self._consumer_deadline_s]
         if self._hb_period_s:
             times.append(self._next_hb_s)
+        if self._emcy_queue:
+            times.append(self._emcy_next_s)
         if self.sdo.busy:
             times.append(self._sdo_last_s + self.sdo.timeout_s + 1e-3)
         if self.nmt_state == NmtState.OPERATIONAL:
@@ -563,6 +577,8 @@ class DriveNode:
             # Anchored to the beat sent: in lockstep every beat falls on a SYNC.
             self._next_hb_s = now + self._hb_period_s
             out.append((self._hb_id, nmt.encode_heartbeat(self.nmt_state)))
+        if self._emcy_queue and now + 1e-12 >= self._emcy_next_s:
+            self._release_emcy(now)
         if not (self._timed_services or self.sdo.busy):
             return  # the usual SYNC of a run: nothing else is timed
         if now > self._consumer_deadline_s:
@@ -707,6 +723,12 @@ class DriveNode:
         od = self.od
         sync = _int(od.get(0x1005)) if 0x1005 in od else cob.SYNC_ID
         self._sync_id = sync & 0x7FF
+        emcy_cob = _int(od.get(0x1014)) if 0x1014 in od else cob.emcy_id(self.node_id)
+        self._emcy_valid = not emcy_cob & pdo_engine.COB_INVALID
+        self._emcy_id = emcy_cob & 0x7FF
+        self._emcy_inhibit_s = _int(od.get(0x1015)) * 1e-4 if 0x1015 in od else 0.0
+        self._emcy_queue.clear()
+        self._emcy_next_s = -math.inf
         self._hb_period_s = self.heartbeat_ms / 1000.0
         self._load_consumer()
         self._tpdos = {n: pdo_engine.compile_tpdo(od, n, self._getter)
@@ -809,16 +831,33 @@ class DriveNode:
     # -- errors ------------------------------------------------------------
 
     def _emergency(self, error_code: int) -> None:
-        self.error_register |= emcy.register_bits(error_code)
+        self.error_register |= emcy.ER_GENERIC | emcy.register_bits(error_code)
         self.stats[f"emcy_{error_code:04X}"] += 1
+        if any(code == error_code for code, _ in self._emcy_queue):
+            # The same error is waiting for the inhibit time: one EMCY, one record.
+            self.stats["emcy_coalesced"] += 1
+            return
         if 0x1003 in self.od:
             push_error_history(self.od, error_code)
         self._send_emcy(error_code)
 
     def _send_emcy(self, error_code: int) -> None:
-        if self.nmt_state == NmtState.STOPPED:
-            return  # CiA 301: no EMCY in STOPPED
-        self._out.append((self._emcy_id, emcy.Emergency(error_code, self.error_register).encode()))
+        if self.nmt_state == NmtState.STOPPED or not self._emcy_valid:
+            return  # CiA 301: no EMCY in STOPPED (nor with 0x1014 invalid)
+        queue = self._emcy_queue
+        if len(queue) >= _EMCY_QUEUE:
+            self.stats["emcy_dropped"] += 1
+            return
+        queue.append((error_code, self.error_register))
+        self._release_emcy(self.now_s)
+
+    def _release_emcy(self, now: float) -> None:
+        """Send the oldest waiting EMCY if the inhibit time since the last one is over."""
+        if not self._emcy_queue or now + 1e-12 < self._emcy_next_s:
+            return
+        code, register = self._emcy_queue.pop(0)
+        self._out.append((self._emcy_id, emcy.Emergency(code, register).encode()))
+        self._emcy_next_s = now + self._emcy_inhibit_s
 
     def _fault(self, error_code: int) -> None:
         self.error_code = error_code
@@ -876,6 +915,8 @@ class DriveNode:
             od.on_read(index, sub, _read_hook(fn))
         hooks: dict[int, Callable[[Entry, Value], None]] = {
             0x1005: self._w_sync_cob_id,
+            0x1014: self._w_emcy_cob_id,
+            0x1015: self._w_emcy_inhibit,
             0x1016: self._w_consumer,
             0x1017: self._w_heartbeat,
             0x6040: self._w_controlword,
@@ -950,10 +991,28 @@ class DriveNode:
         cid = value & 0x7FF
         pdo_ids = {tp.cob_id for tp in self._tpdos.values() if tp.valid}
         pdo_ids |= {rp.cob_id for rp in self._rpdos.values() if rp.valid}
-        if cid in (cob.NMT_ID, self._sdo_rx, self._sdo_tx, self._hb_id) or cid in pdo_ids:
+        if (cid in pdo_engine.RESTRICTED_IDS or cid in pdo_ids
+                or cid in (self._sdo_rx, self._sdo_tx, self._hb_id, self._emcy_id)):
             raise sdo_abort(AbortCode.INVALID_VALUE)
         self._sync_id = cid
         self._channels_changed()
+
+    def _w_emcy_cob_id(self, entry: Entry, old: Value) -> None:
+        value, before = _int(entry.value), _int(old)
+        valid = not value & pdo_engine.COB_INVALID
+        if value & (pdo_engine.COB_NO_RTR | (1 << 29)):
+            raise sdo_abort(AbortCode.INVALID_VALUE)  # bit 30 reserved; no 29-bit identifier
+        cid = value & 0x7FF
+        if valid and not before & pdo_engine.COB_INVALID and cid != before & 0x7FF:
+            raise sdo_abort(AbortCode.INVALID_VALUE)  # CiA 301: only while invalid
+        if valid and (cid in pdo_engine.RESTRICTED_IDS
+                      or cid in self._own_cob_ids(None) - {self._emcy_id}):
+            raise sdo_abort(AbortCode.INVALID_VALUE)
+        self._emcy_valid = valid
+        self._emcy_id = cid
+
+    def _w_emcy_inhibit(self, entry: Entry, old: Value) -> None:
+        self._emcy_inhibit_s = _int(entry.value) * 1e-4
 
     def _w_consumer(self, entry: Entry, old: Value) -> None:
         if entry.sub == 0:

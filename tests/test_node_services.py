@@ -299,11 +299,14 @@ def test_rpdo_values_outside_the_limits_are_dropped() -> None:
 
 def test_sync_cob_id_can_move() -> None:
     node = make_node()
-    write_ok(node, 0x1005, 0, 0x07F, 4)
+    # CAN-IDs CiA 301 restricts (NMT, LSS, SDO, heartbeat...) are refused.
+    for restricted in (0x000, 0x07F, 0x101, 0x5FF, 0x601, 0x6E0, 0x701, 0x7FF):
+        assert write(node, 0x1005, 0, restricted, 4) == abort_frame(0x1005, 0, 0x06090030)
+    write_ok(node, 0x1005, 0, 0x6A0, 4)
     start(node)
     assert node.on_frame(SYNC, b"") == []
-    assert {i for i, _ in node.on_frame(0x07F, b"")} >= {TPDO1}
-    assert TPDO2 in {i for _ in range(3) for i, _ in node.on_frame(0x07F, b"")}
+    assert {i for i, _ in node.on_frame(0x6A0, b"")} >= {TPDO1}
+    assert TPDO2 in {i for _ in range(3) for i, _ in node.on_frame(0x6A0, b"")}
     assert write(node, 0x1005, 0, 0x40000080, 4) == abort_frame(0x1005, 0, 0x06090030)
 
 
@@ -537,3 +540,50 @@ def test_lockstep_is_deterministic_with_sdo_traffic() -> None:
         return out
 
     assert script() == script()
+
+
+# -- EMCY: inhibit time, COB-ID, generic error bit ---------------------------------
+
+
+def test_emcy_inhibit_time_spaces_and_coalesces_a_flood() -> None:
+    node = DriveNode(NODE, Axis(arm_params()), record=False, clock=NodeClock.REALTIME)
+    node.boot(10.0)
+    assert read(node, 0x1015) == 100  # 10 ms in units of 100 us (the EDS default)
+    node.on_frame(0x000, bytes([0x01, NODE]), 10.0)
+    sent = []
+    for k in range(200):  # 200 short RPDOs in 20 ms
+        now = 10.0 + k * 1e-4
+        sent += [(now, d) for i, d in node.on_frame(RPDO1, b"\x06", now) if i == EMCY]
+        sent += [(now, d) for i, d in node.poll(now) if i == EMCY]
+    # The first at once, one waiting copy every 10 ms; the rest coalesced into it.
+    assert [t for t, _ in sent] == pytest.approx([10.0, 10.01])
+    assert all(emcy.Emergency.decode(d).error_code == emcy.PDO_LENGTH for _, d in sent)
+    assert read(node, 0x1003) == 3 and node.stats["emcy_coalesced"] == 197
+    assert node.next_deadline_s() == pytest.approx(10.02)  # the third one waits
+    assert [i for i, _ in node.poll(10.02)] == [EMCY]
+    write_ok(node, 0x1015, 0, 0, 2)
+    node.on_frame(0x000, bytes([0x01, NODE]), 10.02)
+    flood = [i for k in range(20) for i, _ in node.on_frame(RPDO1, b"\x06", 10.03 + k * 1e-4)]
+    assert flood.count(EMCY) == 20  # inhibit time 0: one EMCY per error, as before
+
+
+def test_emcy_cob_id_rules_and_generic_error_bit() -> None:
+    node = make_node()
+    assert read(node, 0x1014) == 0x80 + NODE
+    # The CAN-ID of a valid EMCY object does not change; restricted ones never.
+    assert write(node, 0x1014, 0, 0x0A0, 4) == abort_frame(0x1014, 0, 0x06090030)
+    write_ok(node, 0x1014, 0, 0x80000000 | 0x81, 4)
+    for restricted in (0x000, 0x07F, 0x5FF, 0x601, 0x701):
+        assert write(node, 0x1014, 0, restricted, 4) == abort_frame(0x1014, 0, 0x06090030)
+    assert write(node, 0x1014, 0, 0x181, 4) == abort_frame(0x1014, 0, 0x06090030)  # TPDO1's
+    write_ok(node, 0x1014, 0, 0x0A0, 4)
+    start(node)
+    out = node.on_frame(RPDO1, b"\x06")
+    (frame,) = [d for i, d in out if i == 0x0A0]
+    e = emcy.Emergency.decode(frame)
+    assert e.error_register & emcy.ER_GENERIC and read(node, 0x1001) & emcy.ER_GENERIC
+    # Invalid (bit 31): no EMCY frame, the error still in 0x1001 / 0x1003.
+    write_ok(node, 0x1014, 0, 0x800000A0, 4)
+    write_ok(node, 0x1015, 0, 0, 2)
+    assert not [i for i, _ in node.on_frame(RPDO1, b"\x06") if i in (0x0A0, EMCY)]
+    assert read(node, 0x1003) == 2  # recorded without a frame
