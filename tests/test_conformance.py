@@ -38,7 +38,8 @@ from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode, Frame, NodeClock
 from drive_emulator.plant import arm_params
 from drive_emulator.runner import serve
-from protocols.od import EDS_PATH, AbortCode
+from protocols.nmt import NmtState
+from protocols.od import EDS_PATH, AbortCode, Entry, Value, sdo_abort
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE = 3
@@ -136,15 +137,37 @@ def test_wrong_abort_codes_fail_with_the_code_seen(
     assert not result.passed and result.failed == 2
 
 
-def test_a_node_without_a_mapping_guard_fails_the_device_state_check(
+def wrong_state_code_node() -> DriveNode:
+    """A node that refuses PDO mapping in OPERATIONAL with the wrong abort code."""
+    node = realtime_node()
+    guard = node._w_pdo_map
+
+    def general_error(entry: Entry, old: Value) -> None:
+        if node.nmt_state == NmtState.OPERATIONAL:
+            raise sdo_abort(AbortCode.GENERAL_ERROR)
+        guard(entry, old)
+
+    node.od.on_write(range(0x1A00, 0x1C00), None, general_error)
+    return node
+
+
+def test_remapping_in_operational_passes_allowed_or_refused_with_its_code(
     serve_node: Callable[[DriveNode], can.BusABC],
 ) -> None:
-    node = realtime_node()
-    node.od.on_write(range(0x1A00, 0x1C00), None, None)  # mapping allowed in any state
-    bus = serve_node(node)
+    # CiA 301 allows remapping an invalid PDO in OPERATIONAL where supported.
+    allowing = realtime_node()
+    allowing.od.on_write(range(0x1A00, 0x1C00), None, None)  # mapping in any state
+    (case,) = run_suite(serve_node(allowing), NODE, only=["sdo.abort.device_state"]).cases
+    assert case.result.passed and "allowed" in case.result.reason, case.result.reason
+
+
+def test_a_refusal_with_the_wrong_code_fails_the_device_state_check(
+    serve_node: Callable[[DriveNode], can.BusABC],
+) -> None:
+    bus = serve_node(wrong_state_code_node())
     (case,) = run_suite(bus, NODE, only=["sdo.abort.device_state"]).cases
     assert not case.result.passed
-    assert "no abort, expected 0x08000022" in case.result.reason
+    assert "abort 0x08000000 (General error), expected 0x08000022" in case.result.reason
 
 
 class LastPeriodsTpdo2(DriveNode):
@@ -214,9 +237,7 @@ def test_cli_exit_code_and_junit_on_a_failure(
     serve_node: Callable[[DriveNode], can.BusABC], channel: str, tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    node = realtime_node()
-    node.od.on_write(range(0x1A00, 0x1C00), None, None)
-    serve_node(node)
+    serve_node(wrong_state_code_node())
     junit = tmp_path / "report.xml"
     # The node is served on a classic CAN channel (see serve_node).
     code = cli.main(["conformance", "--interface", "hilbench", "--channel", channel, "--no-fd",

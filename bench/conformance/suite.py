@@ -1,5 +1,7 @@
 """Running the suite: check by check, category by category, into a report.
 
+The CiA 402 checks run only on a node whose device type (0x1000, bits 0-15)
+says CiA 402; on any other profile they all skip with that one reason.
 Each category starts from a freshly reset node (NMT reset node, boot-up
 awaited), so that a check that fails half-way cannot spoil the next
 category. A check that raises fails with the reason: :class:`CheckFailed`
@@ -17,6 +19,7 @@ from pathlib import Path
 
 import can
 
+from bench.conformance.checks._common import PROFILE_CIA402
 from bench.conformance.client import Tester
 from bench.conformance.registry import CATEGORIES, Check, EdsFile, all_checks, select
 from bench.conformance.result import CheckFailed, Result, fail, skip
@@ -86,7 +89,8 @@ def run_check(check: Check, bus: can.BusABC, node_id: int, eds: EdsFile) -> Case
     """Run one check; any exception becomes a failure with its reason."""
     start = time.monotonic()
     try:
-        result = check(bus, node_id, eds)
+        not_a_drive = _not_a_drive(check, bus, node_id)
+        result = skip(not_a_drive) if not_a_drive else check(bus, node_id, eds)
     except CheckFailed as err:
         result = fail(err.reason)
     except SdoAbortedError as err:
@@ -94,6 +98,17 @@ def run_check(check: Check, bus: can.BusABC, node_id: int, eds: EdsFile) -> Case
     except (HilBenchError, can.CanError, OSError) as err:
         result = fail(f"{type(err).__name__}: {err}")
     return CaseResult(check, result, time.monotonic() - start)
+
+
+def _not_a_drive(check: Check, bus: can.BusABC, node_id: int) -> str | None:
+    """Why a CiA 402 check does not apply (the profile in 0x1000), or None."""
+    if check.category != "CiA 402":
+        return None
+    device_type = Tester(bus, node_id).read_uint(0x1000)
+    if device_type & 0xFFFF == PROFILE_CIA402:
+        return None
+    return (f"device type 0x1000 = 0x{device_type:08X}: profile {device_type & 0xFFFF}, "
+            "not CiA 402 (drives): the CiA 402 checks do not apply")
 
 
 def _load(path: Path, node_id: int) -> EdsFile:

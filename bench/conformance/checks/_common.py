@@ -1,4 +1,5 @@
-"""What the checks share: picking objects from the EDS, PDO payloads, SYNC pacing."""
+"""What the checks share: picking objects from the EDS, PDO payloads, SYNC pacing,
+the profile (0x1000), and setting up the PDOs a check needs by the CiA 301 procedure."""
 
 from __future__ import annotations
 
@@ -9,6 +10,11 @@ from bench.conformance.registry import EdsFile
 from bench.conformance.result import CheckFailed
 from protocols import cob, pdo
 from protocols.od import Entry, encode_value
+
+#: CiA 402 (drives and motion control) in the low 16 bits of 0x1000.
+PROFILE_CIA402 = 402
+#: Bit 31 of a PDO (or EMCY) COB-ID: the object is not valid.
+COB_INVALID = 1 << 31
 
 #: Objects a check must not write as a side effect (commands and targets).
 COMMANDS = frozenset({0x6040, 0x6060, 0x6071, 0x607A, 0x60FF})
@@ -179,9 +185,107 @@ def size_of(e: Entry) -> int:
     return e.data_type.size
 
 
+def profile(t: Tester) -> int:
+    """The device profile number the node reports (0x1000 bits 0-15)."""
+    return t.read_uint(0x1000) & 0xFFFF
+
+
+def is_drive(t: Tester) -> bool:
+    """The node says it is a CiA 402 drive (0x1000)."""
+    return profile(t) == PROFILE_CIA402
+
+
+def _mappable(eds: EdsFile, tpdo: bool) -> list[Entry]:
+    return [e for e in entries(eds)
+            if e.pdo_mappable and e.data_type.size is not None and e.data_type.size <= 4
+            and (e.access.readable if tpdo else e.access.writable)
+            and e.index not in COMMANDS and e.index >= 0x1000]
+
+
+def tpdo_object(eds: EdsFile) -> Entry:
+    """A readable mappable object of the EDS to put into a TPDO the check configures
+    (the error register 0x1001 first: every device has it)."""
+    found = _mappable(eds, tpdo=True)
+    if not found:
+        raise CheckFailed("the EDS has no readable PDO-mappable object")
+    return next((e for e in found if e.index == 0x1001), found[0])
+
+
+def rpdo_object(eds: EdsFile) -> Entry | None:
+    """A writable mappable object of the EDS outside the CiA 402 commands (None if none)."""
+    found = _mappable(eds, tpdo=False)
+    return found[0] if found else None
+
+
+def has_pdo(eds: EdsFile, tpdo: bool, number: int) -> bool:
+    """The EDS declares the communication and mapping objects of that PDO."""
+    comm, mapping = (0x1800, 0x1A00) if tpdo else (0x1400, 0x1600)
+    return comm + number - 1 in eds.od and mapping + number - 1 in eds.od
+
+
+def remap(t: Tester, comm: int, mapping: int, objects: list[tuple[int, int, int]],
+          transmission_type: int | None = None, cob_id: int | None = None) -> int:
+    """Configure one PDO by the CiA 301 procedure; returns its (valid) COB-ID.
+
+    Disable (COB-ID bit 31), clear the count, write the entries, set the
+    count, set the transmission type, enable -- what a configuration tool
+    does, in that order. The CAN-ID is the one the PDO has (``cob_id`` if
+    given, the predefined connection set's if it has none).
+    """
+    current = t.read_uint(comm, 1)
+    if cob_id is None:
+        cob_id = current & 0x7FF
+        if not cob_id:
+            base = 0x180 if comm >= 0x1800 else 0x200
+            number = comm - (0x1800 if comm >= 0x1800 else 0x1400)
+            cob_id = base + 0x100 * number + t.node_id
+    if not current & COB_INVALID:
+        t.write_uint(comm, 1, current | COB_INVALID, 4)
+    t.write_uint(mapping, 0, 0, 1)
+    for sub, (index, isub, bits) in enumerate(objects, 1):
+        t.write_uint(mapping, sub, index << 16 | isub << 8 | bits, 4)
+    t.write_uint(mapping, 0, len(objects), 1)
+    if transmission_type is not None:
+        t.write_uint(comm, 2, transmission_type, 1)
+    t.write_uint(comm, 1, cob_id, 4)
+    return cob_id
+
+
+def setup_tpdo(t: Tester, eds: EdsFile, number: int = 1, transmission_type: int = 1,
+               objects: list[tuple[int, int, int]] | None = None) -> int:
+    """Make TPDO ``number`` valid with ``objects`` (default: one readable mappable
+    object of the EDS) and ``transmission_type``, in PRE-OPERATIONAL; returns its
+    COB-ID. The caller ends with a reset node, which restores the configuration."""
+    if not has_pdo(eds, True, number):
+        raise CheckFailed(f"the EDS has no TPDO{number}")
+    if objects is None:
+        e = tpdo_object(eds)
+        objects = [(e.index, e.sub, 8 * size_of(e))]
+    t.pre_operational()
+    return remap(t, 0x1800 + number - 1, 0x1A00 + number - 1, objects, transmission_type)
+
+
+def setup_rpdo(t: Tester, eds: EdsFile, number: int = 1,
+               objects: list[tuple[int, int, int]] | None = None) -> tuple[int, int]:
+    """Make RPDO ``number`` valid (synchronous, type 1) with ``objects`` (default: one
+    writable mappable object of the EDS); returns (COB-ID, mapped length in bytes)."""
+    if not has_pdo(eds, False, number):
+        raise CheckFailed(f"the EDS has no RPDO{number}")
+    if objects is None:
+        e = rpdo_object(eds)
+        if e is None:
+            raise CheckFailed("the EDS has no writable PDO-mappable object")
+        objects = [(e.index, e.sub, 8 * size_of(e))]
+    t.pre_operational()
+    cob_id = remap(t, 0x1400 + number - 1, 0x1600 + number - 1, objects, 1)
+    return cob_id, sum(bits for *_, bits in objects) // 8
+
+
 __all__ = [
+    "COB_INVALID",
     "COMMANDS",
     "COMM_AREA",
+    "PROFILE_CIA402",
     "EdsFile",
     "absent_index",
     "application_setting",
@@ -189,15 +293,23 @@ __all__ = [
     "encode",
     "entries",
     "has",
+    "has_pdo",
     "i",
+    "is_drive",
     "limited_entry",
     "long_readable",
     "missing_sub",
     "pdo_map",
+    "profile",
+    "remap",
+    "rpdo_object",
     "rpdo_payload",
+    "setup_rpdo",
+    "setup_tpdo",
     "size_of",
     "sync_cycles",
     "synchronous_tpdo_with",
+    "tpdo_object",
     "tpdo_value",
     "tpdo_with",
     "u",

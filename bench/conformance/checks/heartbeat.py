@@ -8,7 +8,7 @@ import time
 
 import can
 
-from bench.conformance.checks._common import EdsFile, has
+from bench.conformance.checks._common import EdsFile, has, is_drive
 from bench.conformance.client import Tester
 from bench.conformance.registry import check
 from bench.conformance.result import Result, expect, ok, skip
@@ -95,13 +95,16 @@ def consumer(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
                f"EMCY {delay * 1000:.0f} ms after the last heartbeat ({_CONSUMER_MS} ms set)")
         expect(bool(error.error_register & emcy.ER_COMMUNICATION),
                f"error register 0x{error.error_register:02X} without the communication bit")
+        expect(bool(error.error_register & emcy.ER_GENERIC),
+               f"error register 0x{error.error_register:02X} without the generic error bit 0 "
+               "(CiA 301: set with any error)")
         register = t.read_uint(0x1001)
         expect(register == error.error_register, f"0x1001 = 0x{register:02X}, EMCY says "
                f"0x{error.error_register:02X}")
         if has(eds, 0x1003, 1):
             expect(t.read_uint(0x1003, 1) & 0xFFFF == emcy.HEARTBEAT_ERROR,
                    "0x1003:1 does not hold 0x8130")
-        if 0x6041 in eds.od:
+        if 0x6041 in eds.od and is_drive(t):
             state = t.wait_state(State.FAULT, 1.0)
             expect(state == State.FAULT, f"CiA 402 state {state.name} after the loss, not FAULT")
             t.write_uint(0x1016, 1, 0, 4)

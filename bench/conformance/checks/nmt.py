@@ -8,13 +8,14 @@ from bench.conformance.checks._common import (
     EdsFile,
     application_setting,
     encode,
+    setup_tpdo,
     u,
     writable_variable,
 )
 from bench.conformance.client import SDO_RESPONSE_S, Tester
 from bench.conformance.registry import check
 from bench.conformance.result import Result, expect, ok
-from protocols import cob, sdo
+from protocols import sdo
 from protocols.nmt import NmtCommand, NmtState
 from protocols.od import Entry
 
@@ -87,9 +88,9 @@ def stopped_no_sdo(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
 @check("nmt.pdo_only_operational", "NMT", "PDOs only in OPERATIONAL")
 def pdo_only_operational(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
-    tpdo_ids = {cob.tpdo_id(n, node_id) for n in range(1, 5)}
     counts = {}
     try:
+        tpdo_ids = {setup_tpdo(t, eds, 1, 1)}
         for command in (NmtCommand.ENTER_PRE_OPERATIONAL, NmtCommand.START, NmtCommand.STOP):
             t.nmt(command)
             t.drain()

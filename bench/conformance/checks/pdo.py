@@ -10,7 +10,18 @@ from functools import partial
 import can
 
 from bench.config import timing_slack
-from bench.conformance.checks._common import EdsFile, encode, entries
+from bench.conformance.checks._common import (
+    COB_INVALID,
+    EdsFile,
+    encode,
+    entries,
+    has_pdo,
+    is_drive,
+    remap,
+    rpdo_object,
+    setup_tpdo,
+    size_of,
+)
 from bench.conformance.client import Tester
 from bench.conformance.registry import check
 from bench.conformance.result import Result, expect, ok, skip
@@ -24,27 +35,11 @@ from protocols.cia402 import (
 from protocols.nmt import NmtCommand
 from protocols.od import AbortCode
 
-_INVALID = 1 << 31
+_INVALID = COB_INVALID
 _RESPONSE_S = 0.1
 
 
-def _remap(t: Tester, comm: int, mapping: int, objects: list[tuple[int, int, int]],
-           transmission_type: int | None = None) -> int:
-    """Remap one PDO by the CiA 301 procedure; returns its COB-ID.
-
-    Disable (COB-ID bit 31), clear the count, write the entries, set the
-    count, enable -- what a configuration tool does, in that order.
-    """
-    cob_id = t.read_uint(comm, 1) & 0x7FF
-    t.write_uint(comm, 1, cob_id | _INVALID, 4)
-    t.write_uint(mapping, 0, 0, 1)
-    for sub, (index, isub, bits) in enumerate(objects, 1):
-        t.write_uint(mapping, sub, index << 16 | isub << 8 | bits, 4)
-    t.write_uint(mapping, 0, len(objects), 1)
-    if transmission_type is not None:
-        t.write_uint(comm, 2, transmission_type, 1)
-    t.write_uint(comm, 1, cob_id, 4)
-    return cob_id
+_remap = remap
 
 
 @check("pdo.default_mapping", "PDO", "PDO parameters read back as the EDS defaults")
@@ -85,10 +80,14 @@ def remap_tpdo(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     return ok(f"TPDO1 = 0x6041 + 0x6061: {rx.data.hex()}")
 
 
-@check("pdo.remap_rpdo", "PDO", "RPDO1 remapped to the controlword alone is obeyed")
+@check("pdo.remap_rpdo", "PDO", "RPDO1 remapped by the CiA 301 procedure is obeyed")
 def remap_rpdo(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
     t.pre_operational()
+    if not has_pdo(eds, False, 1):
+        return skip("the EDS has no RPDO1")
+    if not is_drive(t):
+        return _remap_rpdo_generic(t, eds)
     try:
         cob_id = _remap(t, 0x1400, 0x1600, [(0x6040, 0, 16)], 1)
         t.nmt(NmtCommand.START)
@@ -113,14 +112,35 @@ def remap_rpdo(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     return ok("RPDO1 = 0x6040 drives transitions 2 and 7; 4 bytes answered by EMCY 0x8210")
 
 
+def _remap_rpdo_generic(t: Tester, eds: EdsFile) -> Result:
+    """RPDO1 mapped to one writable object of the EDS: its value arrives at the SYNC."""
+    e = rpdo_object(eds)
+    if e is None:
+        return skip("the EDS has no writable PDO-mappable object for RPDO1")
+    size = size_of(e)
+    old = t.upload(e.index, e.sub)
+    value = int.from_bytes(old, "little") ^ 0x5A
+    try:
+        cob_id = _remap(t, 0x1400, 0x1600, [(e.index, e.sub, 8 * size)], 1)
+        t.nmt(NmtCommand.START)
+        t.drain()
+        t.send(cob_id, value.to_bytes(size, "little"))
+        t.sync()
+        t.drain()
+        back = t.read_uint(e.index, e.sub)
+        expect(back == value, f"0x{e.index:04X}:{e.sub:02X} = 0x{back:X} after RPDO1 "
+               f"carried 0x{value:X}")
+    finally:
+        t.reset_node()
+    return ok(f"RPDO1 = 0x{e.index:04X}:{e.sub:02X}: value 0x{value:X} stored at the SYNC")
+
+
 @check("pdo.transmission_type_n", "PDO", "transmission type 3: TPDO at every third SYNC")
 def every_third(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
-    t.pre_operational()
-    tpdo = cob.tpdo_id(1, node_id)
     pattern = []
     try:
-        t.write_uint(0x1800, 2, 3, 1)
+        tpdo = setup_tpdo(t, eds, 1, 3)
         t.nmt(NmtCommand.START)
         t.drain()
         for _ in range(12):
@@ -167,10 +187,8 @@ def event_timer(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     if 5 not in eds.od[0x1800]:
         return skip("TPDO1 has no event timer (0x1800:5)")
     t = Tester(bus, node_id)
-    t.pre_operational()
-    tpdo = cob.tpdo_id(1, node_id)
     try:
-        t.write_uint(0x1800, 2, 255, 1)
+        tpdo = setup_tpdo(t, eds, 1, 255)
         t.write_uint(0x1800, 5, 50, 2)
         t.nmt(NmtCommand.START)
         frames = t.collect(0.6, {tpdo})
@@ -223,29 +241,34 @@ def inhibit_time(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
 @check("pdo.cob_id_rules", "PDO", "restricted or clashing PDO COB-IDs are refused")
 def cob_id_rules(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
-    t.pre_operational()
+    free = 0x680 + node_id % 0x60  # outside the restricted and the predefined CAN-IDs
     try:
         # A valid PDO's identifier cannot change (CiA 301).
-        cob_id = t.read_uint(0x1800, 1)
-        code = t.try_abort(lambda: t.write_uint(0x1800, 1, (cob_id & 0x7FF) + 0x10, 4))
+        cob_id = setup_tpdo(t, eds, 1, 1)
+        code = t.try_abort(lambda: t.write_uint(0x1800, 1, free, 4))
         expect(code == AbortCode.INVALID_VALUE,
                f"changing a valid TPDO1 COB-ID: {'accepted' if code is None else hex(code)}")
-        # Heartbeat / SDO identifiers are restricted.
-        for restricted in (0x700 + node_id, 0x600 + node_id):
-            code = t.try_abort(partial(t.write_uint, 0x1802, 1, restricted, 4))
+        # Invalid, with a mapping: a restricted CAN-ID is the only reason left to refuse.
+        t.write_uint(0x1800, 1, cob_id | COB_INVALID, 4)
+        for restricted in (0x700 + node_id, 0x600 + node_id, 0x000, 0x07F):
+            code = t.try_abort(partial(t.write_uint, 0x1800, 1, restricted, 4))
             expect(code == AbortCode.INVALID_VALUE,
-                   f"TPDO3 on 0x{restricted:03X}: {'accepted' if code is None else hex(code)}")
+                   f"TPDO1 on 0x{restricted:03X}: {'accepted' if code is None else hex(code)}")
+        code = t.try_abort(partial(t.write_uint, 0x1800, 1, free, 4))
+        expect(code is None, f"TPDO1 (mapped, invalid) refused the free CAN-ID 0x{free:03X}: "
+               f"abort 0x{code or 0:08X}: the refusals above prove nothing")
     finally:
         t.reset_node()
-    return ok("COB-ID of a valid PDO fixed; restricted identifiers refused (0x06090030)")
+    return ok("COB-ID of a valid PDO fixed; restricted CAN-IDs refused (0x06090030), "
+              f"a free one (0x{free:03X}) taken")
 
 
 @check("pdo.map_only_when_invalid", "PDO",
        "the mapping of a valid PDO cannot change, its entries only with the count at 0")
 def map_only_when_invalid(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
-    t.pre_operational()
     try:
+        setup_tpdo(t, eds, 1, 1)
         code = t.try_abort(lambda: t.write_uint(0x1A00, 0, 0, 1))
         expect(code is not None, "mapping count of a valid TPDO1 written")
         # CiA 301 procedure, step 2: with the PDO invalid, the entries still

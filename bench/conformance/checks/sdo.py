@@ -14,7 +14,9 @@ from bench.conformance.checks._common import (
     limited_entry,
     long_readable,
     missing_sub,
+    setup_tpdo,
     size_of,
+    tpdo_object,
     u,
     writable_variable,
 )
@@ -178,15 +180,20 @@ def abort_write_only(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
                          f"upload 0x{target.index:04X}:{target.sub:02X}")
 
 
-@check("sdo.abort.length_mismatch", "SDO", "abort 0x06070010: data length does not match")
+@check("sdo.abort.length_mismatch", "SDO",
+       "abort 0x06070010 (or 0x06070013): fewer bytes than indicated")
 def abort_length_mismatch(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
-    # Segmented download that indicates 2 bytes and then sends 1.
+    # Segmented download that indicates 2 bytes and then sends 1. CiA 301 has
+    # two codes for it: 0x06070010 (length does not match) and the more precise
+    # 0x06070013 (length too low); either passes.
     t = _tester(bus, node_id)
     first = t.sdo_raw(sdo.encode_download_request(_HEARTBEAT, 0, 2))
     expect(first is not None and isinstance(sdo.decode_response(first), sdo.DownloadResponse),
            f"initiate of a segmented download of 0x1017 answered {first!r}")
     code = t.abort_of(sdo.encode_download_segment(0, b"\x05", last=True))
-    return _expect_abort(code, AbortCode.LENGTH_MISMATCH, "2 bytes indicated, 1 sent")
+    wanted = AbortCode.LENGTH_TOO_LOW if code == AbortCode.LENGTH_TOO_LOW \
+        else AbortCode.LENGTH_MISMATCH
+    return _expect_abort(code, wanted, "2 bytes indicated, 1 sent")
 
 
 @check("sdo.abort.length_too_high", "SDO", "abort 0x06070012: data too long")
@@ -362,18 +369,37 @@ def abort_crc(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         t.download(e.index, e.sub, old)
 
 
-@check("sdo.abort.device_state", "SDO", "abort 0x08000022: the device state forbids it")
+@check("sdo.abort.device_state", "SDO",
+       "PDO remapping in OPERATIONAL: done, or refused with 0x08000022")
 def abort_state(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
-    # PDO mapping is a PRE-OPERATIONAL business: in OPERATIONAL the node refuses
-    # it even with the PDO invalid.
+    # CiA 301 allows remapping an invalid PDO in OPERATIONAL where the device
+    # supports it; a device that does not refuses with 0x08000022 (the device
+    # state). Either passes; a refusal with another code, or a mapping that is
+    # accepted but not in use once the PDO is valid again, fails.
     t = _tester(bus, node_id)
     try:
+        cob_id = setup_tpdo(t, eds, 1, 1)
+        e = tpdo_object(eds)
         t.nmt(NmtCommand.START)
         t.drain()
-        cob_id = t.read_uint(0x1800, 1)
         t.write_uint(0x1800, 1, cob_id | 1 << 31, 4)
         code = t.abort_of(sdo.encode_expedited_download(0x1A00, 0, b"\x00"))
-        return _expect_abort(code, AbortCode.CANNOT_STORE_DEVICE_STATE,
-                             "TPDO1 mapping written in OPERATIONAL")
+        if code is not None:
+            return _expect_abort(code, AbortCode.CANNOT_STORE_DEVICE_STATE,
+                                 "TPDO1 mapping written in OPERATIONAL (refused)")
+        bits = 8 * size_of(e)
+        for sub, count in ((1, None), (2, None), (0, 2)):
+            data = u(e.index << 16 | e.sub << 8 | bits, 4) if count is None else u(count, 1)
+            code = t.abort_of(sdo.encode_expedited_download(0x1A00, sub, data))
+            expect(code is None, f"remapping in OPERATIONAL began, then 0x1A00:{sub:02X} "
+                   f"answered abort 0x{code or 0:08X}")
+        t.write_uint(0x1800, 1, cob_id, 4)
+        t.sync()
+        rx = t.wait_for(lambda r: r.cob_id == cob_id, 0.2)
+        expect(rx is not None, "no TPDO1 after remapping it in OPERATIONAL")
+        assert rx is not None
+        expect(len(rx.data) == 2 * bits // 8,
+               f"TPDO1 remapped in OPERATIONAL to {2 * bits // 8} bytes carries {len(rx.data)}")
+        return ok(f"TPDO1 remapped in OPERATIONAL (allowed): {len(rx.data)} bytes after SYNC")
     finally:
         t.reset_node()

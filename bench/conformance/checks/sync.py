@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import can
 
 from bench.conformance.checks._common import (
+    COB_INVALID,
     EdsFile,
     cyclic_tpdos,
     rpdo_payload,
+    setup_tpdo,
     synchronous_tpdo_with,
     tpdo_value,
-    tpdo_with,
 )
 from bench.conformance.client import Tester
 from bench.conformance.registry import check
@@ -21,8 +23,14 @@ from protocols import cob
 from protocols.cia402 import CONTROLWORD_DISABLE_VOLTAGE, CONTROLWORD_SHUTDOWN, State
 from protocols.cia402 import state_from_statusword as decode_state
 from protocols.nmt import NmtCommand
+from protocols.od import AbortCode
 
 _RESPONSE_S = 0.1
+#: A CAN-ID outside the ones CiA 301 restricts and the predefined connection set uses.
+_FREE_ID = 0x6A0
+#: CAN-IDs CiA 301 restricts (NMT, LSS, SDO, heartbeat, reserved), one from each range.
+RESTRICTED_SAMPLES = (0x000, 0x001, 0x07F, 0x101, 0x180, 0x581, 0x5FF, 0x601, 0x67F, 0x6E0,
+                      0x6FF, 0x701, 0x77F, 0x780, 0x7FF)
 
 
 @check("sync.cob_id", "SYNC", "0x1005: SYNC on 0x080, the node consumes it")
@@ -39,11 +47,13 @@ def cob_id(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
 def tpdo_on_every_sync(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
     tpdos = cyclic_tpdos(eds)
-    if not tpdos:
-        return skip("no TPDO of transmission type 1 by default")
-    ids = {cob.tpdo_id(n, node_id) for n in tpdos}
     worst = 0.0
     try:
+        if tpdos:
+            ids = {cob.tpdo_id(n, node_id) for n in tpdos}
+        else:  # none by default: configure TPDO1 as one
+            ids = {setup_tpdo(t, eds, 1, 1)}
+            tpdos = [1]
         t.nmt(NmtCommand.START)
         t.drain()
         for k in range(20):
@@ -134,11 +144,11 @@ def rpdo_at_next_sync(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
 
 @check("sync.cob_id_change", "SYNC", "the node follows a new SYNC COB-ID in 0x1005")
 def cob_id_change(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
-    n = tpdo_with(eds, 0x6041) or 1
     t = Tester(bus, node_id)
-    tpdo = cob.tpdo_id(n, node_id)
-    new_id = 0x07F
+    n = 1
+    new_id = _FREE_ID
     try:
+        tpdo = setup_tpdo(t, eds, n, 1)
         t.write_uint(0x1005, 0, new_id, 4)
         t.nmt(NmtCommand.START)
         t.drain()
@@ -150,3 +160,27 @@ def cob_id_change(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     finally:
         t.reset_node()
     return ok(f"SYNC moved to 0x{new_id:03X} and back by reset")
+
+
+@check("sync.cob_id_restricted", "SYNC", "0x1005 refuses the CAN-IDs CiA 301 restricts")
+def cob_id_restricted(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
+    if 0x1005 not in eds.od or not eds.od[0x1005][0].access.writable:
+        return skip("the EDS declares 0x1005 read-only: the SYNC COB-ID is fixed")
+    t = Tester(bus, node_id)
+    t.pre_operational()
+    accepted = []
+    try:
+        for restricted in RESTRICTED_SAMPLES:
+            code = t.try_abort(partial(t.write_uint, 0x1005, 0, restricted, 4))
+            if code != AbortCode.INVALID_VALUE:
+                accepted.append(f"0x{restricted:03X}: "
+                                + ("accepted" if code is None else f"abort 0x{code:08X}"))
+        expect(not accepted, f"restricted SYNC CAN-IDs not refused with 0x06090030: "
+               f"{', '.join(accepted)}")
+        value = t.read_uint(0x1005)
+        expect(value & 0x7FF == 0x080 and not value & COB_INVALID,
+               f"0x1005 = 0x{value:08X} after the refused writes")
+    finally:
+        t.reset_node()
+    return ok(f"{len(RESTRICTED_SAMPLES)} restricted CAN-IDs refused with 0x06090030, "
+              "0x1005 unchanged")
