@@ -330,3 +330,43 @@ def test_cli_refuses_bad_arguments(capsys: pytest.CaptureFixture[str], tmp_path:
     assert capsys.readouterr().err.startswith("error: hilbench conformance: argument --node: 200")
     assert cli.main(["conformance", "--eds", str(tmp_path / "none.eds")]) == 2
     assert "error: EDS" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# Devices the suite did not write: profiles, importer limits
+
+
+def test_cia402_checks_skip_with_one_reason_on_another_profile(
+    serve_node: Callable[[DriveNode], can.BusABC],
+) -> None:
+    node = realtime_node()
+    node.od.set(0x1000, 0, 0x00000191)  # CiA 401 (generic I/O), as a non-drive says
+    node.od.entry(0x1000, 0).default = 0x00000191
+    bus = serve_node(node)
+    result = run_suite(bus, NODE, only=["CiA 402", "emcy.on_error"], motion=False)
+    drive_checks = [c for c in result.cases if c.check.category == "CiA 402"]
+    assert drive_checks and all(c.result.skipped for c in drive_checks)
+    assert {c.result.reason for c in drive_checks} == {
+        "device type 0x1000 = 0x00000191: profile 401, not CiA 402 (drives): "
+        "the CiA 402 checks do not apply"}
+    # The EMCY check still runs, leaving out the drive's warning bit and fault reset.
+    (on_error,) = [c for c in result.cases if c.check.name == "emcy.on_error"]
+    assert on_error.result.passed and not on_error.result.skipped, on_error.result.reason
+    assert result.passed
+
+
+def test_an_eds_the_canopen_library_cannot_import_is_a_warning(tmp_path: Path) -> None:
+    # An empty optional [DeviceInfo] VendorNumber: valid CiA 306, canopen 2.4 raises.
+    eds = tmp_path / "vendorless.eds"
+    eds.write_text(EDS_PATH.read_text().replace("VendorNumber=0x48494C42", "VendorNumber="))
+    bus = can.Bus(interface="virtual", channel=f"edsonly{os.getpid()}")
+    try:
+        result = run_suite(bus, NODE, eds, only=["EDS"])
+    finally:
+        bus.shutdown()
+    by_name = {c.check.name: c.result for c in result.cases}
+    assert by_name["eds.canopen_import"].skipped
+    assert by_name["eds.canopen_import"].reason.startswith("warning: canopen")
+    assert all(r.passed and not r.skipped for n, r in by_name.items()
+               if n != "eds.canopen_import")
+    assert result.passed
