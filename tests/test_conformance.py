@@ -38,7 +38,8 @@ from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode, Frame, NodeClock
 from drive_emulator.plant import arm_params
 from drive_emulator.runner import serve
-from protocols.od import EDS_PATH, AbortCode
+from protocols.nmt import NmtState
+from protocols.od import EDS_PATH, AbortCode, Entry, Value, sdo_abort
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE = 3
@@ -136,15 +137,37 @@ def test_wrong_abort_codes_fail_with_the_code_seen(
     assert not result.passed and result.failed == 2
 
 
-def test_a_node_without_a_mapping_guard_fails_the_device_state_check(
+def wrong_state_code_node() -> DriveNode:
+    """A node that refuses PDO mapping in OPERATIONAL with the wrong abort code."""
+    node = realtime_node()
+    guard = node._w_pdo_map
+
+    def general_error(entry: Entry, old: Value) -> None:
+        if node.nmt_state == NmtState.OPERATIONAL:
+            raise sdo_abort(AbortCode.GENERAL_ERROR)
+        guard(entry, old)
+
+    node.od.on_write(range(0x1A00, 0x1C00), None, general_error)
+    return node
+
+
+def test_remapping_in_operational_passes_allowed_or_refused_with_its_code(
     serve_node: Callable[[DriveNode], can.BusABC],
 ) -> None:
-    node = realtime_node()
-    node.od.on_write(range(0x1A00, 0x1C00), None, None)  # mapping allowed in any state
-    bus = serve_node(node)
+    # CiA 301 allows remapping an invalid PDO in OPERATIONAL where supported.
+    allowing = realtime_node()
+    allowing.od.on_write(range(0x1A00, 0x1C00), None, None)  # mapping in any state
+    (case,) = run_suite(serve_node(allowing), NODE, only=["sdo.abort.device_state"]).cases
+    assert case.result.passed and "allowed" in case.result.reason, case.result.reason
+
+
+def test_a_refusal_with_the_wrong_code_fails_the_device_state_check(
+    serve_node: Callable[[DriveNode], can.BusABC],
+) -> None:
+    bus = serve_node(wrong_state_code_node())
     (case,) = run_suite(bus, NODE, only=["sdo.abort.device_state"]).cases
     assert not case.result.passed
-    assert "no abort, expected 0x08000022" in case.result.reason
+    assert "abort 0x08000000 (General error), expected 0x08000022" in case.result.reason
 
 
 class LastPeriodsTpdo2(DriveNode):
@@ -214,9 +237,7 @@ def test_cli_exit_code_and_junit_on_a_failure(
     serve_node: Callable[[DriveNode], can.BusABC], channel: str, tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    node = realtime_node()
-    node.od.on_write(range(0x1A00, 0x1C00), None, None)
-    serve_node(node)
+    serve_node(wrong_state_code_node())
     junit = tmp_path / "report.xml"
     # The node is served on a classic CAN channel (see serve_node).
     code = cli.main(["conformance", "--interface", "hilbench", "--channel", channel, "--no-fd",
@@ -309,3 +330,43 @@ def test_cli_refuses_bad_arguments(capsys: pytest.CaptureFixture[str], tmp_path:
     assert capsys.readouterr().err.startswith("error: hilbench conformance: argument --node: 200")
     assert cli.main(["conformance", "--eds", str(tmp_path / "none.eds")]) == 2
     assert "error: EDS" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------
+# Devices the suite did not write: profiles, importer limits
+
+
+def test_cia402_checks_skip_with_one_reason_on_another_profile(
+    serve_node: Callable[[DriveNode], can.BusABC],
+) -> None:
+    node = realtime_node()
+    node.od.set(0x1000, 0, 0x00000191)  # CiA 401 (generic I/O), as a non-drive says
+    node.od.entry(0x1000, 0).default = 0x00000191
+    bus = serve_node(node)
+    result = run_suite(bus, NODE, only=["CiA 402", "emcy.on_error"], motion=False)
+    drive_checks = [c for c in result.cases if c.check.category == "CiA 402"]
+    assert drive_checks and all(c.result.skipped for c in drive_checks)
+    assert {c.result.reason for c in drive_checks} == {
+        "device type 0x1000 = 0x00000191: profile 401, not CiA 402 (drives): "
+        "the CiA 402 checks do not apply"}
+    # The EMCY check still runs, leaving out the drive's warning bit and fault reset.
+    (on_error,) = [c for c in result.cases if c.check.name == "emcy.on_error"]
+    assert on_error.result.passed and not on_error.result.skipped, on_error.result.reason
+    assert result.passed
+
+
+def test_an_eds_the_canopen_library_cannot_import_is_a_warning(tmp_path: Path) -> None:
+    # An empty optional [DeviceInfo] VendorNumber: valid CiA 306, canopen 2.4 raises.
+    eds = tmp_path / "vendorless.eds"
+    eds.write_text(EDS_PATH.read_text().replace("VendorNumber=0x48494C42", "VendorNumber="))
+    bus = can.Bus(interface="virtual", channel=f"edsonly{os.getpid()}")
+    try:
+        result = run_suite(bus, NODE, eds, only=["EDS"])
+    finally:
+        bus.shutdown()
+    by_name = {c.check.name: c.result for c in result.cases}
+    assert by_name["eds.canopen_import"].skipped
+    assert by_name["eds.canopen_import"].reason.startswith("warning: canopen")
+    assert all(r.passed and not r.skipped for n, r in by_name.items()
+               if n != "eds.canopen_import")
+    assert result.passed
