@@ -1,4 +1,5 @@
-"""``hilbench design``: write a controller file (P-PI, 2-DoF P-PI, with AFB, or H-inf)."""
+"""``hilbench design``: write a controller file (P-PI, 2-DoF P-PI, with AFB, H-inf; for the
+two-link arm the reduced-order H2 MIMO controller or the decentralized PID)."""
 
 from __future__ import annotations
 
@@ -10,9 +11,12 @@ from pathlib import Path
 from bench.commands._args import integer, number, writable_file
 from bench.design import catalog
 from drive_emulator.plant import Load
+from protocols.errors import ConfigError
 
 #: Design name -> shipped law of the same controller.
 KINDS = {"ppi": "ppi", "ff": "2dof-ppi", "afb": "ppi-afb", "hinf": "hinf"}
+#: Designs of the two-link arm (MIMO controller files).
+TWO_LINK_KINDS = ("h2", "pid2")
 
 
 def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -26,15 +30,17 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "(eqs 3-11); afb: that with acceleration feedback (eqs 40-42); hinf: the "
         "fixed-structure H-inf synthesis of K1, K2 (eqs 17-36) with the feedforward, "
         "seeded and reproducible (takes a few minutes; the shipped law `hinf` uses the "
-        "committed design instead).",
+        "committed design instead). Two-link arm: h2, the reduced-order H2 controller "
+        "(linearization, balanced residualization, W1 = 1e6/(s+eps), W2 = 1e-2, eq 15; "
+        "prints the Hankel singular values); pid2, the decentralized PID baseline.",
     )
-    p.add_argument("kind", choices=list(KINDS), help="what to design")
+    p.add_argument("kind", choices=[*KINDS, *TWO_LINK_KINDS], help="what to design")
     p.add_argument("--load", type=float, default=15.0, choices=[15.0, 12.5, 10.0],
                    help="load (kg) of the nominal model: feedforward, AFB gain and the "
                    "H-inf design model (default: %(default)s, as in the paper)")
     p.add_argument("--out", type=Path, help="controller file (default: <kind>.json)")
-    p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=250.0,
-                   help="sample time in microseconds")
+    p.add_argument("--ts-us", type=number(gt=0, unit=" us"),
+                   help="sample time in microseconds (default: 250; h2 and pid2: 1000)")
     h = p.add_argument_group("hinf")
     h.add_argument("--afb", action="store_true",
                    help="add acceleration feedback to the H-inf controller (hinf-afb)")
@@ -49,12 +55,24 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="only the paper's criterion: no stability constraint on the other "
                    "loads and no bound on the plant-input sensitivity (see docs/design.md)")
     h.add_argument("--quiet", action="store_true", help="no progress bar")
+    t = p.add_argument_group("h2")
+    t.add_argument("--params", type=Path,
+                   help="two-link arm parameter file (default: drive_emulator/data/two_link.toml)")
+    t.add_argument("--order", type=integer(ge=1, le=8), default=2,
+                   help="states kept by the balanced residualization (default: %(default)s)")
+    t.add_argument("--eps", type=number(gt=0, unit=" rad/s"), default=1e-3,
+                   help="W1 = 1e6/(s+eps): the pole that replaces the pure integrator "
+                   "(default: %(default)s)")
+    t.add_argument("--q-op-deg", type=float, nargs=2, default=(0.0, 0.0), metavar=("Q1", "Q2"),
+                   help="operating point of the linearization in deg (default: 0 0, hanging)")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.kind in TWO_LINK_KINDS:
+        return _two_link(args)
     load = Load.from_kg(args.load)
-    ts_s = args.ts_us * 1e-6
+    ts_s = (args.ts_us or 250.0) * 1e-6
     out: Path = args.out or Path(f"{args.kind}{'-afb' if args.afb else ''}.json")
     writable_file(out, "controller file")
     if args.kind != "hinf":
@@ -86,3 +104,53 @@ def _run(args: argparse.Namespace) -> int:
     if result.sampled_radius >= 1.0:
         print("warning: this controller is unstable on the bench's sampled loop")
     return 0
+
+
+def _two_link(args: argparse.Namespace) -> int:
+    from bench.controller.mimo import h2_spec, pid2_spec
+    from bench.design.h2 import H2Options, design
+    from drive_emulator.two_link import load_params
+
+    ts_s = (args.ts_us or 1000.0) * 1e-6
+    out: Path = args.out or Path(f"{args.kind}.json")
+    writable_file(out, "controller file")
+    params = load_params(args.params)
+    if args.kind == "pid2":
+        spec = pid2_spec(ts_s, limit_v=min(j.limit_v for j in params.joints))
+        spec.save(out)
+        print(f"pid2 written to {out}")
+        return 0
+    try:
+        d = design(H2Options(q_op_deg=tuple(args.q_op_deg), order=args.order,
+                             w1_eps=args.eps, ts_s=ts_s), params)
+    except ValueError as err:
+        raise ConfigError(f"H2 design failed: {err}") from err
+    h2_spec(d).save(out)
+    hsv = ", ".join(f"{v:.4g}" for v in d.balanced.hsv)
+    checks = d.checks
+    print(f"h2 written to {out}")
+    print(f"Hankel singular values: {hsv}")
+    print(f"reduced to {args.order} states by balanced residualization; DC gain kept "
+          f"(truncation's DC gain differs by "
+          f"{_rel_dc(d.full, d.truncated):.2e} relative)")
+    print(f"controller: order {d.controller.k.nstates}, 2x2; ||T_zw||_2 = {d.controller.norm:.6g} "
+          f"(Riccati) = {checks['closed_loop_h2_norm_gramian']:.6g} (closed-loop Gramian)")
+    print(f"full 8th-order model in the loop: largest pole real part "
+          f"{checks['full_model_closed_loop_abscissa']:.3g} rad/s; sampled loop "
+          f"({ts_s * 1e6:g} us, one-cycle delay) spectral radius "
+          f"{checks['sampled_radius_full_model']:.8f}")
+    eps = checks["eps_check"]
+    print(f"eps / 10: H2 norm ratio {eps['h2_norm_ratio']:.6f}, loop gain change "
+          f"{eps['max_rel_change_loop_gain_1rad_s']:.2e}")
+    if checks["sampled_radius_full_model"] >= 1.0:
+        print("warning: this controller is unstable on the bench's sampled loop")
+        return 1
+    return 0
+
+
+def _rel_dc(a: object, b: object) -> float:
+    import control
+    import numpy as np
+
+    ga, gb = np.asarray(control.dcgain(a)), np.asarray(control.dcgain(b))
+    return float(np.linalg.norm(ga - gb) / np.linalg.norm(ga))

@@ -31,6 +31,18 @@ class DiscreteSS:
             ts_s,
         )
 
+    @classmethod
+    def from_continuous_zoh(cls, sys: control.StateSpace, ts_s: float) -> DiscreteSS:
+        """Zero-order-hold equivalent (exact at the samples for inputs held per cycle)."""
+        sysd = control.c2d(sys, ts_s, method="zoh")
+        return cls(
+            np.atleast_2d(np.asarray(sysd.A, float)),
+            np.atleast_2d(np.asarray(sysd.B, float)),
+            np.atleast_2d(np.asarray(sysd.C, float)),
+            np.atleast_2d(np.asarray(sysd.D, float)),
+            ts_s,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
         return {k: np.asarray(getattr(self, k)).tolist() for k in "abcd"} | {"ts_s": self.ts_s}
