@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 REFERENCES = ("step", "sine")
 #: Simulated time at which the 30 -> 60 deg step comes (s).
-STEP_AT_S = 1.0
+STEP_AT_S = 0.5
 #: 0x6071 of a two-link joint in the voltage mode: command voltage in 10 mV.
 VOLT_PER_COUNT = 0.01
 #: The joint encoder (0x60E4:01), counts per joint revolution.

@@ -35,6 +35,15 @@ def build_parser() -> argparse.ArgumentParser:
         "parent process went away; 4 the bus failed; 5 the record could not be written.",
     )
     add_bus_arguments(p)
+    p.add_argument("--robot", choices=["single-axis", "two-link"], default="single-axis",
+                   help="single-axis: one node (--node) with the three-mass flexible arm; "
+                   "two-link: nodes 1 and 2 on the coupled two-link arm with DC motors in "
+                   "the voltage mode (docs/two-link.md); default: %(default)s")
+    t = p.add_argument_group("two-link")
+    t.add_argument("--params", type=Path,
+                   help="two-link arm parameter file (default: drive_emulator/data/two_link.toml)")
+    t.add_argument("--m2-step", metavar="AT_S:KG",
+                   help="the gripper mass m2 becomes KG kg at simulated time AT_S s")
     p.add_argument("--node", type=integer(ge=1, le=127), default=1,
                    help="node id (default: %(default)s)")
     p.add_argument("--load", type=float, default=15.0, choices=[15.0, 12.5, 10.0],
@@ -48,8 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motor-side Coulomb friction in Nm (default: %(default)s)")
     p.add_argument("--max-torque-nm", type=number(gt=0, unit=" Nm"), default=PEAK_TORQUE_NM,
                    help="torque limit in Nm (default: %(default)s)")
-    p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=250.0,
-                   help="cycle time (SYNC period) in microseconds (default: %(default)s)")
+    p.add_argument("--ts-us", type=number(gt=0, unit=" us"),
+                   help="cycle time (SYNC period) in microseconds (default: 250; two-link: 1000)")
     p.add_argument("--heartbeat-ms", type=integer(ge=0, le=0xFFFF), default=100,
                    help="producer heartbeat time in ms (simulated with --clock lockstep), 0 = off")
     p.add_argument("--clock", choices=[c.value for c in NodeClock], default="lockstep",
@@ -73,10 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="drive_emulator: %(levelname)s: %(message)s")
+    if args.robot == "two-link":
+        return _two_link(args)
     try:
         params = arm_params(Load.from_kg(args.load), coulomb_nm=args.coulomb_nm)
         axis = Axis(params, AxisConfig(
-            ts_s=args.ts_us * 1e-6, substeps=args.substeps, dead_time_s=args.dead_time_us * 1e-6,
+            ts_s=(args.ts_us or 250.0) * 1e-6, substeps=args.substeps,
+            dead_time_s=args.dead_time_us * 1e-6,
             max_torque_nm=args.max_torque_nm))
         od = od_module.load_file(args.eds, args.node) if args.eds else None
         publish = publish_options_from_args(args)
@@ -90,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             drive_config(telemetry, node, {
                 "node_id": args.node, "load_kg": args.load, "dead_time_us": args.dead_time_us,
                 "substeps": args.substeps, "coulomb_nm": args.coulomb_nm,
-                "max_torque_nm": args.max_torque_nm, "ts_us": args.ts_us,
+                "max_torque_nm": args.max_torque_nm, "ts_us": args.ts_us or 250.0,
                 "heartbeat_ms": args.heartbeat_ms, "clock": args.clock}, args.eds)
         try:
             bus = bus_config.open()
@@ -104,6 +116,42 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry)
+
+
+def _two_link(args: argparse.Namespace) -> int:
+    from drive_emulator.two_link import load_params
+    from drive_emulator.two_link_node import TwoLinkDrives, save_records
+
+    try:
+        if args.telemetry:
+            raise ValueError("--robot two-link publishes no telemetry yet; record with --record")
+        params = load_params(args.params)
+        ts_us = args.ts_us if args.ts_us is not None else 1000.0
+        drives = TwoLinkDrives(params, ts_us * 1e-6, heartbeat_ms=args.heartbeat_ms,
+                               record=args.record is not None, clock=args.clock,
+                               sdo_timeout_s=args.sdo_timeout)
+        if args.m2_step:
+            at, _, kg = args.m2_step.partition(":")
+            try:
+                drives.schedule_m2(float(at), float(kg))
+            except ValueError as err:
+                raise ValueError(f"--m2-step {args.m2_step!r}: expected AT_S:KG ({err})") from err
+        bus_config = bus_config_from_args(args)
+        bus = bus_config.open()
+    except (HilBenchError, ValueError) as err:
+        if args.debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    code = serve(bus, drives, None, args.parent_pid, fd=bus_config.fd)  # type: ignore[arg-type]
+    if args.record is not None:
+        try:
+            save_records(args.record, drives)
+        except OSError as err:
+            print(f"error: cannot write the drives' record {args.record}: "
+                  f"{err.strerror or err}", file=sys.stderr)
+            code = code or 5
+    return code
 
 
 if __name__ == "__main__":

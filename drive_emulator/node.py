@@ -301,6 +301,11 @@ class DriveNode:
         return value
 
     @property
+    def command(self) -> float:
+        """The command latched for the cycle in progress (what the next SYNC integrates)."""
+        return self._tau_cmd_nm
+
+    @property
     def now_s(self) -> float:
         """The node's clock: simulated time (lockstep) or the last wall time given."""
         return self._wall_s if self._realtime else self.axis.time_s

@@ -50,6 +50,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--width", type=integer(ge=0), default=0,
                    help="cut reasons in the table to this many characters (0: full)")
     p.add_argument("--emulator-log", type=Path, help="log file of the started emulator")
+    p.add_argument("--robot", choices=["single-axis", "two-link"], default="single-axis",
+                   help="the emulator to start: the single-axis arm, or the two-link arm's "
+                   "nodes 1 and 2 (test one with --node); default: %(default)s")
     p.set_defaults(func=_run)
 
 
@@ -64,6 +67,8 @@ def _run(args: argparse.Namespace) -> int:
     # Everything the suite and the emulator would refuse, refused before either starts.
     if not 1 <= args.node <= 127:
         raise ConfigError(f"node id {args.node} outside 1..127")
+    if args.robot == "two-link" and args.node not in (1, 2):
+        raise ConfigError(f"the two-link arm has nodes 1 and 2, not {args.node}")
     if args.eds is not None:
         from protocols import od
 
@@ -100,5 +105,6 @@ def _run(args: argparse.Namespace) -> int:
 
     if not start_emulator:
         return suite()
-    with emulator(bus_config, args.node, eds=args.eds, log_path=args.emulator_log):
+    with emulator(bus_config, args.node, eds=args.eds, log_path=args.emulator_log,
+                  robot=args.robot):
         return suite()

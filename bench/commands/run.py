@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from dataclasses import replace
@@ -70,6 +71,18 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "or no command at the drive before its SYNC) above which the run is "
                    "not valid, exit code 3; 100 keeps going whatever the lateness "
                    "(default: %(default)g)")
+    t = p.add_argument_group("two-link arm (--robot two-link, docs/two-link.md)")
+    t.add_argument("--robot", choices=["single-axis", "two-link"], default="single-axis",
+                   help="single-axis: the three-mass flexible arm on one node; two-link: the "
+                   "two-link arm on nodes 1 and 2 in the voltage mode, --law h2 or pid2 "
+                   "(default: %(default)s)")
+    t.add_argument("--reference", choices=["step", "sine"], default="step",
+                   help="two-link reference: step = 30 deg, then 60 deg at 0.5 s; sine = "
+                   "30 deg sin(t), 30 deg sin(2t) (default: %(default)s)")
+    t.add_argument("--m2-step", metavar="AT_S:KG",
+                   help="two-link: the gripper mass m2 becomes KG kg at AT_S s of the drives' "
+                   "simulated time")
+    t.add_argument("--params", type=Path, help="two-link arm parameter file (TOML)")
     add_recording_arguments(p)
     p.set_defaults(func=_run)
 
@@ -111,6 +124,12 @@ def _bus(args: argparse.Namespace) -> BusConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.robot == "two-link":
+        return _run_two_link(args)
+    from bench.controller.mimo import MIMO_LAWS
+
+    if args.law in MIMO_LAWS:
+        raise ConfigError(f"--law {args.law} is a law of the two-link arm: add --robot two-link")
     name = args.controller.stem if args.controller else args.law
     try:
         scenario = Scenario(
@@ -152,3 +171,58 @@ def _run(args: argparse.Namespace) -> int:
     if result.error:
         print(f"error: {result.error}")
     return result.exit_code
+
+
+def _run_two_link(args: argparse.Namespace) -> int:
+    from bench.controller.mimo import MIMO_LAWS, MimoSpec
+    from bench.two_link_run import TwoLinkScenario, run, summary
+    from drive_emulator.two_link import load_params
+
+    ts_us = 1000.0
+    if args.controller is None and args.law not in MIMO_LAWS:
+        raise ConfigError(f"--robot two-link runs --law {' or '.join(MIMO_LAWS)} (or a MIMO "
+                          f"--controller file), not {args.law}")
+    controller = None
+    if args.controller is not None:
+        existing_file(args.controller, "controller file")
+        spec = MimoSpec.load(args.controller)
+        if abs(spec.ts_s - ts_us * 1e-6) > 1e-12:
+            raise ConfigError(f"controller file {args.controller} is for Ts = "
+                              f"{spec.ts_s * 1e6:g} us, the two-link bench cycles at {ts_us:g} us")
+        controller = str(args.controller.resolve())
+    if args.params is not None:
+        existing_file(args.params, "parameter file")
+        load_params(args.params)
+    m2 = None
+    if args.m2_step is not None:
+        at, sep, kg = args.m2_step.partition(":")
+        try:
+            m2 = (float(at), float(kg))
+        except ValueError:
+            m2 = None
+        if not sep or m2 is None or not (
+                m2[0] >= 0 and m2[1] > 0 and all(map(math.isfinite, m2))):
+            raise ConfigError(f"--m2-step {args.m2_step!r}: expected AT_S:KG with AT_S >= 0, "
+                              f"KG > 0")
+    if args.clock != "lockstep":
+        raise ConfigError("--robot two-link runs in lockstep only")
+    law = "custom" if controller else args.law
+    scenario = TwoLinkScenario(law=args.law if controller is None else "h2",
+                               controller_file=controller, reference=args.reference,
+                               duration_s=args.duration, ts_us=ts_us, m2_step=m2,
+                               params_file=str(args.params.resolve()) if args.params else None)
+    bus = _bus(args)
+    out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-two-link-{law}"
+    writable_dir(out, "output directory")
+    try:
+        metrics, code = run(scenario, bus, out)
+    except RunError as err:
+        print(f"error: {err}")
+        print(f"logs: {out}/drive.log, {out}/controller.log")
+        return EXIT_FAILED
+    if args.json:
+        print(json.dumps(metrics, indent=2))
+    else:
+        print(f"run written to {out}/ (metrics.json, run.png, drive.npz, controller.npz)")
+        print(summary(metrics))
+    return code

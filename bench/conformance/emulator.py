@@ -32,10 +32,13 @@ def _env() -> dict[str, str]:
     return child_env()  # this checkout; the emulator dies with its caller
 
 
-def emulator_args(bus: BusConfig, node_id: int, eds: Path | None = None) -> list[str]:
-    """The command line of the emulator process."""
+def emulator_args(bus: BusConfig, node_id: int, eds: Path | None = None,
+                  robot: str = "single-axis") -> list[str]:
+    """The command line of the emulator process (``robot`` two-link: nodes 1 and 2)."""
     args = [sys.executable, "-m", "drive_emulator", *bus.to_args(), "--node", str(node_id),
             "--clock", "realtime", "--parent-pid", str(os.getpid())]
+    if robot != "single-axis":
+        args += ["--robot", robot]
     if eds is not None:
         args += ["--eds", str(eds)]
     return args
@@ -92,7 +95,7 @@ def wait_for_boot(bus: can.BusABC, node_id: int, proc: subprocess.Popen[bytes] |
 @contextlib.contextmanager
 def emulator(bus: BusConfig, node_id: int, *, eds: Path | None = None,
              log_path: Path | None = None, boot_timeout_s: float = 30.0,
-             ) -> Iterator[subprocess.Popen[bytes]]:
+             robot: str = "single-axis") -> Iterator[subprocess.Popen[bytes]]:
     """Run a drive emulator (and the embedded bus's broker) for the ``with`` block.
 
     Yields the emulator process once its node has booted.
@@ -107,7 +110,7 @@ def emulator(bus: BusConfig, node_id: int, *, eds: Path | None = None,
         # Without a log file the output still goes somewhere, so that a failed start says why.
         log: IO[bytes] = stack.enter_context(
             open(log_path, "w+b") if log_path else tempfile.TemporaryFile())  # noqa: SIM115
-        proc = subprocess.Popen(emulator_args(bus, node_id, eds), env=_env(), stdout=log,
+        proc = subprocess.Popen(emulator_args(bus, node_id, eds, robot), env=_env(), stdout=log,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         try:
             probe = bus.open()

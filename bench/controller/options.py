@@ -9,14 +9,18 @@ from bench.commands._args import number
 from bench.design import catalog
 
 LOADS_KG = [15.0, 12.5, 10.0]
+#: The two-link arm's laws (bench.controller.mimo.MIMO_LAWS).
+TWO_LINK_LAWS = ("h2", "pid2")
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """The law, the feedforward's load, the move and the clock."""
     law = p.add_mutually_exclusive_group()
-    law.add_argument("--law", choices=catalog.LAWS + catalog.EXCITATIONS, default="2dof-ppi",
+    law.add_argument("--law", choices=catalog.LAWS + catalog.EXCITATIONS + TWO_LINK_LAWS,
+                     default="2dof-ppi",
                      help="control law: ppi = 1-DoF P-PI, 2dof-ppi = P-PI + co-prime "
-                     "feedforward; chirp = open-loop torque sweep for identification "
+                     "feedforward; chirp = open-loop torque sweep for identification; "
+                     "h2, pid2: the two-link arm's MIMO laws (--robot two-link) "
                      "(default: %(default)s)")
     law.add_argument("--controller", type=Path, help="controller file from `hilbench design`")
     p.add_argument("--ff-load", type=float, default=15.0, choices=LOADS_KG,

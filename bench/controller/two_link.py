@@ -1,0 +1,302 @@
+"""The two-link arm's CANopen master: nodes 1 and 2, one MIMO law, lockstep.
+
+``python -m bench.controller.two_link``. Knows only the wire and the EDS:
+NMT reset and boot-up of both nodes, the voltage mode (0x6060 = -1) by SDO,
+the CiA 402 enable through RPDO1's controlword, then per cycle RPDO1 of both
+nodes (controlword + command voltage in 10 mV), one SYNC, and both nodes'
+TPDO1 (motor and joint encoder) and, when due, TPDO2 (statusword + 0x6077).
+The law sees the joint encoders (2^20 counts/rev) and gives the voltages;
+the reference's time starts at the first cycle both nodes are OPERATION
+ENABLED.
+
+Exit codes: 0 done; 1 a node faulted or stopped answering; 2 bad arguments;
+5 the record could not be written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from bench.atomic import write_whole
+from bench.commands._args import Parser, number
+from bench.config import add_bus_arguments, bus_config_from_args
+from bench.controller.master import ProcessData, _enable_step, load_process_data
+from bench.controller.mimo import MIMO_LAWS, MimoLaw, MimoSpec, build_mimo
+from bench.two_link_reference import (
+    REFERENCES,
+    JointReference,
+    counts_to_rad,
+    joint_reference,
+    volts_to_command,
+)
+from protocols import cia402, cob, emcy, nmt, sdo
+from protocols.cia402 import State
+from protocols.errors import ConfigError, DriveError, DriveTimeoutError, HilBenchError
+from protocols.nmt import NmtCommand, NmtState
+
+log = logging.getLogger(__name__)
+
+NODES = (1, 2)
+
+
+@dataclass
+class TwoLinkRecord:
+    """What the master saw and sent, per cycle of the law (one list per field)."""
+
+    time_s: list[float] = field(default_factory=list)
+    ref1_rad: list[float] = field(default_factory=list)
+    ref2_rad: list[float] = field(default_factory=list)
+    counts1: list[int] = field(default_factory=list)
+    counts2: list[int] = field(default_factory=list)
+    command1: list[int] = field(default_factory=list)
+    command2: list[int] = field(default_factory=list)
+    statusword1: list[int] = field(default_factory=list)
+    statusword2: list[int] = field(default_factory=list)
+    enable_cycle: int = 0
+    loop_wall_s: float = 0.0
+    emergencies: list[tuple[int, int, int]] = field(default_factory=list)
+
+
+class TwoLinkMaster:
+    """Drives nodes 1 and 2 through a lockstep run.
+
+    Parameters
+    ----------
+    bus : an open python-can bus
+    law : the MIMO law
+    reference : ``t -> (q1*, q2*)`` (rad)
+    ts_s : cycle time (s), for the reference's clock
+    fd : send CAN FD frames
+    """
+
+    def __init__(self, bus: can.BusABC, law: MimoLaw, reference: JointReference, ts_s: float,
+                 fd: bool = False, frame_timeout_s: float = 2.0,
+                 boot_timeout_s: float = 10.0) -> None:
+        self.bus, self.law, self.reference, self.ts_s, self.fd = bus, law, reference, ts_s, fd
+        self.frame_timeout_s, self.boot_timeout_s = frame_timeout_s, boot_timeout_s
+        self.pd: dict[int, ProcessData] = {n: load_process_data(n) for n in NODES}
+        self.record = TwoLinkRecord()
+        self._tpdo = {cob.tpdo_id(1, n): (n, 1) for n in NODES}
+        self._tpdo.update({cob.tpdo_id(2, n): (n, 2) for n in NODES})
+        self._emcy = {cob.emcy_id(n): n for n in NODES}
+        self.joint_counts = {n: 0 for n in NODES}
+        self.statusword = {n: 0 for n in NODES}
+        self._have = {n: 0 for n in NODES}
+        self._cycle = 0
+        self._send_batch = getattr(bus, "send_batch", None)
+
+    def _send(self, *frames: tuple[int, bytes]) -> None:
+        msgs = [can.Message(arbitration_id=c, data=d, is_extended_id=False, is_fd=self.fd,
+                            bitrate_switch=self.fd) for c, d in frames]
+        if len(msgs) > 1 and self._send_batch is not None:
+            self._send_batch(msgs)
+        else:
+            for m in msgs:
+                self.bus.send(m)
+
+    def _dispatch(self, msg: can.Message) -> None:
+        cid, data = msg.arbitration_id, bytes(msg.data)
+        hit = self._tpdo.get(cid)
+        if hit is not None:
+            node, number = hit
+            if number == 1:
+                _, self.joint_counts[node] = self.pd[node].tpdo1.unpack(data)
+            else:
+                self.statusword[node], _ = self.pd[node].tpdo2.unpack(data)
+            self._have[node] |= number
+        elif cid in self._emcy:
+            try:
+                e = emcy.Emergency.decode(data)
+            except HilBenchError:
+                return
+            self.record.emergencies.append((self._emcy[cid], e.error_code, self._cycle))
+
+    def _wait(self, done: Callable[[can.Message], bool], what: str) -> can.Message:
+        limit = time.monotonic() + self.boot_timeout_s
+        while time.monotonic() < limit:
+            msg = self.bus.recv(timeout=0.1)
+            if msg is None:
+                continue
+            self._dispatch(msg)
+            if done(msg):
+                return msg
+        raise DriveTimeoutError(f"{what} within {self.boot_timeout_s:g} s (is the two-link "
+                                f"emulator running?)")
+
+    def boot(self) -> None:
+        """Reset both nodes' communication, set the voltage mode by SDO, start them.
+
+        Raises
+        ------
+        DriveTimeoutError, DriveError
+        """
+        booted: set[int] = set()
+        self._send(*((cob.NMT_ID, nmt.encode_command(NmtCommand.RESET_COMMUNICATION, n))
+                     for n in NODES))
+        boot_up = nmt.encode_heartbeat(NmtState.BOOT_UP)
+
+        def both_booted(msg: can.Message) -> bool:
+            for n in NODES:
+                if msg.arbitration_id == cob.heartbeat_id(n) and bytes(msg.data) == boot_up:
+                    booted.add(n)
+            return booted == set(NODES)
+
+        self._wait(both_booted, "no boot-up of nodes 1 and 2")
+        for n in NODES:
+            self._send((0x600 + n, sdo.encode_expedited_download(0x6060, 0, b"\xff")))
+            answer = self._wait(_from(0x580 + n), f"node {n}: no SDO answer")
+            if answer.data[0] != 0x60:
+                raise DriveError(f"node {n} refused the voltage mode (0x6060 = -1): "
+                                 f"{bytes(answer.data).hex()}")
+        self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, 0)))
+
+    def _exchange(self, controlword: int, commands: tuple[int, int]) -> None:
+        frames = [(cob.rpdo_id(1, n), self.pd[n].rpdo1.pack(controlword, c))
+                  for n, c in zip(NODES, commands, strict=True)]
+        self._send(*frames, (cob.SYNC_ID, b""))
+        self._cycle += 1
+        due = {n: self.pd[n].due(self._cycle) for n in NODES}
+        self._have = {n: 0 for n in NODES}
+        limit = time.monotonic() + self.frame_timeout_s
+        while any(self._have[n] & due[n] != due[n] for n in NODES):
+            msg = self.bus.recv(timeout=self.frame_timeout_s)
+            if msg is None or time.monotonic() > limit:
+                raise DriveTimeoutError(f"no TPDOs for SYNC {self._cycle} within "
+                                        f"{self.frame_timeout_s:g} s (drives stopped or died?)")
+            self._dispatch(msg)
+
+    def run(self, duration_s: float) -> TwoLinkRecord:
+        """Boot, enable both nodes, run the law for ``duration_s`` of simulated time."""
+        rec = self.record
+        self.boot()
+        controlword = cia402.CONTROLWORD_SHUTDOWN
+        for _ in range(200):
+            self._exchange(controlword, (0, 0))
+            states = [cia402.state_from_statusword(self.statusword[n]) for n in NODES]
+            if all(s == State.OPERATION_ENABLED for s in states):
+                break
+            # Both nodes move together; the slower one sets the next command.
+            controlword = _enable_step(min(states, key=_rank), controlword)
+        else:
+            raise DriveError(f"nodes not enabled (statuswords {self.statusword})")
+        rec.enable_cycle = self._cycle
+        cycles = round(duration_s / self.ts_s)
+        start = time.perf_counter()
+        on = cia402.CONTROLWORD_ENABLE_OPERATION
+        for k in range(cycles):
+            t = k * self.ts_s
+            r = self.reference(t)
+            c1, c2 = self.joint_counts[1], self.joint_counts[2]
+            u = self.law.update((r[0] - counts_to_rad(c1), r[1] - counts_to_rad(c2)))
+            cmd = (volts_to_command(u[0]), volts_to_command(u[1]))
+            rec.time_s.append(t)
+            rec.ref1_rad.append(r[0])
+            rec.ref2_rad.append(r[1])
+            rec.counts1.append(c1)
+            rec.counts2.append(c2)
+            rec.command1.append(cmd[0])
+            rec.command2.append(cmd[1])
+            rec.statusword1.append(self.statusword[1])
+            rec.statusword2.append(self.statusword[2])
+            self._exchange(on, cmd)
+            if any(self.statusword[n] & cia402.SW_FAULT for n in NODES):
+                raise DriveError(f"a node is in FAULT at cycle {self._cycle} "
+                                 f"(statuswords {self.statusword}, EMCY {rec.emergencies[-2:]})")
+        rec.loop_wall_s = time.perf_counter() - start
+        self._exchange(cia402.CONTROLWORD_SHUTDOWN, (0, 0))
+        self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.STOP, 0)))
+        return rec
+
+
+def _from(cob_id: int) -> Callable[[can.Message], bool]:
+    return lambda msg: msg.arbitration_id == cob_id
+
+
+def _rank(state: State) -> int:
+    order = (State.FAULT, State.SWITCH_ON_DISABLED, State.READY_TO_SWITCH_ON,
+             State.SWITCHED_ON, State.OPERATION_ENABLED)
+    return order.index(state) if state in order else 0
+
+
+def save_record(path: Path, rec: TwoLinkRecord, law: str) -> None:
+    """The master's record as .npz, written atomically."""
+    data = asdict(rec)
+    arrays = {k: np.asarray(v) for k, v in data.items() if isinstance(v, list)}
+    arrays["meta_json"] = np.asarray(json.dumps(
+        {"enable_cycle": rec.enable_cycle, "loop_wall_s": rec.loop_wall_s, "law": law,
+         "emergencies": rec.emergencies}))
+    write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line."""
+    p = Parser(prog="python -m bench.controller.two_link",
+               description="CANopen master of the two-link arm (nodes 1 and 2, voltage mode, "
+               "one 2x2 law, lockstep).",
+               epilog="Exit codes: 0 done; 1 a node faulted or stopped answering; 2 bad "
+               "arguments; 5 the record could not be written.")
+    add_bus_arguments(p)
+    p.add_argument("--law", choices=MIMO_LAWS, default="h2", help="default: %(default)s")
+    p.add_argument("--controller", type=Path, help="a MIMO controller file (overrides --law)")
+    p.add_argument("--reference", choices=REFERENCES, default="step", help="default: %(default)s")
+    p.add_argument("--duration", type=number(gt=0, unit=" s"), default=2.0,
+                   help="simulated seconds after enable (default: %(default)s)")
+    p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=1000.0,
+                   help="cycle time in microseconds (default: %(default)s)")
+    p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
+    p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="two-link master: %(message)s")
+    ts_s = args.ts_us * 1e-6
+    try:
+        spec = MimoSpec.load(args.controller) if args.controller else build_mimo(args.law, ts_s)
+        if not math.isclose(spec.ts_s, ts_s, rel_tol=1e-9):
+            raise ConfigError(f"controller is for {spec.ts_s * 1e6:g} us, the run for "
+                              f"{args.ts_us:g} us")
+        bus_config = bus_config_from_args(args)
+        bus = bus_config.open()
+    except (HilBenchError, ValueError) as err:
+        if args.debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        master = TwoLinkMaster(bus, MimoLaw(spec), joint_reference(args.reference), ts_s,
+                               fd=bus_config.fd)
+        rec = master.run(args.duration)
+    except (DriveError, DriveTimeoutError, HilBenchError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    finally:
+        bus.shutdown()
+    if args.parent_pid is not None and os.getppid() != args.parent_pid:
+        return 1
+    if args.record is not None:
+        try:
+            save_record(args.record, rec, spec.name)
+        except OSError as err:
+            print(f"error: cannot write {args.record}: {err.strerror or err}", file=sys.stderr)
+            return 5
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
