@@ -10,7 +10,9 @@ Metrics (``metrics.json``)
 --------------------------
 - ``step``: per joint, the overshoot past 60 deg (deg, 0 if none), the time to
   enter and stay within 2 % of the 30 deg step (``settling_time_s``, from the
-  step), and the error at the end.
+  step), and the error at the end; the worse joint's also at the top level
+  (``overshoot_deg``, ``settling_time_s``, ``final_error_deg``), the keys of a
+  single-axis run.
 - ``sine``: per joint, the largest and RMS tracking error (deg) after the
   first two seconds, and the phase lag of the response's fundamental (deg, and
   ms) from a least-squares sine fit.
@@ -242,8 +244,20 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any]) -> dict[st
     err = ref_deg - q_deg
     m: dict[str, Any] = {"robot": "two-link", "law": s.law, "reference": s.reference,
                          "cycles": len(t), "ts_us": s.ts_us}
-    if s.reference == "step":
-        m["step"] = step_metrics(t, q_deg)
+    notes: list[str] = []
+    text: dict[str, str] = {}
+    if s.reference == "step" and not np.any(t >= STEP_AT_S - 1e-12):
+        notes.append("step_not_in_run")
+        text["step_not_in_run"] = (f"the run ends before the 30 -> 60 deg step at "
+                                   f"{STEP_AT_S:g} s: no step metrics")
+        m["overshoot_deg"] = m["settling_time_s"] = m["final_error_deg"] = None
+    elif s.reference == "step":
+        m["step"] = st = step_metrics(t, q_deg)
+        # The worse joint, under the single-axis run's keys (scenario criteria read these).
+        m["overshoot_deg"] = max(st["overshoot_deg"])
+        settle = st["settling_time_s"]
+        m["settling_time_s"] = None if None in settle else max(settle)
+        m["final_error_deg"] = max(st["final_error_deg"], key=abs)
     else:
         m["sine"] = sine_metrics(t, ref_deg, q_deg)
     if s.m2_step is not None:
@@ -255,7 +269,7 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any]) -> dict[st
     wall = float(data["meta"]["loop_wall_s"])
     m["cycles_per_s"] = len(t) / wall if wall > 0 else None
     m["bus_load"] = bus_load(s.ts_us * 1e-6, bus)
-    reasons, text = [], {}
+    reasons: list[str] = []
     final = np.abs(err[-1]) if len(t) else np.zeros(2)
     if not np.all(np.isfinite(q_deg)) or np.any(final > DIVERGED_DEG):
         reasons.append("diverged")
@@ -264,7 +278,8 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any]) -> dict[st
     if m["bus_load"]["max_pct"] > 100:
         reasons.append("bus_overload")
         text["bus_overload"] = f"the cycle's frames need {m['bus_load']['max_pct']:.0f} % of it"
-    m["verdict"] = {"valid": not reasons, "reasons": reasons, "notes": [], "explanations": text}
+    m["verdict"] = {"valid": not reasons, "reasons": reasons, "notes": notes,
+                    "explanations": text}
     return m
 
 

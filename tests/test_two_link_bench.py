@@ -1,0 +1,132 @@
+"""The two-link arm on the bench: two nodes on one plant, the MIMO master, conformance."""
+
+from __future__ import annotations
+
+import os
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import cli
+from bench.config import BusConfig
+from bench.controller.mimo import build_mimo
+from bench.design.two_link_offline import simulate
+from bench.two_link_reference import joint_reference
+from bench.two_link_run import TwoLinkScenario, aligned, execute, metrics
+from drive_emulator.two_link import TwoLinkArm, load_params
+from drive_emulator.two_link_node import VOLT_PER_COUNT, TwoLinkDrives
+from protocols import cob, nmt
+from protocols.cia402 import State
+from protocols.nmt import NmtCommand
+
+
+def _enable(d: TwoLinkDrives, order: tuple[int, ...] = (1, 2)) -> None:
+    d.boot()
+    d.on_frame(cob.NMT_ID, nmt.encode_command(NmtCommand.START, 0))
+    for cw in (0x06, 0x07, 0x0F):
+        for n in order:
+            d.on_frame(cob.rpdo_id(1, n), struct.pack("<Hh", cw, 0))
+        d.on_frame(cob.SYNC_ID, b"")
+    assert all(node.drive.state == State.OPERATION_ENABLED for node in d.nodes)
+
+
+def test_coupled_plant_steps_once_per_sync_with_both_commands() -> None:
+    params = load_params()
+    drives = TwoLinkDrives(params, record=False)
+    _enable(drives)
+    reference = TwoLinkArm(params, 1e-3)
+    reference.x = list(drives.arm.x)
+    rng = np.random.default_rng(1)
+    latched = (0.0, 0.0)
+    for k in range(40):
+        cmd = tuple(int(v) for v in rng.integers(-9000, 9000, size=2))
+        # The order the RPDOs come in does not matter.
+        for n in ((1, 2) if k % 2 else (2, 1)):
+            drives.on_frame(cob.rpdo_id(1, n), struct.pack("<Hh", 0x0F, cmd[n - 1]))
+        drives.on_frame(cob.SYNC_ID, b"")
+        reference.cycle(latched)
+        latched = (cmd[0] * VOLT_PER_COUNT, cmd[1] * VOLT_PER_COUNT)
+        assert drives.arm.cycles == drives.nodes[0].axis.cycles == drives.nodes[1].axis.cycles
+        assert drives.arm.x == reference.x
+    # Each node reports its own joint.
+    for j, node in enumerate(drives.nodes):
+        assert node.axis.arm_counts == node.axis.arm_encoder.counts(drives.arm.x[2 * j])
+
+
+def test_m2_step_changes_the_plant_at_its_time() -> None:
+    drives = TwoLinkDrives(load_params(), record=False)
+    m2 = drives.arm.params.joint2.mass_kg
+    drives.schedule_m2(0.0055, m2 + 2.0)
+    _enable(drives)
+    seen = []
+    for _ in range(10):
+        drives.on_frame(cob.SYNC_ID, b"")
+        seen.append((round(drives.arm.time_s, 6), drives.arm.params.joint2.mass_kg))
+    # The first cycle that starts at or after 5.5 ms (6 -> 7 ms) runs with the new mass.
+    assert all(kg == m2 for t, kg in seen if t <= 0.006)
+    assert all(kg == m2 + 2.0 for t, kg in seen if t >= 0.007)
+    with pytest.raises(ValueError, match="m2 step"):
+        drives.schedule_m2(-1.0, 3.0)
+
+
+def test_bench_run_matches_the_offline_loop_and_repeats(tmp_path: Path) -> None:
+    """Over CAN in lockstep, the same counts and commands as the offline loop, every cycle;
+    a second run gives the same drive records, bit for bit."""
+    s = TwoLinkScenario(law="h2", reference="step", duration_s=0.25)
+    records = []
+    for i in range(2):
+        bus = BusConfig(interface="hilbench", channel=f"tl{os.getpid()}x{i}", fd=True)
+        out = tmp_path / f"run{i}"
+        execute(s, bus, out, timeout_s=240)
+        records.append(out)
+    data = aligned(records[0])
+    offline = simulate(build_mimo("h2", 1e-3), load_params(), joint_reference("step"),
+                       len(data["t_s"]))
+    assert len(data["t_s"]) == 250
+    np.testing.assert_array_equal(data["counts"], offline.counts)
+    np.testing.assert_array_equal(data["command"], offline.command)
+    # The master saw what the drives measured.
+    np.testing.assert_array_equal(data["counts"], data["drive_counts"])
+    # The arm rose towards 30 deg and the loop is valid.
+    m = metrics(s, BusConfig(fd=True), data)
+    assert m["verdict"]["valid"]
+    assert np.degrees(data["q_rad"][-1]) == pytest.approx([30, 30], abs=1.0)
+    with np.load(records[0] / "drive.npz") as a, np.load(records[1] / "drive.npz") as b:
+        for key in a.files:
+            if key != "stats_json":
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_both_nodes_pass_conformance_checks() -> None:
+    from bench.conformance import run_suite
+    from bench.conformance.emulator import emulator
+
+    bus = BusConfig(interface="hilbench", channel=f"tlc{os.getpid()}", fd=True)
+    only = ["nmt.boot_up*", "nmt.reset_node", "sdo.expedited*", "pdo.default_mapping",
+            "sync.tpdo_on_every_sync", "heartbeat.producer_period", "cia402.objects",
+            "cia402.enable", "cia402.modes", "cia402.mode_voltage", "eds.*"]
+    with emulator(bus, 1, robot="two-link"):
+        for node in (1, 2):
+            b = bus.open()
+            try:
+                result = run_suite(b, node, only=only)
+            finally:
+                b.shutdown()
+            assert result.passed, result.table(120)
+            assert len(result.cases) >= 8
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--robot", "two-link", "--law", "ppi"], "--law h2 or pid2"),
+    (["run", "--law", "h2"], "add --robot two-link"),
+    (["run", "--robot", "two-link", "--m2-step", "soon"], "--m2-step"),
+    (["run", "--robot", "two-link", "--clock", "realtime"], "lockstep only"),
+    (["conformance", "--robot", "two-link", "--node", "3"], "nodes 1 and 2"),
+])
+def test_bad_two_link_arguments_exit_2(argv: list[str], message: str, tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main([*argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
