@@ -16,8 +16,9 @@ Metrics (``metrics.json``)
 - ``sine``: per joint, the largest and RMS tracking error (deg) after the
   first two seconds, and the phase lag of the response's fundamental (deg, and
   ms) from a least-squares sine fit.
-- ``m2_step`` (when ``--m2-step``): the largest error after the mass changed
-  and the time back within 0.1 deg of the steady error before it.
+- ``m2_step`` (when ``--m2-step``): the largest error after the mass changed,
+  the largest deviation from the error just before it, and the time back
+  within 0.1 deg of that error.
 - ``peak_current_a``, ``peak_command_v`` per joint, the bus load per cycle,
   ``cycles_per_s`` of the loop (wall clock), and the ``verdict`` (``valid``,
   ``reasons``: ``diverged`` when an angle ends more than 10 deg off the
@@ -201,11 +202,13 @@ def m2_metrics(t: np.ndarray, err_deg: np.ndarray, at_s: float) -> dict[str, Any
     """Largest error after the mass step and the time back within RECOVERY_DEG of before."""
     before = (t >= at_s - 0.1) & (t < at_s)
     after = t >= at_s
-    out: dict[str, Any] = {"at_s": at_s, "max_error_deg": [], "recovery_s": []}
+    out: dict[str, Any] = {"at_s": at_s, "max_error_deg": [], "max_deviation_deg": [],
+                           "recovery_s": []}
     for j in range(err_deg.shape[1]):
         ref = float(err_deg[before, j].mean()) if before.any() else 0.0
         ea = err_deg[after, j]
         out["max_error_deg"].append(float(np.abs(ea).max()))
+        out["max_deviation_deg"].append(float(np.abs(ea - ref).max()))
         off = np.nonzero(np.abs(ea - ref) > RECOVERY_DEG)[0]
         if len(off) == 0:
             out["recovery_s"].append(0.0)

@@ -107,7 +107,8 @@ def test_both_nodes_pass_conformance_checks() -> None:
     only = ["nmt.boot_up*", "nmt.reset_node", "sdo.expedited*", "pdo.default_mapping",
             "sync.tpdo_on_every_sync", "heartbeat.producer_period", "cia402.objects",
             "cia402.enable", "cia402.modes", "cia402.mode_voltage", "eds.*"]
-    with emulator(bus, 1, robot="two-link"):
+    # A loaded machine can take long to start the interpreter and its imports.
+    with emulator(bus, 1, robot="two-link", boot_timeout_s=120.0):
         for node in (1, 2):
             b = bus.open()
             try:

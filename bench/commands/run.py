@@ -74,8 +74,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     t = p.add_argument_group("two-link arm (--robot two-link, docs/two-link.md)")
     t.add_argument("--robot", choices=["single-axis", "two-link"], default="single-axis",
                    help="single-axis: the three-mass flexible arm on one node; two-link: the "
-                   "two-link arm on nodes 1 and 2 in the voltage mode, --law h2 or pid2 "
-                   "(default: %(default)s)")
+                   "two-link arm on nodes 1 and 2 in the voltage mode, --law h2 (what the "
+                   "default law means there) or pid2 (default: %(default)s)")
     t.add_argument("--reference", choices=["step", "sine"], default="step",
                    help="two-link reference: step = 30 deg, then 60 deg at 0.5 s; sine = "
                    "30 deg sin(t), 30 deg sin(2t) (default: %(default)s)")
@@ -179,6 +179,8 @@ def _run_two_link(args: argparse.Namespace) -> int:
     from drive_emulator.two_link import load_params
 
     ts_us = 1000.0
+    if args.law == "2dof-ppi":
+        args.law = "h2"  # the single-axis default stands for the two-link arm's own
     if args.controller is None and args.law not in MIMO_LAWS:
         raise ConfigError(f"--robot two-link runs --law {' or '.join(MIMO_LAWS)} (or a MIMO "
                           f"--controller file), not {args.law}")
