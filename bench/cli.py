@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None, commands: tuple[str, ...] = SUBCOMMANDS)
     """Entry point of ``hilbench``; returns the exit code."""
     parser = build_parser(commands)
     args = parser.parse_args(argv)
+    # The words as given: `hilbench run scenario.toml FLAGS` lays the flags over the file's.
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         code: int = args.func(args)
         return code

@@ -46,6 +46,7 @@ class MoveMetrics:
     settling_time_s : from the start of the move until the arm enters the band
         for good (s); None if it never does
     iae_deg_s : integral of |reference - arm| over the run (deg s)
+    peak_following_error_deg : largest |reference - arm| over the run (deg)
     peak_torque_nm : largest |commanded torque| (Nm)
     final_error_deg : error at the end of the run (deg)
     max_error_after_move_deg : largest |arm - target| after the reference stopped (deg)
@@ -62,6 +63,7 @@ class MoveMetrics:
     settled: bool
     settling_time_s: float | None
     iae_deg_s: float
+    peak_following_error_deg: float
     peak_torque_nm: float
     final_error_deg: float
     max_error_after_move_deg: float
@@ -141,6 +143,8 @@ def move_metrics(
         settled=settled,
         settling_time_s=settling,
         iae_deg_s=float(np.sum(np.abs(ref_deg - arm_deg)) * dt),
+        peak_following_error_deg=float(np.max(np.abs(np.nan_to_num(ref_deg - arm_deg,
+                                                                     nan=np.inf)))),
         peak_torque_nm=float(np.max(np.abs(torque_nm))),
         final_error_deg=float(error[-1]),
         max_error_after_move_deg=max_after,

@@ -39,6 +39,7 @@ from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
+from bench.reference import Reference, SCurve, parse_reference
 from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
@@ -70,6 +71,8 @@ class Scenario:
     clock : lockstep or realtime
     node_id : drive node id
     seed : seed for anything random (fault injection, noise); recorded
+    reference : a ``--reference`` spec (:func:`bench.reference.parse_reference`) in place
+        of the S-curve of ``amplitude_deg``, ``move_start_s``, ``move_time_s``
     """
 
     load_kg: float = 15.0
@@ -87,6 +90,16 @@ class Scenario:
     clock: str = "lockstep"
     node_id: int = 1
     seed: int = 0
+    reference: str | None = None
+
+    def profile(self) -> Reference:
+        """The reference the controller follows and the run is scored against."""
+        if self.reference is None:
+            return SCurve(self.amplitude_deg, self.move_start_s, self.move_time_s)
+        try:
+            return parse_reference(self.reference)
+        except ValueError as err:
+            raise ConfigError(str(err)) from err
 
     def __post_init__(self) -> None:
         for name in ("load_kg", "ff_load_kg", "duration_s", "amplitude_deg", "move_start_s",
@@ -103,7 +116,14 @@ class Scenario:
             raise ConfigError(f"duration {self.duration_s:g} s is shorter than two cycles "
                               f"({2 * self.ts_us:g} us)")
         move_end_s = self.move_start_s + self.move_time_s
-        if self.law != "chirp" and self.duration_s < move_end_s:
+        if self.reference is not None:
+            ref = self.profile()
+            if self.law != "chirp" and ref.end_s is not None and self.duration_s < ref.end_s:
+                raise ConfigError(
+                    f"duration {self.duration_s:g} s ends before the reference "
+                    f"{self.reference!r} does ({ref.end_s:g} s): the run would measure no "
+                    "settling")
+        elif self.law != "chirp" and self.duration_s < move_end_s:
             raise ConfigError(
                 f"duration {self.duration_s:g} s ends before the move does (move start "
                 f"{self.move_start_s:g} s + move time {self.move_time_s:g} s = "
@@ -151,6 +171,8 @@ class RecordingPlan:
     batch_cycles, queue_batches : the publishers' batching and hand-off queue
     allow_loss : a recording with lost or refused samples is still a valid run
         (off: such a run's verdict is ``telemetry_incomplete``, exit code 3)
+    metadata : further metadata records (name, JSON object) for the recording, such as
+        the scenario file the run came from
     """
 
     telemetry: bool = True
@@ -161,6 +183,7 @@ class RecordingPlan:
     batch_cycles: int = 64
     queue_batches: int = 256
     allow_loss: bool = False
+    metadata: tuple[tuple[str, str], ...] = ()
 
 
 def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
@@ -224,7 +247,9 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
     return [sys.executable, "-m", "bench.controller", *bus.to_args(), "--node", str(s.node_id),
             *law, "--ff-load", str(s.ff_load_kg), "--duration", str(s.duration_s),
             "--amplitude-deg", str(s.amplitude_deg), "--move-start", str(s.move_start_s),
-            "--move-time", str(s.move_time_s), "--clock", s.clock, "--ts-us", str(s.ts_us),
+            "--move-time", str(s.move_time_s),
+            *(["--reference", s.reference] if s.reference else []), "--clock", s.clock,
+            "--ts-us", str(s.ts_us),
             "--record", str(record), *telemetry]
 
 
@@ -248,7 +273,8 @@ class _Recorder:
                 "--ready-file", str(ready), "--parent-pid", str(os.getpid()), "--quiet",
                 "--source", f"drive{s.node_id}", "--source", "controller", "--source", "bus",
                 "--metadata", "scenario=" + json.dumps(asdict(s)),
-                "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)})]
+                "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)}),
+                *(w for name, value in plan.metadata for w in ("--metadata", f"{name}={value}"))]
         if plan.net.zenoh_config is not None:
             args += ["--zenoh-config", str(plan.net.zenoh_config)]
         self.proc = log.start(args, env)
@@ -537,8 +563,9 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     arm_meas_deg = ctrl["arm_counts"] * 360.0 / 2**20
     ref = ctrl["ref_deg"]
     applied = drive["tau_applied_nm"][idx]
-    m = move_metrics(t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], s.move_start_s,
-                     move_end_s=s.move_start_s + s.move_time_s, torque_limit_nm=PEAK_TORQUE_NM,
+    profile = s.profile()
+    m = move_metrics(t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], profile.start_s,
+                     move_end_s=profile.end_s, torque_limit_nm=PEAK_TORQUE_NM,
                      applied_torque_nm=applied)
     closed_loop = s.controller_file is not None or s.law != "chirp"
     beyond_true = float(np.max(arm_true_deg - ref[-1])) if m.overshoot_deg is not None else None
@@ -586,7 +613,8 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     text = json.dumps(metrics, indent=2)
     _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
     title = (f"{meta['controller']['name']}, {s.load_kg:g} kg load, "
-             f"{s.amplitude_deg:g} deg S-curve")
+             + (f"{s.amplitude_deg:g} deg S-curve" if s.reference is None
+                else f"reference {s.reference}"))
     _write_output(out_dir / "run.png", lambda tmp: plot_run(
         tmp, t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], applied, title))
     return metrics

@@ -8,6 +8,7 @@ import os
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from bench.commands._args import (
     EXIT_CODES_HELP,
@@ -29,6 +30,7 @@ from bench.runner import (
     run,
     summary,
 )
+from bench.scenario import canonical
 from drive_emulator.axis import PEAK_TORQUE_NM
 from protocols.errors import BusError, ConfigError
 
@@ -51,6 +53,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "code 3); one that merely does not settle within the run is.",
         epilog=EXIT_CODES_HELP,
     )
+    p.add_argument("scenario", nargs="?", type=Path, metavar="SCENARIO.toml",
+                   help="a scenario file (docs/scenarios.md): its keys set the flags below, "
+                   "flags given here override them; its [criteria] judge the run (a failed "
+                   "criterion: exit code 1)")
     add_bus_arguments(p)
     p.add_argument("--load", type=float, default=15.0, choices=LOADS_KG,
                    help="tip load in kg (default: %(default)s)")
@@ -111,6 +117,9 @@ def _bus(args: argparse.Namespace) -> BusConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
+    scenario_file = None
+    if args.scenario is not None:
+        args, scenario_file = _from_scenario(args)
     name = args.controller.stem if args.controller else args.law
     try:
         scenario = Scenario(
@@ -119,6 +128,7 @@ def _run(args: argparse.Namespace) -> int:
             move_start_s=args.move_start, move_time_s=args.move_time,
             dead_time_us=args.dead_time_us,
             coulomb_nm=args.coulomb_nm, clock=args.clock, seed=args.seed,
+            reference=args.reference,
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err
@@ -137,6 +147,9 @@ def _run(args: argparse.Namespace) -> int:
     writable_dir(out, "output directory")
     if plan.path is not None and inside:
         writable_file(plan.path, "recording")
+    if scenario_file is not None:
+        plan = replace(plan, metadata=(*plan.metadata,
+                                       ("scenario_file", canonical(scenario_file))))
     try:
         result = run(scenario, bus, out, recording=plan,
                      max_late_fraction=args.max_late_pct / 100.0)
@@ -144,6 +157,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")
         return EXIT_FAILED
+    criteria_passed = True
+    if scenario_file is not None:
+        criteria_passed = judge(result.metrics, scenario_file, out)
     if args.json:
         print(json.dumps(result.metrics, indent=2))
     else:
@@ -151,4 +167,42 @@ def _run(args: argparse.Namespace) -> int:
         print(summary(result.metrics))
     if result.error:
         print(f"error: {result.error}")
+    for r in result.metrics.get("criteria", []):
+        print(f"criterion {'passed' if r['passed'] else 'FAILED'}: {r['name']}: {r['reason']}")
+    if result.exit_code == 0 and not criteria_passed:
+        return EXIT_FAILED
     return result.exit_code
+
+
+def _from_scenario(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str, Any]]:
+    """The flags of the scenario file with the command line's on top, and its record."""
+    from bench.scenario import load, merge, run_parser
+
+    path: Path = args.scenario
+    existing_file(path, "scenario")
+    sf = load(path)
+    if len(sf.cells) != 1:
+        raise ConfigError(f"{path}: a [matrix] of {len(sf.cells)} cells: run it with "
+                          f"`hilbench test {path}`")
+    words = list(getattr(args, "argv", []))
+    cli = words[words.index("run") + 1:] if "run" in words else []
+    cli = [w for w in cli if w != str(args.scenario)]
+    parser = run_parser()
+    merged = parser.parse_args(merge(sf.cells[0].argv, cli, parser))
+    merged.func, merged.debug, merged.argv = args.func, args.debug, words
+    record = sf.record(sf.cells[0])
+    record["cli"] = cli
+    return merged, record
+
+
+def judge(metrics: dict[str, Any], record: dict[str, Any], out: Path) -> bool:
+    """Check a scenario's criteria on a run's metrics; rewrite its metrics.json with the
+    scenario (``scenario_file``) and the results (``criteria``)."""
+    from bench.atomic import write_whole
+    from bench.scenario.criteria import apply, evaluate
+
+    metrics["scenario_file"] = record
+    passed = apply(metrics, evaluate(record["criteria"], metrics, out))
+    text = json.dumps(metrics, indent=2)
+    write_whole(out / "metrics.json", lambda tmp: tmp.write_text(text))
+    return passed

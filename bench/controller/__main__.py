@@ -31,7 +31,7 @@ from bench.controller.master import (
 )
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
-from bench.reference import SCurve
+from bench.reference import Reference, SCurve, describe, parse_reference
 from bench.telemetry.config import (
     add_publish_arguments,
     publish_options_from_args,
@@ -160,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             spec = catalog.build(args.law, Load.from_kg(args.ff_load), ts_s)
             law = CascadeLaw(spec, cfg.max_torque_nm)
-        ref = SCurve(args.amplitude_deg, args.move_start, args.move_time)
+        ref: Reference = (parse_reference(args.reference) if args.reference
+                          else SCurve(args.amplitude_deg, args.move_start, args.move_time))
         process_data = load_process_data(cfg.node_id, cfg.eds_path)
         publish = publish_options_from_args(args)
         bus = bus_config.open()
@@ -188,8 +189,7 @@ def main(argv: list[str] | None = None) -> int:
             "name": spec.name, "law": args.law if not args.controller else str(args.controller),
             "ts_s": ts_s, "gear_ratio": cfg.gear_ratio, "node_id": args.node,
             "clock": args.clock, "duration_s": args.duration,
-            "reference": {"kind": "quintic S-curve", "amplitude_deg": ref.amplitude_deg,
-                          "start_s": ref.start_s, "duration_s": ref.duration_s}},
+            "reference": describe(ref)},
             [("controller.json", "application/json", json.dumps(spec.to_dict(), indent=1))])
         telemetry.config("bus", asdict(bus_config))
 
@@ -218,8 +218,7 @@ def main(argv: list[str] | None = None) -> int:
             meta = {"controller": spec.to_dict(), "law": args.law if not args.controller
                     else str(args.controller), "late_cycles": master.late_cycles,
                     "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
-                    "reference": {"kind": "quintic S-curve", "amplitude_deg": ref.amplitude_deg,
-                                  "start_s": ref.start_s, "duration_s": ref.duration_s},
+                    "reference": describe(ref),
                     "exit_code": code, "loop_timing": timer.summary(),
                     "telemetry": telemetry_stats}
             try:

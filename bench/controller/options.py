@@ -7,8 +7,23 @@ from pathlib import Path
 
 from bench.commands._args import number
 from bench.design import catalog
+from bench.reference import CsvReference, parse_reference
 
 LOADS_KG = [15.0, 12.5, 10.0]
+
+
+def reference_spec(text: str) -> str:
+    """An argparse type: a ``--reference`` spec that :func:`parse_reference` accepts.
+
+    A CSV file's path is made absolute, so that a child process started elsewhere finds it.
+    """
+    try:
+        ref = parse_reference(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    if isinstance(ref, CsvReference):
+        return f"csv:path={ref.path}"
+    return text.strip()
 
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,5 +47,12 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
                    help="duration of the S-curve move in s (default: %(default)s)")
     p.add_argument("--move-start", type=number(ge=0, unit=" s"), default=0.01,
                    help="start of the move in s after enable (default: %(default)s)")
+    p.add_argument("--reference", type=reference_spec, metavar="SPEC",
+                   help="another reference than the S-curve of --amplitude-deg, --move-start "
+                   "and --move-time (which it replaces): KIND[:KEY=VALUE,...] with KIND "
+                   "scurve, trapezoid, step, sine, sequence or csv, e.g. "
+                   "'step:amplitude=0.5,start=0.01', 'sine:amplitude=0.5,freq=2', "
+                   "'sequence:segments=scurve/2/0.1;hold//0.2;trapezoid/0/0.1', "
+                   "'csv:path=ref.csv' (docs/scenarios.md)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
                    help="lockstep (default, deterministic) or realtime SYNC pacing")
