@@ -24,7 +24,7 @@ from bench.commands._args import (
 from protocols.errors import ConfigError, HilBenchError
 
 SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep",
-               "replay", "compare")
+               "replay", "compare", "test")
 
 
 def build_parser(commands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:

@@ -57,6 +57,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="a scenario file (docs/scenarios.md): its keys set the flags below, "
                    "flags given here override them; its [criteria] judge the run (a failed "
                    "criterion: exit code 1)")
+    # A campaign's cell: the scenario record (JSON file) of a cell already expanded into
+    # the flags given; its criteria judge the run as a scenario file's would.
+    p.add_argument("--scenario-record", type=Path, help=argparse.SUPPRESS)
     add_bus_arguments(p)
     p.add_argument("--load", type=float, default=15.0, choices=LOADS_KG,
                    help="tip load in kg (default: %(default)s)")
@@ -120,6 +123,12 @@ def _run(args: argparse.Namespace) -> int:
     scenario_file = None
     if args.scenario is not None:
         args, scenario_file = _from_scenario(args)
+    elif args.scenario_record is not None:
+        try:
+            scenario_file = json.loads(existing_file(args.scenario_record,
+                                                     "scenario record").read_text())
+        except ValueError as err:
+            raise ConfigError(f"scenario record {args.scenario_record}: {err}") from err
     name = args.controller.stem if args.controller else args.law
     try:
         scenario = Scenario(

@@ -51,7 +51,7 @@ TABLE_OF: dict[str, str] = {
 #: Tables of the run parser's argument groups, by group title.
 GROUP_TABLES = {"bus": "bus", "recording": "telemetry", "telemetry network (Zenoh)": "telemetry"}
 #: Flags that are no scenario's business.
-NOT_KEYS = {"help", "scenario"}
+NOT_KEYS = {"help", "scenario", "scenario_record"}
 #: Path flags that name outputs: relative to the working directory, not to the file.
 OUTPUTS = {"out", "recording"}
 #: Tables that are not flags.
