@@ -74,7 +74,15 @@ class Outcome:
     out_dir: str
     host: str = ""
     error: str | None = None
+    runner_pid: int = 0
     files: dict[str, bytes] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready: who ran it where, how long, and the verdict."""
+        return {"index": self.index, "name": self.name, "passed": self.passed,
+                "exit_code": self.exit_code, "wall_s": self.wall_s, "out_dir": self.out_dir,
+                "host": self.host, "runner_pid": self.runner_pid, "error": self.error,
+                "failures": self.failures()}
 
     @property
     def passed(self) -> bool:
@@ -143,7 +151,7 @@ def run_job(job: Job) -> Outcome:
         if tmp is not None:
             files = {n: (out / n).read_bytes() for n in RETURNED if (out / n).is_file()}
         return Outcome(job.index, job.name, code, metrics, time.monotonic() - started,
-                       str(out), socket.gethostname(), error, files)
+                       str(out), socket.gethostname(), error, os.getpid(), files)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -8,7 +8,6 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -105,45 +104,60 @@ def sweep(loads: list[float], laws: list[str], duration_s: float, bus: BusConfig
           jobs: int = 1, progress: bool = True) -> list[Cell]:
     """Run every (load, law) over the bus; the cells in (load, law) order.
 
-    On the embedded bus every run gets a private channel, so runs can go in
+    The sweep is a matrix campaign (load x law) on the engine of ``hilbench test``
+    (:mod:`bench.campaign`): each cell a whole ``hilbench run`` in its own processes.
+    On the embedded bus every cell gets a private channel, so cells can go in
     parallel; on any other bus they share it, so they run one at a time.
     """
     from tqdm import tqdm
 
-    from bench.runner import RunError, Scenario, run
+    from bench.campaign import Job, Outcome, run_local
+    from bench.runner import Scenario
 
     if duration_s <= 0:
         raise ConfigError(f"duration {duration_s} s must be positive")
     grid = [(kg, law) for kg in loads for law in laws]
     parallel = bus.interface == "hilbench"
-    workers = max(1, min(jobs, len(grid))) if parallel else 1
     out.mkdir(parents=True, exist_ok=True)
-
-    def one(i: int, kg: float, law: str) -> Cell:
+    matrix = {"plant.load": list(loads), "controller.law": list(laws)}
+    work = []
+    for i, (kg, law) in enumerate(grid):
         cell_bus = replace(bus, channel=f"sweep{os.getpid()}x{i}") if parallel else bus
-        cell_dir = out / f"{law}-{kg:g}kg"
-        scenario = Scenario(load_kg=kg, law=law, duration_s=duration_s)
-        try:
-            result = run(scenario, cell_bus, cell_dir)
-        except RunError as err:
-            return Cell(kg, law, cell_dir, {}, str(err), None)
-        return Cell(kg, law, cell_dir, result.metrics, result.error,
-                    _offline_difference(scenario, cell_dir))
-
-    cells: dict[tuple[float, str], Cell] = {}
+        argv = ("--load", f"{kg:g}", "--law", law, "--duration", f"{duration_s:g}",
+                *cell_bus.to_args())
+        name = f"sweep[load={kg:g},law={law}]"
+        record = {"path": None, "name": "sweep", "cell": name, "criteria": {},
+                  "matrix": matrix, "values": {"plant": {"load": kg}, "controller": {"law": law},
+                                               "clock": {"duration": duration_s}},
+                  "argv": list(argv)}
+        work.append(Job(i, name, argv, record, f"{law}-{kg:g}kg", str(out.resolve())))
     # No tqdm object at all without progress (even a disabled one may start
     # tqdm's monitor thread).
     bar = tqdm(total=len(grid), desc="sweep", unit="run", file=sys.stderr) if progress else None
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(one, i, kg, law) for i, (kg, law) in enumerate(grid)]
-        for fut in as_completed(futures):
-            cell = fut.result()
-            cells[(cell.load_kg, cell.law)] = cell
-            if bar is not None:
-                bar.update(1)
-    if bar is not None:
-        bar.close()
-    return [cells[k] for k in grid]
+
+    def done(_: Outcome) -> None:
+        if bar is not None:
+            bar.update(1)
+
+    try:
+        outcomes = run_local(work, jobs, lambda _: None if parallel else "bus", done)
+    finally:
+        if bar is not None:
+            bar.close()
+    cells = []
+    for (kg, law), o in zip(grid, outcomes, strict=True):
+        cell_dir = Path(o.out_dir)
+        metrics = o.metrics or {}
+        # Exit 3 (not valid) still measured something: the table says why.
+        error = None if metrics and o.exit_code in (0, 3) else (o.error or
+                                                                f"exit code {o.exit_code}")
+        if not metrics:
+            cells.append(Cell(kg, law, cell_dir, {}, error, None))
+            continue
+        scenario = Scenario(load_kg=kg, law=law, duration_s=duration_s)
+        cells.append(Cell(kg, law, cell_dir, metrics, error,
+                          _offline_difference(scenario, cell_dir)))
+    return cells
 
 
 def _offline_difference(scenario: Any, cell_dir: Path) -> float | None:

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from bench.atomic import write_whole
 from bench.commands._args import (
     EXIT_FAILED,
     EXIT_OK,
@@ -180,6 +182,11 @@ def _run(args: argparse.Namespace) -> int:
             print(f"{'PASS' if r['passed'] else 'FAIL'}  {sf.name}: {r['name']}: {r['reason']}")
         cases += cases_of(str(sf.path), mine, relations)
     failed = [c for c in cases if not c.passed]
+    summary = {"where": where, "wall_s": wall, "cells": [o.summary() for o in outcomes],
+               "relations": [c.__dict__ | {"outcome": None} for c in cases
+                             if c.outcome is None]}
+    text = json.dumps(summary, indent=1)
+    write_whole(results / "campaign.json", lambda tmp: tmp.write_text(text))
     note = f"{len(jobs)} cells in {wall:.1f} s on {where}."
     written = write_report(report, cases, "hilbench test", note)
     if args.junit is not None:

@@ -332,7 +332,14 @@ def _reference_spec(entries: dict[str, Any], path: Path, error: Any) -> str:
         elif isinstance(value, bool) or not isinstance(value, int | float):
             raise error(f"reference.{k}", f"must be a number, not {_type(value)}")
         parts.append(f"{spec_key}={_short(value) if not isinstance(value, str) else value}")
-    return kind + (":" + ",".join(parts) if parts else "")
+    spec = kind + (":" + ",".join(parts) if parts else "")
+    from bench.reference import parse_reference
+
+    try:
+        parse_reference(spec)
+    except ValueError as err:
+        raise error("reference", str(err)) from None
+    return spec
 
 
 def _segments(value: Any, error: Any) -> str:
