@@ -192,3 +192,16 @@ def test_a_dask_cluster_gives_the_local_verdicts_and_per_cycle_data(
         ma = json.loads((Path(r["out_dir"]) / "metrics.json").read_text())
         mb = json.loads((Path(h["out_dir"]) / "metrics.json").read_text())
         assert ma["criteria"] == mb["criteria"] and ma["verdict"] == mb["verdict"]
+
+
+def test_the_shipped_scenarios_pass(tmp_path: Path) -> None:
+    # The bench's own self-tests: the paper's claims as criteria and relations.
+    proc = hilbench("test", str(ROOT / "scenarios"), "--results", str(tmp_path / "runs"),
+                    "--junit", str(tmp_path / "junit.xml"), "--quiet")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    root = ET.parse(tmp_path / "junit.xml").getroot()
+    names = {c.get("name") for c in root.iter("testcase")}
+    assert root.get("failures") == "0"
+    assert {"chirp", "fig8[load=10]", "fig21[load=10,law=hinf-afb]",
+            "Fig. 8: the 15 kg feedforward fits 10 kg worse",
+            "Fig. 21: H-inf+AFB settles sooner than P-PI [load=10.0]"} <= names

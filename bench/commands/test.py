@@ -60,6 +60,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="with --scheduler: the workers write into --results themselves (a "
                    "shared file system) instead of sending the files back")
     p.add_argument("--list", action="store_true", help="list the cells and exit")
+    p.add_argument("--keys", action="store_true",
+                   help="list every scenario key (one per `hilbench run` flag) and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -129,6 +131,11 @@ def _run(args: argparse.Namespace) -> int:
     from bench.campaign.report import cases_of, write_junit, write_report
     from bench.scenario.criteria import evaluate_relation
 
+    if args.keys:
+        from bench.scenario import dump_keys
+
+        print(dump_keys())
+        return EXIT_OK
     paths = args.paths or [Path("scenarios")]
     files = scenario_files(paths)
     results = (args.results or Path("runs") / f"test-{time.strftime('%Y%m%d-%H%M%S')}")

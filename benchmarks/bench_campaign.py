@@ -1,0 +1,138 @@
+"""A 12-cell campaign: one after the other, on the local pool, on a two-worker Dask cluster.
+
+Figures, all measured in the same run on the same machine:
+
+* **sequential**: the 12 cells as 12 ``hilbench run`` commands, one after the other
+  (the baseline: what a user does without ``hilbench test``);
+* **local pool**: ``hilbench test -j N`` (default N = the core count);
+* **dask**: ``hilbench test --scheduler`` on a ``dask scheduler`` and two ``dask
+  worker`` processes (one thread each) on this machine, bound to 127.0.0.1; the
+  files come back to the client.
+
+Printed: wall time of each, the speed-up over sequential and the parallel
+efficiency (speed-up / workers), with the CPU model and the load average
+before and after (the machine may be shared: say so beside any figure).
+
+Usage: python benchmarks/bench_campaign.py [--duration S] [--jobs N] [--skip-dask]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.lifeline import child_env  # noqa: E402
+
+TWELVE = """
+[scenario]
+name = "twelve"
+[clock]
+duration = {duration}
+[matrix]
+"plant.load" = [15.0, 12.5, 10.0]
+"controller.law" = ["2dof-ppi", "ppi", "hinf", "hinf-afb"]
+[criteria]
+late_cycles = 0
+"""
+
+
+def cpu_model() -> str:
+    with open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+def load_avg() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def hilbench(*args: str) -> int:
+    return subprocess.run([sys.executable, "-m", "bench.cli", *args], cwd=ROOT, env=child_env(),
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--duration", type=float, default=0.12, help="simulated s per cell")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--skip-dask", action="store_true")
+    p.add_argument("--json", type=Path, help="also write the figures here")
+    args = p.parse_args()
+    from bench.scenario import load
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
+    scenario = tmp / "twelve.toml"
+    scenario.write_text(TWELVE.format(duration=args.duration))
+    cells = load(scenario).cells
+    print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; load average before: {load_avg()}")
+    fig: dict[str, object] = {"cpu": cpu_model(), "cores": os.cpu_count(), "cells": len(cells),
+                              "duration_s": args.duration, "load_before": load_avg()}
+
+    t0 = time.monotonic()
+    codes = [hilbench("run", *c.argv, "--out", str(tmp / "seq" / str(i)))
+             for i, c in enumerate(cells)]
+    seq = time.monotonic() - t0
+    print(f"sequential: {len(cells)} runs in {seq:.1f} s (exit codes {sorted(set(codes))})")
+
+    t0 = time.monotonic()
+    code = hilbench("test", str(scenario), "-j", str(args.jobs), "--quiet", "--results",
+                    str(tmp / "pool"))
+    pool = time.monotonic() - t0
+    print(f"local pool -j {args.jobs}: {pool:.1f} s (exit {code}); speed-up {seq / pool:.2f}, "
+          f"efficiency {seq / pool / args.jobs:.2f}")
+    fig.update(sequential_s=seq, pool_s=pool, pool_jobs=args.jobs)
+
+    if not args.skip_dask:
+        dask = _dask(scenario, tmp)
+        print(f"dask, 2 workers on loopback: {dask:.1f} s; speed-up {seq / dask:.2f}, "
+              f"efficiency {seq / dask / 2:.2f}")
+        fig["dask_s"] = dask
+    fig["load_after"] = load_avg()
+    print(f"load average after: {load_avg()}")
+    if args.json:
+        args.json.write_text(json.dumps(fig, indent=1))
+    return 0
+
+
+def _dask(scenario: Path, tmp: Path) -> float:
+    env = child_env()
+    file = tmp / "scheduler.json"
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+         "--port", "0", "--no-dashboard", "--scheduler-file", str(file)], env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        while not file.exists():
+            time.sleep(0.2)
+        address = json.loads(file.read_text())["address"]
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "distributed.cli.dask_worker", address, "--host",
+                 "127.0.0.1", "--nthreads", "1", "--no-nanny", "--no-dashboard"], env=env,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        subprocess.run([sys.executable, "-c", "import sys; from distributed import Client; "
+                        "Client(sys.argv[1]).wait_for_workers(2)", address], env=env, check=True)
+        t0 = time.monotonic()
+        hilbench("test", str(scenario), "--scheduler", address, "--quiet", "--results",
+                 str(tmp / "dask"))
+        return time.monotonic() - t0
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
