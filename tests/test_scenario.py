@@ -404,3 +404,9 @@ iae_deg_s = 1e-9
     stored = read_metadata(out / "recording.mcap")["scenario_file"]
     assert stored["text"] == sf.read_text() and stored["criteria"]["iae_deg_s"] == 1e-9
     assert os.path.basename(stored["path"]) == "s.toml"
+
+
+def test_a_run_that_ends_before_its_move_is_refused_at_load(tmp_path: Path) -> None:
+    message = refused(tmp_path, "[clock]\nduration = 0.05\n[reference]\nkind = 'scurve'\n"
+                                "time_s = 0.2\n")
+    assert "ends before the reference" in message and message.startswith(str(tmp_path))

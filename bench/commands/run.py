@@ -130,17 +130,7 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise ConfigError(f"scenario record {args.scenario_record}: {err}") from err
     name = args.controller.stem if args.controller else args.law
-    try:
-        scenario = Scenario(
-            load_kg=args.load, law=args.law, controller_file=None,
-            ff_load_kg=args.ff_load, duration_s=args.duration, amplitude_deg=args.amplitude_deg,
-            move_start_s=args.move_start, move_time_s=args.move_time,
-            dead_time_us=args.dead_time_us,
-            coulomb_nm=args.coulomb_nm, clock=args.clock, seed=args.seed,
-            reference=args.reference,
-        )
-    except ValueError as err:
-        raise ConfigError(str(err)) from err
+    scenario = scenario_of(args)
     bus = _bus(args)
     plan = recording_plan_from_args(args)
     if plan.net.zenoh_config is not None:
@@ -183,6 +173,21 @@ def _run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
+def scenario_of(args: argparse.Namespace) -> Scenario:
+    """The runner's :class:`Scenario` of the run flags (its checks included)."""
+    try:
+        return Scenario(
+            load_kg=args.load, law=args.law, controller_file=None,
+            ff_load_kg=args.ff_load, duration_s=args.duration, amplitude_deg=args.amplitude_deg,
+            move_start_s=args.move_start, move_time_s=args.move_time,
+            dead_time_us=args.dead_time_us,
+            coulomb_nm=args.coulomb_nm, clock=args.clock, seed=args.seed,
+            reference=args.reference,
+        )
+    except ValueError as err:
+        raise ConfigError(str(err)) from err
+
+
 def _from_scenario(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[str, Any]]:
     """The flags of the scenario file with the command line's on top, and its record."""
     from bench.scenario import load, merge, run_parser
@@ -195,7 +200,7 @@ def _from_scenario(args: argparse.Namespace) -> tuple[argparse.Namespace, dict[s
                           f"`hilbench test {path}`")
     words = list(getattr(args, "argv", []))
     cli = words[words.index("run") + 1:] if "run" in words else []
-    cli = [w for w in cli if w != str(args.scenario)]
+    cli = [w for w in cli if w.startswith("-") or Path(w) != args.scenario]
     parser = run_parser()
     merged = parser.parse_args(merge(sf.cells[0].argv, cli, parser))
     merged.func, merged.debug, merged.argv = args.func, args.debug, words

@@ -446,13 +446,19 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str], path: Path, cell: s
     import contextlib
     import io
 
+    from bench.commands.run import scenario_of
+
     err = io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
-            parser.parse_args(argv)
+            args = parser.parse_args(argv)
     except SystemExit:
         message = err.getvalue().strip().splitlines()[-1:] or ["invalid"]
         raise ScenarioError(f"{path}: {cell}: {message[0].removeprefix('error: ')}") from None
+    try:
+        scenario_of(args)  # what the runner refuses (a run that ends before its move, ...)
+    except ConfigError as e:
+        raise ScenarioError(f"{path}: {cell}: {e}") from None
 
 
 def merge(scenario_argv: list[str], cli_argv: list[str],
