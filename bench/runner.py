@@ -427,7 +427,8 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     run_name = safe_chunk(run_name or out_dir.name)
     out_dir.mkdir(parents=True, exist_ok=True)
     env = _child_env()
-    timeout = timeout_s if timeout_s is not None else 120.0 + 200.0 * s.duration_s
+    timeout = (timeout_s if timeout_s is not None
+               else (120.0 + 200.0 * s.duration_s) * timing_slack())
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
     # The tees close after the processes stopped, with their last lines read.
     with _tees(logs) as tees, _processes() as procs:

@@ -58,7 +58,8 @@ start_s = 0.005
 iae_deg_s = 1e-9
 """
 
-pytestmark = pytest.mark.slow
+# Real runs: about a minute on an idle 2-core machine, many more under load.
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
 def hilbench(*args: str) -> subprocess.CompletedProcess[str]:

@@ -117,7 +117,7 @@ def test_flags_override_the_file() -> None:
     ("[criteria]\nwobble = 1\n", 2, "criteria.wobble: unknown criterion"),
     ("[criteria]\nemcy = 'some'\n", 2, "criteria.emcy: use \"none\" or an array"),
     ("[matrix]\n'plant.load' = []\n", 2, "matrix.plant.load: must be a non-empty array"),
-    ("[matrix]\n'plant.load' = [15, 11]\n", 1, "plant.load: 11 is not one of"),
+    ("[matrix]\n'plant.load' = [15, 11]\n", 2, "matrix.plant.load: 11 is not one of"),
     ("[[fault]]\nkind = 'drop'\n", 1, "fault: this bench's `hilbench run` has no --fault"),
     ("[matrix]\n'plant.load' = [15, 10]\n[[relation]]\nmetric = 'overshoot_deg'\n"
      "a = {'plant.load' = 12.5}\nb = {'plant.load' = 15.0}\n", 3,

@@ -144,24 +144,37 @@ class _Where:
     """Line numbers of keys in a TOML text, found by a light scan (tomllib has none)."""
 
     _HEADER = re.compile(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
-    _KEY = re.compile(r'^\s*("([^"]+)"|[A-Za-z0-9_.-]+)\s*=')
+    _KEY = re.compile(r"""^\s*("([^"]+)"|'([^']+)'|[A-Za-z0-9_.-]+)\s*=""")
 
     def __init__(self, text: str) -> None:
         self.lines: dict[str, int] = {}
         table = ""
+        arrays: dict[str, int] = {}
         for n, line in enumerate(text.splitlines(), start=1):
             h = self._HEADER.match(line)
             if h:
-                table = h.group(1).replace('"', "").replace(" ", "")
+                table = h.group(1).replace('"', "").replace("'", "").replace(" ", "")
                 self.lines.setdefault(table, n)
+                if line.lstrip().startswith("[["):
+                    arrays[table] = arrays.get(table, -1) + 1
+                    table = f"{table}[{arrays[table]}]"
+                    self.lines.setdefault(table, n)
                 continue
             k = self._KEY.match(line)
             if k:
-                name = k.group(2) or k.group(1)
+                name = k.group(2) or k.group(3) or k.group(1)
                 self.lines.setdefault(f"{table}.{name}" if table else name, n)
 
     def line(self, path: str) -> int | None:
         """The line of ``path`` (or of its nearest enclosing table)."""
+        bare = re.sub(r"\[\d+\]", "", path)
+        for p in (path, bare):
+            found = self._find(p)
+            if found is not None:
+                return found
+        return None
+
+    def _find(self, path: str) -> int | None:
         while path:
             if path in self.lines:
                 return self.lines[path]
@@ -224,6 +237,9 @@ def loads(text: str, path: Path = Path("<string>")) -> ScenarioFile:
         table, _, name = key.partition(".")
         if table in SPECIAL or not name:
             raise error(f"matrix.{key}", "must name a run key as TABLE.KEY, e.g. plant.load")
+        if key in known:
+            for value in values:
+                _flag(known[key], value, path, error, f"matrix.{key}")
     from bench.scenario.criteria import check_criteria
 
     criteria = data.get("criteria", {})
