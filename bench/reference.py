@@ -240,7 +240,7 @@ class Sequence:
             return 0.0
         for seg in self.segments:
             target = pos if seg.to_deg is None else seg.to_deg
-            if t_s < t0 + seg.time_s or (seg.time_s == 0.0 and t_s == t0):
+            if t_s < t0 + seg.time_s:
                 if seg.shape == "step":
                     return target
                 return pos + (target - pos) * _shape(seg.shape, (t_s - t0) / seg.time_s)

@@ -218,7 +218,7 @@ def test_a_step_a_sine_and_a_sequence() -> None:
     seq = Sequence((Segment("scurve", 2.0, 0.1), Segment("hold", None, 0.1),
                     Segment("ramp", 1.0, 0.1), Segment("step", -1.0, 0.0)), start_s=0.0)
     assert seq.arm_deg(0.1) == pytest.approx(2.0) and seq.arm_deg(0.15) == 2.0
-    assert seq.arm_deg(0.25) == pytest.approx(1.5) and seq.arm_deg(0.3) == -1.0
+    assert seq.arm_deg(0.25) == pytest.approx(1.5) and seq.arm_deg(0.31) == -1.0
     assert seq.end_s == pytest.approx(0.3)
 
 

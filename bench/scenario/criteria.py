@@ -213,8 +213,8 @@ def evaluate_relation(rel: dict[str, Any], cells: list[tuple[dict[str, Any], dic
         label = ",".join(f"{k.rpartition('.')[2]}={v}" for k, v in values.items()
                          if k not in a)
         if partner is None or not metrics or not partner:
-            results.append(_result(name, False, None, None,
-                                   f"[{label}]: a cell of the pair did not run"))
+            results.append(_result(f"{name} [{label}]" if label else name, False, None, None,
+                                   "a cell of the pair did not run"))
             continue
         x, y = relation_value(metrics, metric), relation_value(partner, metric)
         passed = x < factor * y if op == "<" else x > factor * y
