@@ -24,7 +24,7 @@ from bench.commands._args import (
 from protocols.errors import ConfigError, HilBenchError
 
 SUBCOMMANDS = ("run", "conformance", "record", "inspect", "design", "analyze", "sweep",
-               "replay", "compare")
+               "replay", "compare", "test")
 
 
 def build_parser(commands: tuple[str, ...] = SUBCOMMANDS) -> argparse.ArgumentParser:
@@ -45,6 +45,8 @@ def main(argv: list[str] | None = None, commands: tuple[str, ...] = SUBCOMMANDS)
     """Entry point of ``hilbench``; returns the exit code."""
     parser = build_parser(commands)
     args = parser.parse_args(argv)
+    # The words as given: `hilbench run scenario.toml FLAGS` lays the flags over the file's.
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         code: int = args.func(args)
         return code
