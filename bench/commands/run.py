@@ -84,10 +84,9 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     t.add_argument("--robot", choices=["single-axis", "two-link"], default="single-axis",
                    help="single-axis: the three-mass flexible arm on one node; two-link: the "
                    "two-link arm on nodes 1 and 2 in the voltage mode, --law h2 (what the "
-                   "default law means there) or pid2 (default: %(default)s)")
-    t.add_argument("--reference", choices=["step", "sine"], default="step",
-                   help="two-link reference: step = 30 deg, then 60 deg at 0.5 s; sine = "
-                   "30 deg sin(t), 30 deg sin(2t) (default: %(default)s)")
+                   "default law means there) or pid2, --reference step (30 deg, then 60 deg "
+                   "at 0.5 s; the default) or sine (30 deg sin(t), 30 deg sin(2t)) "
+                   "(default: %(default)s)")
     t.add_argument("--m2-step", metavar="AT_S:KG",
                    help="two-link: the gripper mass m2 becomes KG kg at AT_S s of the drives' "
                    "simulated time")
@@ -227,9 +226,12 @@ def _run_two_link(args: argparse.Namespace) -> int:
                               f"KG > 0")
     if args.clock != "lockstep":
         raise ConfigError("--robot two-link runs in lockstep only")
+    reference = args.reference or "step"
+    if reference not in ("step", "sine"):
+        raise ConfigError(f"--robot two-link takes --reference step or sine, not {reference!r}")
     law = "custom" if controller else args.law
     scenario = TwoLinkScenario(law=args.law if controller is None else "h2",
-                               controller_file=controller, reference=args.reference,
+                               controller_file=controller, reference=reference,
                                duration_s=args.duration, ts_us=ts_us, m2_step=m2,
                                params_file=str(args.params.resolve()) if args.params else None)
     bus = _bus(args)
