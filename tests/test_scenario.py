@@ -52,12 +52,14 @@ def test_every_run_flag_has_a_key_in_its_table() -> None:
 
 def test_a_flag_added_to_the_run_parser_gets_a_key_without_a_change_here() -> None:
     parser = sc.run_parser()
-    parser.add_argument("--controller-cmd")
-    parser.add_argument("--robot", choices=["flex", "two-link"])
+    present = {s for a in parser._actions for s in a.option_strings}
+    for flag, kw in (("--controller-cmd", {}), ("--robot", {"choices": ["flex", "two-link"]})):
+        if flag not in present:  # flags that other parts of the bench add
+            parser.add_argument(flag, **kw)  # type: ignore[arg-type]
     parser.add_argument("--something-new", type=int)
     keys = sc.keys(parser)
     assert keys["controller.controller_cmd"].flag == "--controller-cmd"
-    assert keys["plant.robot"].action.choices == ["flex", "two-link"]
+    assert "two-link" in keys["plant.robot"].action.choices
     assert keys["run.something_new"].flag == "--something-new"
 
 

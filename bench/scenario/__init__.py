@@ -41,7 +41,7 @@ from protocols.errors import ConfigError
 #: own: ``bus``, ``telemetry``). A dest that none names is a key of ``[run]``.
 TABLE_OF: dict[str, str] = {
     "load": "plant", "dead_time_us": "plant", "coulomb_nm": "plant", "seed": "plant",
-    "robot": "plant",
+    "robot": "plant", "m2_step": "plant", "params": "plant",
     "law": "controller", "controller": "controller", "ff_load": "controller",
     "controller_cmd": "controller", "external": "controller",
     "amplitude_deg": "reference", "move_time": "reference", "move_start": "reference",
