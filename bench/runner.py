@@ -36,6 +36,7 @@ import numpy as np
 from bench.atomic import write_whole
 from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK, integer, number
 from bench.config import BusConfig, timing_slack
+from bench.external import ExternalMaster, MasterOutcome
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
@@ -296,10 +297,12 @@ class _LogTee:
         with contextlib.suppress(OSError):  # then the lines are kept in memory only
             self._file = open(path, "wb")  # noqa: SIM115 - closed by the pump or close()
 
-    def start(self, args: list[str], env: dict[str, str]) -> subprocess.Popen[bytes]:
-        """Start the child with its stdout and stderr into this tee."""
+    def start(self, args: list[str], env: dict[str, str], **popen: Any
+              ) -> subprocess.Popen[bytes]:
+        """Start the child with its stdout and stderr into this tee (``popen``: more
+        :class:`subprocess.Popen` arguments)."""
         proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
+                                stdin=subprocess.DEVNULL, **popen)
         assert proc.stdout is not None
         self._thread = threading.Thread(target=self._pump, args=(proc.stdout,),
                                         name=f"log {self.path.name}", daemon=True)
@@ -634,9 +637,182 @@ def _telemetry_metrics(outcome: RecorderOutcome | None,
     return out
 
 
+def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMaster,
+                     timeout_s: float | None = None, recording: RecordingPlan | None = None,
+                     run_name: str | None = None) -> tuple[RecorderOutcome, MasterOutcome]:
+    """Start the recorder and the drive, then the user's program (or wait for a master
+    started elsewhere); the drive ends the run on its own clock (:mod:`bench.external`).
+
+    Writes the scenario's reference to ``OUT/reference.csv`` first. A program that cannot
+    start raises :class:`~protocols.errors.ConfigError` (exit code 2) with everything
+    stopped; every other end of the program is an outcome for the verdict.
+    """
+    from bench import external
+    from bench.reference import SCurve
+    from bench.scoring import Reference
+
+    plan = recording or RecordingPlan()
+    run_name = safe_chunk(run_name or out_dir.name)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ts_s = s.ts_us * 1e-6
+    ref_path = out_dir / "reference.csv"
+    ref = Reference.s_curve(SCurve(s.amplitude_deg, s.move_start_s, s.move_time_s),
+                            s.duration_s, ts_s)
+    _write_output(ref_path, ref.write_csv)
+    env = _child_env()
+    timeout = (ext.timeout_s if ext.timeout_s is not None
+               else ext.start_timeout_s + 60.0 + 200.0 * s.duration_s)
+    logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
+    with _tees(logs) as tees, _processes() as procs:
+        recorder = None
+        telemetry: list[str] = []
+        if plan.telemetry:
+            connect = list(plan.net.connect)
+            if plan.recorder:
+                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"])
+                procs.append(recorder.proc)
+                connect.insert(0, recorder.endpoint)
+            expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
+            net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
+                                  plan.net.zenoh_config)
+            telemetry = [*net.to_args(), *PublishOptions(
+                run_name, plan.batch_cycles, plan.queue_batches,
+                10.0 if expected else 0.0).to_args()]
+        drive_args = [*_drive_args(s, bus, out_dir / "drive.npz", telemetry),
+                      "--run-for", str(s.duration_s),
+                      "--idle-timeout", str(ext.stall_timeout_s),
+                      "--start-timeout", str(ext.start_timeout_s)]
+        drive = tees["drive"].start(drive_args, env)
+        procs.append(drive)
+        program = None
+        if ext.command is not None:
+            values = external.settings(bus, s.node_id, ref_path, s.duration_s, s.ts_us,
+                                       s.clock, out_dir)
+            # The program is no process of the bench: it gets the user's environment
+            # (not this checkout on PYTHONPATH) plus the run's settings.
+            program = external.start(external.argv(ext.command, values),
+                                     external.environment(dict(os.environ), values),
+                                     tees["controller"])
+        try:
+            master = external.supervise(drive, program, timeout, tees["controller"],
+                                        tees["drive"])
+        finally:
+            if program is not None and program.poll() is None:
+                external.stop_group(program)
+        return (recorder.stop() if recorder is not None else RecorderOutcome()), master
+
+
+def collect_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMaster,
+                     master: MasterOutcome, recording: RecorderOutcome | None = None,
+                     allow_loss: bool = False,
+                     max_late_fraction: float = MAX_LATE_FRACTION) -> dict[str, Any]:
+    """metrics.json and run.png of a run with an external master, from the drive alone.
+
+    Beyond the verdict of a built-in run, the controller under test fails
+    (``verdict["failed"]``, exit code 1) with the reason: ``no_master``,
+    ``never_operational``, ``never_enabled``, ``left_enabled``, ``controller_exited``,
+    ``controller_stalled``, ``controller_timeout``, ``bus_flood``, ``malformed_frames``,
+    ``drive_failed``.
+    """
+    from bench.scoring import (
+        MAX_FLOOD_FRACTION,
+        Reference,
+        enable_index,
+        fail,
+        score_drive,
+        wire_metrics,
+    )
+
+    ts_s = s.ts_us * 1e-6
+    ref = Reference.read_csv(out_dir / "reference.csv")
+    try:
+        drive = _load_npz(out_dir / "drive.npz", "drive emulator")
+    except PeerLostError as err:
+        drive = None
+        why = f"{err}; {master.detail}"
+    if drive is not None:
+        m, series = score_drive(drive, ref, s.move_start_s, PEAK_TORQUE_NM, s.duration_s)
+        stats = json.loads(str(drive["stats_json"]))
+        wire = wire_metrics(drive, ts_s, bus.fd, bus.bitrate, bus.data_bitrate)
+    else:
+        m, series, stats, wire = {"cycles": 0}, None, {}, {}
+        m["verdict"] = {"valid": False, "reasons": [], "notes": [], "explanations": {}}
+        fail(m["verdict"], "drive_failed", why)
+    v = m["verdict"]
+    cycles = int(m.get("cycles", 0))
+    syncs = int(wire.get("syncs", 0))
+    command = ext.command or "(--external: a master started elsewhere)"
+    if master.ended == "drive_failed":
+        fail(v, "drive_failed", master.detail)
+    elif master.ended == "program_exited" and wire.get("stop") != "duration":
+        fail(v, "controller_exited", f"the controller exited with code {master.exit_code} "
+             f"after {syncs} SYNCs, {cycles} of {round(s.duration_s / ts_s) + 1} cycles "
+             f"enabled: {master.detail}")
+    elif master.exit_code not in (0, None):
+        fail(v, "controller_exited", f"the controller exited with code {master.exit_code} "
+             f"at the end of the run: {master.detail}")
+    elif master.ended == "timeout":
+        fail(v, "controller_timeout", f"the run did not end: {master.detail}")
+    elif master.ended == "idle" and syncs == 0:
+        fail(v, "no_master", f"no SYNC came within {ext.start_timeout_s:g} s "
+             + (f"of starting {command!r}" if ext.command else "(--external-wait)"))
+    elif master.ended == "idle":
+        fail(v, "controller_stalled", f"the master stopped sending SYNC after {syncs} SYNCs "
+             f"({cycles} cycles enabled): none for {ext.stall_timeout_s:g} s")
+    if drive is not None and not stats.get("nmt_operational") and syncs:
+        fail(v, "never_operational", "the master never started the drive with NMT "
+             "(command 0x01 'start remote node' to node "
+             f"{s.node_id}): no PDO was exchanged")
+    if "never_enabled" in v["reasons"] and "never_operational" in v["reasons"]:
+        v["reasons"].remove("never_enabled")
+        v["explanations"].pop("never_enabled")
+    flood = int(wire.get("flood_cycles", 0))
+    if flood > max(1, MAX_FLOOD_FRACTION * syncs):
+        fail(v, "bus_flood", f"{flood} of {syncs} SYNC intervals carried more frames than one "
+             f"cycle of {s.ts_us:g} us can on this bus (up to {wire['frames_per_cycle_max']} "
+             f"frames, room for {wire['frames_per_cycle_capacity']})")
+    malformed = {k: int(n) for k, n in stats.items()
+                 if k.startswith("malformed") or k == "sdo_bad_length"}
+    if sum(malformed.values()):
+        fail(v, "malformed_frames", "the master sent malformed frames: " + ", ".join(
+            f"{n} {k}" for k, n in malformed.items() if n))
+    missing = int(stats.get("rpdo_missed", 0))
+    if s.clock == "realtime" and cycles and missing / cycles > max_late_fraction:
+        v["reasons"].append("late_cycles")
+        v["explanations"]["late_cycles"] = (
+            f"{100 * missing / cycles:.2f} % of the cycles had no command before their SYNC "
+            f"(more than {100 * max_late_fraction:g} %; --max-late-pct)")
+        v["valid"] = False
+    metrics: dict[str, Any] = {
+        "scenario": asdict(s),
+        "bus": asdict(bus),
+        **m,
+        "master": {"kind": "external", "command": ext.command, **master.to_dict()},
+        "enable_cycle": enable_index(drive["state"]) if drive is not None else None,
+        "missing_rpdo_cycles": missing,
+        "late_cycles": missing,
+        "malformed_frames": sum(malformed.values()),
+        "emergencies": {k.removeprefix("emcy_"): int(n) for k, n in stats.items()
+                        if k.startswith("emcy_")},
+        "wire": wire,
+        "max_late_fraction": max_late_fraction,
+        "telemetry": _telemetry_metrics(recording, None),
+    }
+    _judge_telemetry(v, metrics["telemetry"], allow_loss)
+    text = json.dumps(metrics, indent=2)
+    _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
+    if series is not None and len(series.time_s) >= 2:
+        title = f"external controller, {s.load_kg:g} kg load, {s.amplitude_deg:g} deg S-curve"
+        _write_output(out_dir / "run.png", lambda tmp: plot_run(
+            tmp, series.time_s, series.arm_deg, series.ref_deg, series.tau_cmd_nm,
+            series.tau_applied_nm, title))
+    return metrics
+
+
 def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
         recording: RecordingPlan | None = None,
-        max_late_fraction: float = MAX_LATE_FRACTION) -> RunResult:
+        max_late_fraction: float = MAX_LATE_FRACTION,
+        external: ExternalMaster | None = None) -> RunResult:
     """Execute and collect one scenario. Starts (and stops) an embedded bus if needed.
 
     ``RunResult.error`` is set (exit code 1) when the recording failed; metrics.json
@@ -645,16 +821,24 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     refused) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
-    with _bus_service(bus):
-        outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
-    metrics = collect(s, bus, out_dir, run_name, outcome,
-                      allow_loss=recording is not None and recording.allow_loss,
-                      max_late_fraction=max_late_fraction)
-    files = {k: str(out_dir / k) for k in ("metrics.json", "run.png")}
+    allow_loss = recording is not None and recording.allow_loss
+    if external is not None:
+        with _bus_service(bus):
+            outcome, master = execute_external(s, bus, out_dir, external, timeout_s, recording,
+                                               run_name)
+        metrics = collect_external(s, bus, out_dir, external, master, outcome, allow_loss,
+                                   max_late_fraction)
+    else:
+        with _bus_service(bus):
+            outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
+        metrics = collect(s, bus, out_dir, run_name, outcome, allow_loss=allow_loss,
+                          max_late_fraction=max_late_fraction)
+    files = {k: str(out_dir / k) for k in ("metrics.json", "run.png") if (out_dir / k).exists()}
     if outcome.path is not None and outcome.path.exists():
         files["recording.mcap"] = str(outcome.path)
-    code = EXIT_FAILED if outcome.error else (
-        EXIT_OK if metrics["verdict"]["valid"] else EXIT_INVALID)
+    v = metrics["verdict"]
+    code = EXIT_FAILED if outcome.error or v.get("failed") else (
+        EXIT_OK if v["valid"] else EXIT_INVALID)
     return RunResult(out_dir, metrics, code, error=outcome.error, files=files)
 
 
@@ -685,6 +869,10 @@ def _bus_service(bus: BusConfig) -> Iterator[None]:
 
 def summary(metrics: dict[str, Any]) -> str:
     """A few lines for the terminal."""
+    if "iae_deg_s" not in metrics:  # the controller under test never ran the move
+        v = metrics["verdict"]
+        return "verdict: FAILED (exit code 1): " + "; ".join(
+            v["explanations"][c] for c in v["reasons"])
     st = metrics["settling_time_s"]
     load = metrics.get("bus_load", {})
     over = metrics["overshoot_deg"]
@@ -708,8 +896,9 @@ def summary(metrics: dict[str, Any]) -> str:
     v = metrics.get("verdict")
     if v is not None:
         why = "; ".join(v["explanations"][c] for c in v["reasons"] + v["notes"])
-        lines.append(("verdict: valid" if v["valid"] else
-                      "verdict: NOT VALID (exit code 3)") + (f": {why}" if why else ""))
+        head = ("verdict: FAILED (exit code 1)" if v.get("failed") else
+                "verdict: valid" if v["valid"] else "verdict: NOT VALID (exit code 3)")
+        lines.append(head + (f": {why}" if why else ""))
     if "mean_pct" in load:
         rate = f"{load['bitrate'] // 1000} kbit/s"
         if load.get("fd"):

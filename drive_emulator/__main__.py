@@ -62,6 +62,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz) on exit")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
+    p.add_argument("--run-for", type=number(gt=0, unit=" s"), metavar="S",
+                   help="stop (exit 0) once S simulated seconds have passed since the drive "
+                   "entered OPERATION ENABLED (default: serve until stopped)")
+    p.add_argument("--idle-timeout", type=number(gt=0, unit=" s"), metavar="S",
+                   help="stop (exit 6) when no SYNC has come from the bus for S wall-clock "
+                   "seconds: no master appeared, or it stalled (default: wait forever)")
+    p.add_argument("--start-timeout", type=number(gt=0, unit=" s"), metavar="S",
+                   help="the same before the first SYNC (default: --idle-timeout)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -103,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry)
+    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
+                 run_for_s=args.run_for, idle_timeout_s=args.idle_timeout,
+                 start_timeout_s=args.start_timeout)
 
 
 if __name__ == "__main__":

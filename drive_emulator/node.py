@@ -424,6 +424,7 @@ class DriveNode:
             self._leave_operational()
         self.nmt_state = state
         if state == NmtState.OPERATIONAL:
+            self.stats["nmt_operational"] += 1  # how often a master started the node
             now = self.now_s
             for tp in self._tpdos.values():
                 tp.restart(now)

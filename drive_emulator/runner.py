@@ -44,12 +44,24 @@ def serve(
     stop: threading.Event | None = None,
     fd: bool = False,
     telemetry: Publisher | None = None,
+    run_for_s: float | None = None,
+    idle_timeout_s: float | None = None,
+    start_timeout_s: float | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
     Returns the process exit code: 0 after a requested stop, 3 if the parent
     process went away, 4 if the bus failed, 5 if the record could not be
-    written (the reason is logged with the file's name; no partial file is left).
+    written (the reason is logged with the file's name; no partial file is left),
+    6 if no SYNC came for ``idle_timeout_s`` wall-clock seconds (no master, or
+    one that stalled; before the first SYNC ``start_timeout_s`` if given).
+    With ``run_for_s`` it stops by itself (0) once that much simulated time
+    has passed since it entered OPERATION ENABLED: a run whose master is not
+    the bench's own ends on the drive's clock.
+
+    Whatever the master, the record also says how it behaved on the wire
+    (:class:`WireLog`): when each SYNC and RPDO arrived, the frames between two
+    SYNCs, and why the loop stopped.
 
     With ``telemetry`` the node's cycle record is published as
     ``drive<id>/state`` (:func:`bench.telemetry.sources.drive_tap`): a length
@@ -85,7 +97,14 @@ def serve(
     # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
     # run really got, seen from the drive, whatever paced it.
     sync_arrivals: list[float] = []
+    wire = WireLog(node.node_id)
+    enabled_at_s: float | None = None
+    last_sync = time.monotonic()
     timeout, nap = 0.5, 0.0
+    if idle_timeout_s is not None:
+        timeout = min(timeout, idle_timeout_s / 4)
+    if start_timeout_s is None:
+        start_timeout_s = idle_timeout_s
     try:
         for cob_id, data in node.boot(now):
             send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
@@ -107,7 +126,18 @@ def serve(
                     log.error("parent process %d is gone; stopping", parent_pid)
                     code = 3
                     break
+            limit = idle_timeout_s if wire.sync_rx_s else start_timeout_s
+            if limit is not None and time.monotonic() - last_sync > limit:
+                wire.stop = "idle"
+                log.error("no SYNC on the bus for %g s; stopping", limit)
+                code = 6
+                break
+            if msg is None:
                 continue
+            arrived = time.monotonic()
+            wire.on_frame(msg.arbitration_id, arrived)
+            if msg.arbitration_id == cob.SYNC_ID:
+                last_sync = arrived
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 node.stats["ignored_frames"] += 1
                 continue
@@ -124,21 +154,31 @@ def serve(
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             if tap is not None:
                 tap.poll()
+            if run_for_s is not None and msg.arbitration_id == cob.SYNC_ID:
+                if enabled_at_s is None and node.drive.state == State.OPERATION_ENABLED:
+                    enabled_at_s = node.axis.time_s
+                if (enabled_at_s is not None
+                        and node.axis.time_s - enabled_at_s >= run_for_s - 1e-9):
+                    wire.stop = "duration"
+                    break
     except StopRequested as why:
+        wire.stop = "signal"
         log.info("stop requested (%s)", why)
     except (can.CanError, BusError, OSError) as err:
+        wire.stop = "bus_failed"
         log.error("bus failed: %s", err)
         code = 4
     finally:
         if main_thread:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            # A stop request from now on waits for the record to be written.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
         if record_path is not None and node.record is not None:
             try:
                 save_record(record_path, node, cpu,
-                            sync_period(sync_arrivals, node.axis.config.ts_s))
+                            sync_period(sync_arrivals, node.axis.config.ts_s), wire)
             except OSError as err:
                 log.error("cannot write the drive's record %s: %s", record_path,
                           err.strerror or err)
@@ -146,6 +186,9 @@ def serve(
         bus.shutdown()
         if telemetry is not None:
             telemetry.close(timeout_s=5.0)
+        if main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
     return code
 
 
@@ -180,13 +223,54 @@ def sync_period(arrivals_s: list[float], ts_s: float) -> dict[str, float | int]:
             "p99_us": float(np.percentile(dev_us, 99)), "max_us": float(dev_us.max())}
 
 
+class WireLog:
+    """How the master behaved on the wire, seen from the drive.
+
+    Attributes
+    ----------
+    sync_rx_s : wall-clock arrival of every SYNC (monotonic s)
+    rpdo_rx_s : wall-clock arrival of every RPDO addressed to this node (monotonic s)
+    rx_per_sync : frames received between one SYNC and the next (the first entry
+        counts the frames before the first SYNC: boot, SDO configuration)
+    stop : why the serve loop ended (``duration``, ``idle``, ``signal``,
+        ``bus_failed``; empty while running)
+    """
+
+    def __init__(self, node_id: int) -> None:
+        self.sync_rx_s: list[float] = []
+        self.rpdo_rx_s: list[float] = []
+        self.rx_per_sync: list[int] = [0]
+        self.stop = ""
+        self._rpdo_ids = frozenset(base + node_id for base in (0x200, 0x300, 0x400, 0x500))
+
+    def on_frame(self, cob_id: int, now_s: float) -> None:
+        """Count one received frame (any identifier) that arrived at ``now_s``."""
+        if cob_id == cob.SYNC_ID:
+            self.sync_rx_s.append(now_s)
+            self.rx_per_sync.append(1)
+            return
+        self.rx_per_sync[-1] += 1
+        if cob_id in self._rpdo_ids:
+            self.rpdo_rx_s.append(now_s)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The log as arrays for the record file (``wire_*``)."""
+        return {"wire_sync_rx_s": np.asarray(self.sync_rx_s, dtype=float),
+                "wire_rpdo_rx_s": np.asarray(self.rpdo_rx_s, dtype=float),
+                "wire_rx_per_sync": np.asarray(self.rx_per_sync, dtype=np.int64),
+                "wire_stop": np.asarray(self.stop)}
+
+
 def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None,
-                sync: dict[str, float | int] | None = None) -> None:
-    """Write the node's cycle record, counters, the serve loop's CPU time (s)
-    and the SYNC period deviation (:func:`sync_period`) (numpy .npz, written
-    atomically)."""
+                sync: dict[str, float | int] | None = None,
+                wire: WireLog | None = None) -> None:
+    """Write the node's cycle record, counters, the serve loop's CPU time (s),
+    the SYNC period deviation (:func:`sync_period`) and the :class:`WireLog`
+    (numpy .npz, written atomically)."""
     assert node.record is not None
     arrays = {k: np.asarray(v) for k, v in asdict(node.record).items()}
+    if wire is not None:
+        arrays.update(wire.arrays())
     # The CPU times and SYNC timing go with the counters: all differ from run to run.
     arrays["stats_json"] = np.asarray(json.dumps(
         {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}}))

@@ -20,6 +20,7 @@ from bench.commands._args import (
 )
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
+from bench.external import DEFAULT_STALL_S, DEFAULT_START_S, ExternalMaster, check_startable
 from bench.metrics import MAX_LATE_FRACTION
 from bench.runner import (
     RunError,
@@ -71,7 +72,49 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "not valid, exit code 3; 100 keeps going whatever the lateness "
                    "(default: %(default)g)")
     add_recording_arguments(p)
+    g = p.add_argument_group(
+        "controller under test", "Run your own master instead of the bench's: the bench "
+        "starts the bus, the recorder and the drive, then CMD (or waits for a master "
+        "started elsewhere), ends the run on the drive's clock after --duration and scores "
+        "it from the drive's truth. The README's 'Test your own controller' is the contract.")
+    g.add_argument("--controller-cmd", metavar="'CMD ARGS'",
+                   help="start this program as the master, split like a shell would (no shell "
+                   "runs); placeholders {interface} {channel} {bitrate} {data_bitrate} {fd} "
+                   "{node} {reference} {duration} {ts_us} {clock} {out}, also in the "
+                   "environment as HILBENCH_CAN_INTERFACE, HILBENCH_CAN_CHANNEL, ..., "
+                   "HILBENCH_REFERENCE (a CSV time_s,arm_deg)")
+    g.add_argument("--external", action="store_true",
+                   help="start no controller: wait for a master started elsewhere (e.g. on "
+                   "can0) for --external-wait seconds")
+    g.add_argument("--external-wait", type=number(gt=0, unit=" s"), default=None, metavar="S",
+                   help="wall-clock seconds to wait for the master's first SYNC (default: "
+                   f"{DEFAULT_START_S:g}; with --external 60)")
+    g.add_argument("--stall-timeout", type=number(gt=0, unit=" s"), default=DEFAULT_STALL_S,
+                   metavar="S", help="no SYNC for S wall-clock seconds mid-run: the master "
+                   "stalled, a failed run (default: %(default)g)")
+    g.add_argument("--controller-timeout", type=number(gt=0, unit=" s"), default=None,
+                   metavar="S", help="wall-clock limit of the whole run with an external "
+                   "master (default: from --duration)")
     p.set_defaults(func=_run)
+
+
+def _external(args: argparse.Namespace) -> ExternalMaster | None:
+    """The controller under test of the flags, checked before anything starts."""
+    if args.controller_cmd is None and not args.external:
+        return None
+    if args.controller_cmd is not None and args.external:
+        raise ConfigError("--controller-cmd and --external exclude each other: the first "
+                          "starts the master, the second waits for one started elsewhere")
+    if args.controller is not None:
+        raise ConfigError("--controller (a controller file for the bench's master) and an "
+                          "external master exclude each other")
+    wait = args.external_wait if args.external_wait is not None else (
+        60.0 if args.external else DEFAULT_START_S)
+    ext = ExternalMaster(args.controller_cmd, start_timeout_s=wait,
+                         stall_timeout_s=args.stall_timeout, timeout_s=args.controller_timeout)
+    if ext.command is not None:
+        check_startable(ext.command)
+    return ext
 
 
 def _controller_file(path: Path, ts_us: float) -> str:
@@ -111,7 +154,8 @@ def _bus(args: argparse.Namespace) -> BusConfig:
 
 
 def _run(args: argparse.Namespace) -> int:
-    name = args.controller.stem if args.controller else args.law
+    ext = _external(args)
+    name = args.controller.stem if args.controller else ("external" if ext else args.law)
     try:
         scenario = Scenario(
             load_kg=args.load, law=args.law, controller_file=None,
@@ -139,7 +183,7 @@ def _run(args: argparse.Namespace) -> int:
         writable_file(plan.path, "recording")
     try:
         result = run(scenario, bus, out, recording=plan,
-                     max_late_fraction=args.max_late_pct / 100.0)
+                     max_late_fraction=args.max_late_pct / 100.0, external=ext)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")
