@@ -682,10 +682,18 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
                       "--run-for", str(s.duration_s),
                       "--idle-timeout", str(ext.stall_timeout_s),
                       "--start-timeout", str(ext.start_timeout_s)]
-        drive = tees["drive"].start(drive_args, env)
+        ready = out_dir / ".drive-ready"
+        ready.unlink(missing_ok=True)
+        drive = tees["drive"].start([*drive_args, "--ready-file", str(ready)], env)
         procs.append(drive)
         program = None
-        if ext.command is not None:
+        # The program starts once the drive is on the bus (its boot-up sent), so that
+        # nothing it sends first is lost.
+        deadline = time.monotonic() + 30.0 * timing_slack()
+        while not ready.exists() and drive.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        ready.unlink(missing_ok=True)
+        if ext.command is not None and drive.poll() is None:
             values = external.settings(bus, s.node_id, ref_path, s.duration_s, s.ts_us,
                                        s.clock, out_dir)
             # The program is no process of the bench: it gets the user's environment

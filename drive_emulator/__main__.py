@@ -68,6 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-timeout", type=number(gt=0, unit=" s"), metavar="S",
                    help="stop (exit 6) when no SYNC has come from the bus for S wall-clock "
                    "seconds: no master appeared, or it stalled (default: wait forever)")
+    p.add_argument("--ready-file", type=Path, metavar="FILE",
+                   help="create FILE once on the bus, boot-up sent (for orchestrators)")
     p.add_argument("--start-timeout", type=number(gt=0, unit=" s"), metavar="S",
                    help="the same before the first SYNC (default: --idle-timeout)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -113,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
                  run_for_s=args.run_for, idle_timeout_s=args.idle_timeout,
-                 start_timeout_s=args.start_timeout)
+                 start_timeout_s=args.start_timeout, ready_file=args.ready_file)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ def serve(
     run_for_s: float | None = None,
     idle_timeout_s: float | None = None,
     start_timeout_s: float | None = None,
+    ready_file: Path | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
@@ -58,6 +59,9 @@ def serve(
     With ``run_for_s`` it stops by itself (0) once that much simulated time
     has passed since it entered OPERATION ENABLED: a run whose master is not
     the bench's own ends on the drive's clock.
+
+    ``ready_file`` is created once the drive is on the bus and has sent its
+    boot-up (an orchestrator starts a master only then).
 
     Whatever the master, the record also says how it behaved on the wire
     (:class:`WireLog`): when each SYNC and RPDO arrived, the frames between two
@@ -108,6 +112,9 @@ def serve(
     try:
         for cob_id, data in node.boot(now):
             send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
+        if ready_file is not None:
+            ready_file.touch()
+        last_sync = time.monotonic()
         while True:
             if realtime:
                 now = clock()

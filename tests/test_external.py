@@ -1,0 +1,151 @@
+"""The controller under test: a program of the user's, run and scored by the bench.
+
+Every run here is a real one: broker, drive, recorder and the user's program
+as processes on the embedded bus. The programs import nothing from hilbench
+(``examples/pd_controller.py``, ``tests/data/bad_master.py``).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.config import timing_slack
+from bench.scoring import Reference
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "pd_controller.py"
+BAD = ROOT / "tests" / "data" / "bad_master.py"
+PY = sys.executable
+
+
+def _run(out: Path, *args: str, timeout: float = 120.0) -> tuple[int, str, dict]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([PY, "-m", "bench.cli", "run", "--duration", "0.12", "--out", str(out),
+                           *args], env=env, capture_output=True, text=True,
+                          timeout=timeout * timing_slack())
+    metrics_path = out / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
+    return proc.returncode, proc.stdout + proc.stderr, metrics
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return state[state.rindex(")") + 2] != "Z"
+
+
+def test_the_example_imports_nothing_from_hilbench() -> None:
+    tree = ast.parse(EXAMPLE.read_text())
+    mods = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+            for a in n.names}
+    mods |= {n.module.split(".")[0] for n in ast.walk(tree)
+             if isinstance(n, ast.ImportFrom) and n.module}
+    assert mods <= {"__future__", "argparse", "csv", "math", "os", "struct", "sys", "time", "can"}
+
+
+@pytest.mark.slow
+def test_the_example_controller_passes_and_is_scored_from_the_drive(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code, text, m = _run(out, "--controller-cmd", f"{PY} {EXAMPLE} --node {{node}}")
+    assert code == 0, text
+    v = m["verdict"]
+    assert v["valid"] and not v.get("failed"), v
+    assert m["master"]["kind"] == "external" and m["master"]["exit_code"] == 0
+    # The drive ran the scenario's time after enable: 0.12 s at 250 us, both ends.
+    assert m["cycles"] == 481
+    assert m["wire"]["stop"] == "duration" and m["wire"]["flood_cycles"] == 0
+    assert m["wire"]["rpdo_after_sync_us"]["cycles"] >= 480
+    # The PD law moves the arm towards the 2 deg target, from the drive's true angle.
+    assert 0.5 < m["target_deg"] + m["final_error_deg"] < 2.4
+    assert m["peak_torque_applied_nm"] > 0.1
+    ref = Reference.read_csv(out / "reference.csv")
+    assert ref.arm_deg[0] == 0.0 and ref.arm_deg[-1] == pytest.approx(2.0)
+    assert (out / "run.png").stat().st_size > 0
+    # The recording holds the drive's channel, every cycle of it.
+    from mcap.reader import make_reader
+
+    with open(out / "recording.mcap", "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    assert any(t.endswith("/drive1/state") for t in topics)
+
+
+def test_a_command_that_cannot_start_is_refused_before_anything_runs(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "--out", str(out), "--controller-cmd", "no-such-controller-xyz -v"]) == 2
+    err = capsys.readouterr()
+    text = (err.out + err.err).strip()
+    assert "no-such-controller-xyz: command not found" in text
+    assert len(text.splitlines()) == 1
+    assert not out.exists()
+    assert main(["run", "--out", str(out), "--controller-cmd", f"{PY} x.py {{nope}}"]) == 2
+    assert "unknown placeholder {nope}" in capsys.readouterr().err
+    assert main(["run", "--out", str(out), "--controller-cmd", "true", "--external"]) == 2
+    assert not out.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("mode", "reasons"), [
+    ("no_nmt", {"never_operational", "controller_exited"}),
+    ("no_enable", {"never_enabled", "controller_exited"}),
+    ("abuse", {"bus_flood", "malformed_frames"}),
+])
+def test_a_master_that_breaks_the_contract_fails_with_the_reason(
+        tmp_path: Path, mode: str, reasons: set[str]) -> None:
+    out = tmp_path / "run"
+    code, text, m = _run(out, "--controller-cmd", f"{PY} {BAD} {mode}", "--no-telemetry")
+    assert code == 1, text
+    v = m["verdict"]
+    assert v["failed"] and not v["valid"] and set(v["reasons"]) == reasons, v
+    assert "verdict: FAILED" in text
+    for reason in reasons:
+        assert v["explanations"][reason] in text
+    if mode == "abuse":
+        # The master still ran the whole scenario: only its conduct failed it.
+        assert m["wire"]["stop"] == "duration" and m["cycles"] == 481
+        assert m["wire"]["frames_per_cycle_max"] >= 22
+        assert m["emergencies"].get("8210", 0) >= 1  # the drive's answer to a short RPDO
+
+
+def test_a_program_that_exits_at_once_fails_with_its_exit_code(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code, text, m = _run(out, "--controller-cmd", f"{PY} -c 'import sys; sys.exit(3)'",
+                         "--no-telemetry")
+    assert code == 1, text
+    assert "controller_exited" in m["verdict"]["reasons"]
+    assert "exited with code 3" in m["verdict"]["explanations"]["controller_exited"]
+
+
+@pytest.mark.slow
+def test_a_master_that_hangs_mid_run_fails_is_stopped_and_leaves_its_recording(
+        tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    start = time.monotonic()
+    code, text, m = _run(out, "--controller-cmd", f"{PY} {BAD} hang", "--stall-timeout", "1")
+    assert code == 1, text
+    assert "controller_stalled" in m["verdict"]["reasons"]
+    # Far from its 600 s sleep: the stall was noticed and the program stopped.
+    assert time.monotonic() - start < 60 * timing_slack()
+    pid = int((out / "master.pid").read_text())
+    assert not _alive(pid)
+    # The recording up to the stall is readable: the drive's cycles until it hung.
+    from mcap.reader import make_reader
+
+    with open(out / "recording.mcap", "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert stats is not None and stats.message_count > 0
+    assert 100 <= m["cycles"] < 481
+    assert np.isfinite(m["iae_deg_s"])
