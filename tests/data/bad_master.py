@@ -3,8 +3,9 @@
 ``bad_master.py MODE``: ``no_nmt`` sends SYNC without ever starting the node,
 ``no_enable`` starts it but never enables, ``hang`` stops answering mid-run
 (and writes its pid to ``$HILBENCH_OUT/master.pid``), ``abuse`` puts 20
-extra frames on the bus every cycle and an RPDO1 one byte long now and then. The bus and the reference come from the environment the
-bench sets; the lockstep cycle is the example controller's.
+extra frames on the bus every cycle and an RPDO1 one byte long now and then.
+The bus and the reference come from the environment the bench sets; the
+lockstep cycle is the example controller's.
 """
 
 from __future__ import annotations
@@ -17,11 +18,11 @@ from pathlib import Path
 import can
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "examples"))
-from pd_controller import (  # noqa: E402
+from pd_controller import (
     ENABLE_OPERATION,
+    SHUTDOWN,
     SWITCH_ON,
     SWITCHED_ON,
-    SHUTDOWN,
     SYNC,
     Drive,
     is_state,
