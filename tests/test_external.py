@@ -149,3 +149,28 @@ def test_a_master_that_hangs_mid_run_fails_is_stopped_and_leaves_its_recording(
     assert stats is not None and stats.message_count > 0
     assert 100 <= m["cycles"] < 481
     assert np.isfinite(m["iae_deg_s"])
+
+
+def test_our_master_knows_only_the_wire_and_the_eds(tmp_path: Path) -> None:
+    from bench.controller import master
+
+    tree = ast.parse(Path(master.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not {m for m in imported if m.split(".")[0] == "drive_emulator"}
+    units = master.load_process_data(1).units
+    assert (units.motor_counts_per_rev, units.arm_counts_per_rev) == (2**17, 2**20)
+    assert units.rated_torque_nm == pytest.approx(1.27)
+    assert units.max_torque_nm == pytest.approx(2992 * 1.27 / 1000)
+    # Another drive's EDS: other encoders and another rated torque, other scaling.
+    from protocols.od import DEFAULT_EDS_NAME
+
+    text = (ROOT / "protocols" / DEFAULT_EDS_NAME).read_text()
+    for section, old, new in (("[2002sub1]", "131072", "4096"), ("[6076]", "1270", "500")):
+        head, tail = text.split(section, 1)
+        text = head + section + tail.replace(f"DefaultValue={old}", f"DefaultValue={new}", 1)
+    eds = tmp_path / "other.eds"
+    eds.write_text(text)
+    other = master.load_process_data(1, str(eds)).units
+    assert other.motor_counts_per_rev == 4096 and other.rated_torque_nm == pytest.approx(0.5)
+    assert other.nm_to_per_mille(0.25) == 500 and other.per_mille_to_nm(-1000) == -0.5

@@ -148,20 +148,21 @@ def main(argv: list[str] | None = None) -> int:
         cfg = MasterConfig(node_id=args.node, ts_s=ts_s, clock=Clock(args.clock),
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
                            eds_path=str(args.eds) if args.eds else None)
+        process_data = load_process_data(cfg.node_id, cfg.eds_path)
+        max_torque_nm = process_data.units.override(cfg).max_torque_nm
         law: Law
         if args.controller:
             spec = ControllerSpec.load(args.controller)
             if abs(spec.ts_s - ts_s) > 1e-12:
                 raise ConfigError(f"controller designed for Ts={spec.ts_s} s, cycle is {ts_s} s")
-            law = CascadeLaw(spec, cfg.max_torque_nm)
+            law = CascadeLaw(spec, max_torque_nm)
         elif args.law == "chirp":
             spec = catalog.build("ppi", ts_s=ts_s)  # recorded for provenance only
             law = ChirpExcitation(duration_s=args.duration)
         else:
             spec = catalog.build(args.law, Load.from_kg(args.ff_load), ts_s)
-            law = CascadeLaw(spec, cfg.max_torque_nm)
+            law = CascadeLaw(spec, max_torque_nm)
         ref = SCurve(args.amplitude_deg, args.move_start, args.move_time)
-        process_data = load_process_data(cfg.node_id, cfg.eds_path)
         publish = publish_options_from_args(args)
         bus = bus_config.open()
         try:

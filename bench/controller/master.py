@@ -50,8 +50,6 @@ import numpy as np
 import scipy.signal
 
 from bench.controller.laws import Law
-from drive_emulator.axis import nm_to_per_mille, per_mille_to_nm
-from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, wrap_int32
 from protocols import cia402, cob, emcy, nmt, od, pdo
 from protocols.cia402 import State
 from protocols.errors import (
@@ -81,9 +79,10 @@ class MasterConfig:
     ----------
     node_id : drive node id
     ts_s : cycle time (s)
-    gear_ratio : N
-    motor_counts_per_rev, arm_counts_per_rev : encoder resolutions
-    max_torque_nm : command limit (Nm)
+    gear_ratio : N (the arm's mechanics: no object of the drive carries it)
+    motor_counts_per_rev, arm_counts_per_rev : encoder resolutions (default: the
+        EDS's 0x2002:01 / 0x2002:02, :class:`DriveUnits`)
+    max_torque_nm : command limit (Nm; default: the EDS's 0x6072)
     clock : lockstep or real time
     boot_timeout_s : wall time to wait for the drive's boot-up
     frame_timeout_s : wall time to wait for a cycle's TPDOs in lockstep
@@ -97,9 +96,9 @@ class MasterConfig:
     node_id: int = 1
     ts_s: float = 250e-6
     gear_ratio: float = 50.0
-    motor_counts_per_rev: int = MOTOR_COUNTS_PER_REV
-    arm_counts_per_rev: int = ARM_COUNTS_PER_REV
-    max_torque_nm: float = 3.8
+    motor_counts_per_rev: int | None = None
+    arm_counts_per_rev: int | None = None
+    max_torque_nm: float | None = None
     clock: Clock = Clock.LOCKSTEP
     boot_timeout_s: float = 20.0
     frame_timeout_s: float = 5.0
@@ -249,8 +248,9 @@ class Master:
         self._tpdo2 = cob.tpdo_id(2, nid)
         self._emcy = cob.emcy_id(nid)
         self._heartbeat = cob.heartbeat_id(nid)
-        self._motor_scale = 2.0 * math.pi / self.cfg.motor_counts_per_rev
-        self._arm_scale = 2.0 * math.pi * self.cfg.gear_ratio / self.cfg.arm_counts_per_rev
+        units = self.units = self.process_data.units.override(self.cfg)
+        self._motor_scale = 2.0 * math.pi / units.motor_counts_per_rev
+        self._arm_scale = 2.0 * math.pi * self.cfg.gear_ratio / units.arm_counts_per_rev
         self._cycle = 0
         self.late_cycles = 0
         #: TPDOs dropped because they arrived after their cycle (real time).
@@ -441,7 +441,7 @@ class Master:
         sample_cycle = self._cycle - 1
         w_m = 0.0
         self._fresh = True
-        acc = ArmAccelerationEstimator(cfg.ts_s, cfg.gear_ratio, cfg.arm_counts_per_rev)
+        acc = ArmAccelerationEstimator(cfg.ts_s, cfg.gear_ratio, self.units.arm_counts_per_rev)
         acc.reset(self._arm)
         torque = 0
         law, ref = self.law, self.reference
@@ -462,7 +462,7 @@ class Master:
                 self._fresh = False
                 tau_cmd = law.update(t, r, self._arm * self._arm_scale, w_m,
                                      acc.update(self._arm))
-                torque = nm_to_per_mille(tau_cmd)
+                torque = self.units.nm_to_per_mille(tau_cmd)
             else:
                 # Real time, no counts for this SYNC: hold the last command.
                 self.held_cycles += 1
@@ -472,8 +472,8 @@ class Master:
             rec.motor_counts.append(self._motor)
             rec.arm_counts.append(self._arm)
             rec.w_m_rad_s.append(w_m)
-            rec.tau_cmd_nm.append(per_mille_to_nm(torque))
-            rec.tau_actual_nm.append(per_mille_to_nm(self._torque_actual))
+            rec.tau_cmd_nm.append(self.units.per_mille_to_nm(torque))
+            rec.tau_actual_nm.append(self.units.per_mille_to_nm(self._torque_actual))
             rec.statusword.append(self.statusword)
             tick += 1
             if realtime:
@@ -502,6 +502,68 @@ class Master:
         return rec
 
 
+def wrap_int32(value: int) -> int:
+    """Wrap an integer into INTEGER32 range, as a 32-bit position counter does."""
+    return (value + 2**31) % 2**32 - 2**31
+
+
+@dataclass(frozen=True)
+class DriveUnits:
+    """The scaling of the process data, from the drive's object dictionary.
+
+    Attributes
+    ----------
+    motor_counts_per_rev : 0x6064 counts per motor revolution (0x2002:01)
+    arm_counts_per_rev : 0x60E4:01 counts per gear-output revolution (0x2002:02)
+    rated_torque_nm : the unit of 0x6071 / 0x6077 is one per mille of this
+        (0x6076, mNm)
+    max_torque_nm : the drive's torque limit (0x6072, per mille)
+    """
+
+    motor_counts_per_rev: int
+    arm_counts_per_rev: int
+    rated_torque_nm: float
+    max_torque_nm: float
+
+    @classmethod
+    def from_od(cls, dictionary: od.ObjectDictionary) -> DriveUnits:
+        """Read the units from an object dictionary (an EDS's defaults).
+
+        Raises
+        ------
+        ConfigError
+            If an object is missing or not a positive number.
+        """
+        values = []
+        for index, sub in ((0x2002, 1), (0x2002, 2), (0x6076, 0), (0x6072, 0)):
+            try:
+                v = dictionary.get(index, sub)
+            except SdoAbortedError as err:
+                raise ConfigError(f"EDS has no 0x{index:04X}:{sub:02X}: the master takes "
+                                  f"its units from it") from err
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ConfigError(f"EDS 0x{index:04X}:{sub:02X} = {v!r}: need a positive "
+                                  f"integer")
+            values.append(v)
+        rated = values[2] / 1000.0
+        return cls(values[0], values[1], rated, values[3] * rated / 1000.0)
+
+    def override(self, cfg: MasterConfig) -> DriveUnits:
+        """These units with what ``cfg`` sets explicitly."""
+        return DriveUnits(
+            cfg.motor_counts_per_rev or self.motor_counts_per_rev,
+            cfg.arm_counts_per_rev or self.arm_counts_per_rev, self.rated_torque_nm,
+            cfg.max_torque_nm if cfg.max_torque_nm is not None else self.max_torque_nm)
+
+    def nm_to_per_mille(self, tau_nm: float) -> int:
+        """Torque (Nm) to 0x6071 (per mille of rated), rounded, saturated to INTEGER16."""
+        return max(-32768, min(32767, round(tau_nm * 1000.0 / self.rated_torque_nm)))
+
+    def per_mille_to_nm(self, value: int) -> float:
+        """0x6071 / 0x6077 (per mille of rated) to Nm."""
+        return value * self.rated_torque_nm / 1000.0
+
+
 @dataclass(frozen=True)
 class ProcessData:
     """What the master exchanges with the drive each cycle.
@@ -512,6 +574,7 @@ class ProcessData:
     tpdo1_every, tpdo2_every : the TPDO's period in SYNCs (its transmission
         type, 1-240): it answers SYNC k when k, counted from the NMT start,
         is a multiple of it
+    units : the scaling of the mapped objects
     """
 
     rpdo1: pdo.PdoMap
@@ -519,6 +582,7 @@ class ProcessData:
     tpdo2: pdo.PdoMap
     tpdo1_every: int = 1
     tpdo2_every: int = 1
+    units: DriveUnits = DriveUnits(2**17, 2**20, 1.27, 3.8)
 
     def due(self, sync: int) -> int:
         """The TPDOs that answer SYNC ``sync`` (bit 0 TPDO1, bit 1 TPDO2)."""
@@ -535,7 +599,8 @@ _PROCESS_DATA = (
 
 
 def load_process_data(node_id: int, eds_path: str | None = None) -> ProcessData:
-    """RPDO1, TPDO1 and TPDO2 from the drive's EDS: default mapping and transmission types.
+    """RPDO1, TPDO1 and TPDO2 from the drive's EDS: default mapping, transmission types
+    and the units of the mapped objects (:class:`DriveUnits`).
 
     Raises
     ------
@@ -570,7 +635,8 @@ def load_process_data(node_id: int, eds_path: str | None = None) -> ProcessData:
     if not 1 <= tpdo2_type <= 240:
         raise ConfigError(f"EDS gives TPDO2 transmission type {tpdo2_type}; this master "
                           f"needs a synchronous cyclic TPDO2 (1-240)")
-    return ProcessData(maps[0], maps[1], maps[2], tpdo1_type, tpdo2_type)
+    return ProcessData(maps[0], maps[1], maps[2], tpdo1_type, tpdo2_type,
+                       DriveUnits.from_od(dictionary))
 
 
 def _transmission_type(dictionary: od.ObjectDictionary, comm: int) -> int:

@@ -121,7 +121,7 @@ class ControllerTelemetry:
         rec = master.record
         cfg = master.cfg
         self._ts_s = cfg.ts_s
-        self._arm_scale = 2.0 * math.pi * cfg.gear_ratio / cfg.arm_counts_per_rev
+        self._arm_scale = 2.0 * math.pi * cfg.gear_ratio / master.units.arm_counts_per_rev
         self._t: list[float] = []
         self._signals: dict[str, list[Any]] = {
             "e_pos_rad": [], "w_ref_rad_s": [], "e_vel_rad_s": [], "tau_ff_nm": []}
