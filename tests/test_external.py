@@ -78,6 +78,27 @@ def test_the_example_controller_passes_and_is_scored_from_the_drive(tmp_path: Pa
     with open(out / "recording.mcap", "rb") as f:
         topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
     assert any(t.endswith("/drive1/state") for t in topics)
+    assert not any(t.endswith("/controller/state") for t in topics)
+    # The recording alone gives the same metrics and the plots.
+    from bench.cli import main
+
+    again = tmp_path / "again.json"
+    assert main(["inspect", str(out / "recording.mcap"), "--metrics", str(again),
+                 "--plot", str(tmp_path / "plots")]) == 0
+    m2 = json.loads(again.read_text())
+    assert m2["verdict"] == m["verdict"] and m2["cycles"] == m["cycles"]
+    for key in ("iae_deg_s", "final_error_deg", "peak_torque_applied_nm"):
+        assert m2[key] == pytest.approx(m[key], rel=1e-9), key
+    assert (tmp_path / "plots" / "run.png").stat().st_size > 0
+    # Against another reference (a step to 1 deg), scored as such.
+    step = tmp_path / "step.csv"
+    step.write_text("time_s,arm_deg\n0,1\n0.12,1\n")
+    assert main(["inspect", str(out / "recording.mcap"), "--metrics", str(again),
+                 "--reference", str(step)]) in (0, 3)
+    assert json.loads(again.read_text())["target_deg"] == 1.0
+    step.write_text("time_s,arm_deg\n0,1\n0,2\n")
+    assert main(["inspect", str(out / "recording.mcap"), "--metrics", str(again),
+                 "--reference", str(step)]) == 2
 
 
 def test_a_command_that_cannot_start_is_refused_before_anything_runs(

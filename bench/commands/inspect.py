@@ -46,6 +46,15 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "recovered file for --recover (default: FILE.recovered.mcap)")
     p.add_argument("--recover", action="store_true",
                    help="recover the intact part of a truncated recording, then inspect it")
+    p.add_argument("--metrics", nargs="?", type=Path, const=True, default=None, metavar="FILE",
+                   help="score the run from the drive's channel alone (true arm angle, applied "
+                   "torque, CiA 402 state) against the scenario's reference and write "
+                   "metrics.json to FILE (default: FILE without .mcap + .metrics.json); exit "
+                   "code as for hilbench run (0 valid, 1 failed, 3 not valid)")
+    p.add_argument("--reference", type=Path, metavar="CSV",
+                   help="the reference for --metrics and --plot: a CSV time_s,arm_deg with "
+                   "time since enable (default: the S-curve of the scenario stored in the "
+                   "recording)")
     p.set_defaults(func=_inspect)
 
 
@@ -59,6 +68,17 @@ def _inspect(args: argparse.Namespace) -> int:
                           f"({', '.join(trace_formats())})")
     if args.plot:
         writable_dir(args.plot, "plot directory")
+    metrics_path: Path | None = None
+    if args.metrics is not None:
+        metrics_path = (path.with_suffix(".metrics.json") if args.metrics is True
+                        else args.metrics)
+        writable_file(metrics_path, "metrics file")
+    reference = None
+    if args.reference is not None:
+        from bench.scoring import Reference
+
+        existing_file(args.reference, "reference")
+        reference = Reference.read_csv(args.reference)
     if args.recover:
         fixed = args.out or path.with_suffix(".recovered.mcap")
         writable_file(fixed, "recovered recording")
@@ -84,13 +104,80 @@ def _inspect(args: argparse.Namespace) -> int:
         print(_text(info))
     if args.plot:
         args.plot.mkdir(parents=True, exist_ok=True)
-        for written in plot_recording(path, args.plot):
+        for written in plot_recording(path, args.plot, reference):
             print(f"plot written to {written}")
     if args.export == "csv":
         out = args.out if args.out and not args.recover else path.with_suffix("")
         for written in export_csv(path, out):
             print(f"exported {written}")
+    if metrics_path is not None:
+        from bench.atomic import write_whole
+        from bench.commands._args import EXIT_FAILED, EXIT_INVALID
+
+        metrics = recording_metrics(path, reference)
+        text = json.dumps(metrics, indent=2)
+        write_whole(metrics_path, lambda tmp: tmp.write_text(text))
+        v = metrics["verdict"]
+        why = "; ".join(v["explanations"][c] for c in v["reasons"] + v["notes"])
+        head = ("FAILED" if v.get("failed") else "valid" if v["valid"] else "NOT VALID")
+        print(f"metrics written to {metrics_path}: {metrics.get('cycles', 0)} cycles from "
+              f"enable, verdict {head}" + (f": {why}" if why else ""))
+        if v.get("failed"):
+            return EXIT_FAILED
+        if not v["valid"]:
+            return EXIT_INVALID
     return 0
+
+
+def _drive_topic(topics: list[str]) -> str | None:
+    return next((t for t in topics if t.rsplit("/", 2)[-2].startswith("drive")
+                 and t.endswith("/state")), None)
+
+
+def _drive_record(path: Path) -> dict[str, np.ndarray]:
+    """The drive's channel as the cycle record's columns (``time_s`` from ``t``)."""
+    topic = _drive_topic([c.topic for c in channels(path)])
+    if topic is None:
+        raise ConfigError(f"{path} has no drive state channel (hilbench/<run>/drive<id>/state)")
+    arr = read_columns(path, topic)
+    cols = {name: arr[name] for name in arr.dtype.names or ()}
+    cols["time_s"] = cols["t"]
+    return cols
+
+
+def _reference_of(path: Path, reference: Any) -> tuple[Any, dict[str, Any]]:
+    """The reference (given, else the stored scenario's S-curve) and the scenario."""
+    from bench.reference import SCurve
+    from bench.scoring import Reference
+
+    scenario = read_metadata(path).get("scenario") or {}
+    if reference is not None:
+        return reference, scenario
+    try:
+        curve = SCurve(float(scenario["amplitude_deg"]), float(scenario["move_start_s"]),
+                       float(scenario["move_time_s"]))
+        ts_s = float(scenario.get("ts_us", 250.0)) * 1e-6
+        return Reference.s_curve(curve, float(scenario["duration_s"]), ts_s), scenario
+    except (KeyError, TypeError, ValueError) as err:
+        raise ConfigError(f"{path} stores no scenario with an S-curve move; give the "
+                          f"reference with --reference CSV") from err
+
+
+def recording_metrics(path: Path, reference: Any = None) -> dict[str, Any]:
+    """metrics.json of any recording with the drive's channel, from the drive alone
+    (:func:`bench.scoring.score_drive`): whatever master ran, ours or not."""
+    from bench.scoring import score_drive
+
+    ref, scenario = _reference_of(path, reference)
+    drive = _drive_record(path)
+    meta = read_metadata(path)
+    drive_meta = next((v for k, v in meta.items() if k.startswith("drive")), {})
+    limit = float(drive_meta.get("max_torque_nm", 3.8))
+    duration = scenario.get("duration_s") if reference is None else float(ref.time_s[-1])
+    m, _ = score_drive(drive, ref, float(scenario.get("move_start_s", 0.0)), limit,
+                       None if duration is None else float(duration))
+    return {"recording": str(path), "scenario": scenario or None,
+            "reference": "given" if reference is not None else "scenario", **m}
 
 
 def trace_formats() -> list[str]:
@@ -225,13 +312,15 @@ def _text(info: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_recording(path: Path, out_dir: Path) -> list[Path]:
+def plot_recording(path: Path, out_dir: Path, reference: Any = None) -> list[Path]:
     """The standard plots of a run, from its recording alone.
 
     ``run.png``: arm position (arm encoder) against the reference with the
     accuracy band, and the torque commanded and applied (as ``hilbench run``);
     ``streams.png``: the drive's true motor / gear output / load tip angles,
-    the controller's errors and the bus load per cycle.
+    the controller's errors and the bus load per cycle. A recording with the
+    drive's channel only (an external master) plots the drive's true arm angle
+    from enable on against ``reference`` (default: the stored scenario's).
     """
     import matplotlib.pyplot as plt
 
@@ -239,10 +328,11 @@ def plot_recording(path: Path, out_dir: Path) -> list[Path]:
 
     topics = [c.topic for c in channels(path)]
     ctrl_topic = next((t for t in topics if t.endswith("/controller/state")), None)
-    drive_topic = next((t for t in topics if t.rsplit("/", 2)[-2].startswith("drive")
-                        and t.endswith("/state")), None)
-    if ctrl_topic is None or drive_topic is None:
-        raise RecordingError(f"{path} has no controller and drive state channels to plot")
+    drive_topic = _drive_topic(topics)
+    if drive_topic is None:
+        raise RecordingError(f"{path} has no drive state channel to plot")
+    if ctrl_topic is None:
+        return _plot_drive_only(path, out_dir, reference)
     ctrl = read_columns(path, ctrl_topic)
     drive = read_columns(path, drive_topic)
     meta = read_metadata(path)
@@ -320,4 +410,39 @@ def export_csv(path: Path, out_dir: Path) -> list[Path]:
                         cells.append(value)
                 w.writerow(cells)
         written.append(target)
+    return written
+
+
+def _plot_drive_only(path: Path, out_dir: Path, reference: Any) -> list[Path]:
+    """run.png and streams.png of a recording with the drive's channel alone."""
+    import matplotlib.pyplot as plt
+
+    from bench.plots import plot_run
+    from bench.scoring import drive_series
+
+    ref, scenario = _reference_of(path, reference)
+    drive = _drive_record(path)
+    series = drive_series(drive, ref)
+    if series is None or len(series.time_s) < 2:
+        raise RecordingError(f"{path}: the drive was never enabled; nothing to plot")
+    load = scenario.get("load_kg")
+    title = "drive's truth" + (f", {load:g} kg load" if isinstance(load, int | float) else "")
+    written = [out_dir / "run.png", out_dir / "streams.png"]
+    plot_run(written[0], series.time_s, series.arm_deg, series.ref_deg, series.tau_cmd_nm,
+             series.tau_applied_nm, f"{title} (from {path.name})")
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for field, label, scale in (("theta_m", "motor θm / N", 1 / 50.0),
+                                ("theta_a", "gear output θa", 1.0),
+                                ("theta_l", "load tip θl", 1.0)):
+        axes[0].plot(drive["time_s"], np.degrees(drive[field] * scale), lw=1, label=label)
+    axes[0].set_ylabel("deg (true)")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(drive["time_s"], drive["state"], lw=0.8, drawstyle="steps-post")
+    axes[1].set_ylabel("CiA 402 state")
+    axes[1].set_xlabel("simulated time (s)")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(written[1], dpi=90)
+    plt.close(fig)
     return written
