@@ -693,7 +693,11 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
         while not ready.exists() and drive.poll() is None and time.monotonic() < deadline:
             time.sleep(0.01)
         ready.unlink(missing_ok=True)
-        if ext.command is not None and drive.poll() is None:
+        if ext.command is None:
+            print(f"waiting up to {ext.start_timeout_s:g} s for a master on {bus.interface} "
+                  f"channel {bus.channel} (node {s.node_id}); the reference is {ref_path}",
+                  flush=True)
+        elif drive.poll() is None:
             values = external.settings(bus, s.node_id, ref_path, s.duration_s, s.ts_us,
                                        s.clock, out_dir)
             # The program is no process of the bench: it gets the user's environment

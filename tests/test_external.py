@@ -195,3 +195,36 @@ def test_our_master_knows_only_the_wire_and_the_eds(tmp_path: Path) -> None:
     other = master.load_process_data(1, str(eds)).units
     assert other.motor_counts_per_rev == 4096 and other.rated_torque_nm == pytest.approx(0.5)
     assert other.nm_to_per_mille(0.25) == 500 and other.per_mille_to_nm(-1000) == -0.5
+
+
+@pytest.mark.slow
+def test_external_waits_for_a_master_started_elsewhere(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    channel = f"ext{os.getpid()}"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    bench = subprocess.Popen([PY, "-m", "bench.cli", "run", "--external", "--channel", channel,
+                              "--duration", "0.12", "--out", str(out), "--no-telemetry"],
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240 * timing_slack()
+        while not (out / "reference.csv").exists() and time.monotonic() < deadline:
+            assert bench.poll() is None, bench.communicate()[0]
+            time.sleep(0.05)
+        # Someone else's master, started by hand on the same bus.
+        ctrl = subprocess.run([PY, str(EXAMPLE), "--interface", "hilbench", "--channel", channel,
+                               "--reference", str(out / "reference.csv")],
+                              capture_output=True, text=True, timeout=120 * timing_slack())
+        assert ctrl.returncode == 0, ctrl.stderr
+        text, _ = bench.communicate(timeout=60 * timing_slack())
+    finally:
+        if bench.poll() is None:
+            bench.kill()
+            bench.wait()
+    assert bench.returncode == 0, text
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["master"]["command"] is None and m["cycles"] == 481 and m["verdict"]["valid"]
+    # Nobody comes: a failed run, said so, after the wait.
+    code, text, m = _run(tmp_path / "nobody", "--external", "--external-wait", "1",
+                         "--no-telemetry")
+    assert code == 1, text
+    assert "no_master" in m["verdict"]["reasons"] and m["verdict"]["failed"]
