@@ -228,3 +228,63 @@ def test_external_waits_for_a_master_started_elsewhere(tmp_path: Path) -> None:
                          "--no-telemetry")
     assert code == 1, text
     assert "no_master" in m["verdict"]["reasons"] and m["verdict"]["failed"]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_a_recorder_that_comes_late_still_gets_the_first_cycle() -> None:
+    # The publishers' default: wait for a subscriber and queue the cycles meanwhile.
+    import argparse
+    import threading
+
+    from bench.telemetry.config import (
+        PublishOptions,
+        TelemetryConfig,
+        add_publish_arguments,
+        publish_options_from_args,
+    )
+    from bench.telemetry.encoding import KIND_BATCH, decode_packet
+    from bench.telemetry.publisher import Publisher
+    from bench.telemetry.sources import ColumnTap
+
+    parser = argparse.ArgumentParser()
+    add_publish_arguments(parser)
+    opts = publish_options_from_args(parser.parse_args(["--telemetry", "--run-name", "late"]))
+    assert opts is not None and opts.wait_s >= 5.0
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    pub = Publisher(TelemetryConfig(listen=(endpoint,)),
+                    PublishOptions("late", batch_cycles=8, wait_s=opts.wait_s))
+    t: list[float] = []
+    x: list[float] = []
+    tap = ColumnTap(pub, "drive1", "state", "test_msgs/msg/X", t, {"x": x})
+    for k in range(200):  # the whole run, before anyone listens
+        t.append(k * 250e-6)
+        x.append(float(k))
+        tap.poll()
+    tap.flush()
+    time.sleep(0.5)
+    firsts: list[int] = []
+    got = threading.Event()
+
+    def on_sample(sample: object) -> None:
+        packet = decode_packet(bytes(sample.payload))  # type: ignore[attr-defined]
+        if packet.kind == KIND_BATCH:
+            firsts.append(packet.first_seq)
+            if packet.first_seq + packet.count >= 200:
+                got.set()
+
+    sub_session = TelemetryConfig(connect=(endpoint,)).open("recorder")
+    try:
+        sub = sub_session.declare_subscriber("hilbench/late/**", on_sample)
+        assert got.wait(30 * timing_slack())
+        sub.undeclare()
+    finally:
+        pub.close(timeout_s=5.0)
+        sub_session.close()
+    assert firsts[0] == 0 and sorted(firsts) == list(range(0, 200, 8))

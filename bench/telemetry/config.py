@@ -32,6 +32,7 @@ from typing import Literal
 
 import zenoh
 
+from bench.commands._args import number
 from bench.embedded_bus import framing as fr
 from protocols.errors import ConfigError, HilBenchError
 
@@ -165,6 +166,11 @@ class TelemetryConfig:
         return args
 
 
+#: How long a publisher started by hand waits for its recorder (s): the start of a
+#: run is queued, not lost, while the recorder comes up.
+DEFAULT_WAIT_S = 10.0
+
+
 @dataclass(frozen=True)
 class PublishOptions:
     """How a process publishes (flags of the drive emulator and the controller).
@@ -238,9 +244,12 @@ def add_publish_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--telemetry-queue", type=int, default=256,
                    help="batches queued for the network before new ones are dropped "
                    "(default: %(default)s)")
-    g.add_argument("--telemetry-wait", type=float, default=0.0,
-                   help="seconds to wait for a subscriber before the first put "
-                   "(default: %(default)s)")
+    g.add_argument("--telemetry-wait", type=number(ge=0, unit=" s"),
+                   default=DEFAULT_WAIT_S,
+                   help="seconds to wait for a subscriber (a recorder) before the first put; "
+                   "the samples are queued meanwhile (--telemetry-queue), so a recorder "
+                   "that comes up within the wait gets the run from its first cycle; 0 "
+                   "publishes at once (default: %(default)s)")
 
 
 def telemetry_from_args(args: argparse.Namespace) -> TelemetryConfig:
