@@ -288,3 +288,35 @@ def test_a_recorder_that_comes_late_still_gets_the_first_cycle() -> None:
         pub.close(timeout_s=5.0)
         sub_session.close()
     assert firsts[0] == 0 and sorted(firsts) == list(range(0, 200, 8))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_killing_the_run_takes_the_program_under_test_along(tmp_path: Path) -> None:
+    import signal
+
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    run = subprocess.Popen([PY, "-m", "bench.cli", "run", "--duration", "0.12", "--out", str(out),
+                            "--no-telemetry", "--stall-timeout", "600",
+                            "--controller-cmd", f"{PY} {BAD} hang"],
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240 * timing_slack()
+        while not (out / "master.pid").exists():
+            assert run.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        time.sleep(0.1)
+        pid = int((out / "master.pid").read_text())
+        assert _alive(pid)
+        run.send_signal(signal.SIGKILL)
+        run.wait()
+        gone = time.monotonic() + 1.0 * timing_slack()
+        while _alive(pid) and time.monotonic() < gone:
+            time.sleep(0.02)
+        assert not _alive(pid), "the program outlived the killed run"
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
