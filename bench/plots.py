@@ -21,6 +21,7 @@ def plot_run(
     torque_cmd_nm: np.ndarray,
     torque_applied_nm: np.ndarray | None,
     title: str,
+    arm_label: str = "arm position θa (arm encoder)",
 ) -> None:
     """Arm position against time with the +-0.02 deg band, and the torque below."""
     fig, (ax_pos, ax_zoom, ax_tau) = plt.subplots(
@@ -29,7 +30,7 @@ def plot_run(
     target = float(ref_deg[-1])
     for ax in (ax_pos, ax_zoom):
         ax.plot(time_s, ref_deg, "k--", lw=1, label="reference r")
-        ax.plot(time_s, arm_deg, "C0", lw=1.4, label="arm position θa (arm encoder)")
+        ax.plot(time_s, arm_deg, "C0", lw=1.4, label=arm_label)
         ax.axhline(target + BAND_DEG, color="C3", ls=":", lw=1)
         ax.axhline(target - BAND_DEG, color="C3", ls=":", lw=1, label=f"±{BAND_DEG} deg band")
         ax.set_ylabel("deg")

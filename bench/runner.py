@@ -817,7 +817,7 @@ def collect_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
         title = f"external controller, {s.load_kg:g} kg load, {s.amplitude_deg:g} deg S-curve"
         _write_output(out_dir / "run.png", lambda tmp: plot_run(
             tmp, series.time_s, series.arm_deg, series.ref_deg, series.tau_cmd_nm,
-            series.tau_applied_nm, title))
+            series.tau_applied_nm, title, arm_label="arm position θa (true, from the drive)"))
     return metrics
 
 
@@ -917,6 +917,12 @@ def summary(metrics: dict[str, Any]) -> str:
             rate = f"CAN FD {rate}, data {load['data_bitrate'] // 1000} kbit/s"
         lines.append(f"bus load {load['mean_pct']:.1f} % mean, {load['max_pct']:.1f} % max on "
                      f"{rate}")
+    wire = metrics.get("wire") or {}
+    if "cycle_time_us" in wire:
+        reply = wire.get("rpdo_after_sync_us") or {}
+        lines.append(f"master (seen by the drive): SYNC every {wire['cycle_time_us']:.0f} us "
+                     f"mean, jitter {wire['jitter_us']['p99']:.0f} us p99"
+                     + (f", RPDO {reply['p50']:.0f} us after its SYNC p50" if reply else ""))
     sync = metrics.get("sync_period") or {}
     if sync.get("count"):
         lines.append(f"SYNC period off Ts by {sync['p50_us']:.0f} us p50, "

@@ -429,7 +429,8 @@ def _plot_drive_only(path: Path, out_dir: Path, reference: Any) -> list[Path]:
     title = "drive's truth" + (f", {load:g} kg load" if isinstance(load, int | float) else "")
     written = [out_dir / "run.png", out_dir / "streams.png"]
     plot_run(written[0], series.time_s, series.arm_deg, series.ref_deg, series.tau_cmd_nm,
-             series.tau_applied_nm, f"{title} (from {path.name})")
+             series.tau_applied_nm, f"{title} (from {path.name})",
+             arm_label="arm position θa (true, from the drive)")
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for field, label, scale in (("theta_m", "motor θm / N", 1 / 50.0),
                                 ("theta_a", "gear output θa", 1.0),
