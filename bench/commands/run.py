@@ -49,7 +49,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "holds the torque at its limit for most of the run or (real time) runs more than "
         "--max-late-pct of its cycles late (the master had no samples of that SYNC, or the "
         "drive no command before it) is not a valid result (metrics.json 'verdict', exit "
-        "code 3); one that merely does not settle within the run is.",
+        "code 3); one that merely does not settle within the run is. With --controller-cmd "
+        "or --external the master is yours and the run is scored from the drive alone; a "
+        "master that breaks the contract (README 'Test your own controller') fails the run "
+        "(verdict 'failed', exit code 1) with the reason.",
         epilog=EXIT_CODES_HELP,
     )
     add_bus_arguments(p)
