@@ -745,7 +745,8 @@ def collect_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
     if drive is not None:
         m, series = score_drive(drive, ref, s.move_start_s, PEAK_TORQUE_NM, s.duration_s)
         stats = json.loads(str(drive["stats_json"]))
-        wire = wire_metrics(drive, ts_s, bus.fd, bus.bitrate, bus.data_bitrate)
+        wire = wire_metrics(stats.get("wire") or {}, ts_s, bus.fd, bus.bitrate,
+                            bus.data_bitrate)
     else:
         m, series, stats, wire = {"cycles": 0}, None, {}, {}
         m["verdict"] = {"valid": False, "reasons": [], "notes": [], "explanations": {}}

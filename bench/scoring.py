@@ -186,44 +186,19 @@ def shortest_frame_s(fd: bool, bitrate: int, data_bitrate: int) -> float:
     return frame_bits(0x080, b"", fd=fd, brs=fd).duration_s(bitrate, data_bitrate)
 
 
-def wire_metrics(drive: Mapping[str, np.ndarray], ts_s: float, fd: bool, bitrate: int,
+def wire_metrics(wire: Mapping[str, Any], ts_s: float, fd: bool, bitrate: int,
                  data_bitrate: int) -> dict[str, Any]:
-    """The master's timing and bus use, from the drive's wire log.
+    """The master's timing and bus use, from the drive's wire log summary
+    (``drive_emulator.runner.WireLog.summary``).
 
-    ``cycle_time_us`` and ``jitter_us`` are the SYNC period as the drive saw it
-    (mean; p50 / p99 / max of |period - mean|), ``rpdo_after_sync_us`` how long
-    after its SYNC each cycle's first RPDO arrived (the master's reaction time
-    in lockstep), ``flood_cycles`` the SYNC intervals that carried more frames
-    than one cycle of Ts can on this bus (``frames_per_cycle_capacity``).
+    Adds ``frames_per_cycle_capacity`` (shortest frames that fit into one cycle of
+    Ts on this bus), ``frames_per_cycle_max`` and ``flood_cycles`` (the SYNC
+    intervals that carried more frames than that).
     """
-    if "wire_sync_rx_s" not in drive:
+    if not wire:
         return {}
-    sync = np.asarray(drive["wire_sync_rx_s"], dtype=float)
-    rpdo = np.asarray(drive["wire_rpdo_rx_s"], dtype=float)
-    per = np.asarray(drive["wire_rx_per_sync"], dtype=np.int64)
     capacity = int(ts_s // shortest_frame_s(fd, bitrate, data_bitrate))
-    out: dict[str, Any] = {"syncs": len(sync), "rpdos": len(rpdo),
-                           "frames_before_first_sync": int(per[0]) if len(per) else 0,
-                           "frames_per_cycle_capacity": capacity,
-                           "frames_per_cycle_max": int(per[1:].max()) if len(per) > 1 else 0,
-                           "flood_cycles": int(np.count_nonzero(per[1:] > capacity)),
-                           "stop": str(drive.get("wire_stop", ""))}
-    if len(sync) >= 3:
-        period = np.diff(sync)[1:]
-        dev = np.abs(period - period.mean()) * 1e6
-        out["cycle_time_us"] = float(period.mean() * 1e6)
-        out["jitter_us"] = {"p50": float(np.percentile(dev, 50)),
-                            "p99": float(np.percentile(dev, 99)), "max": float(dev.max())}
-    if len(sync) and len(rpdo):
-        # The first RPDO after each SYNC, before the next one.
-        k = np.searchsorted(rpdo, sync)
-        ok = k < len(rpdo)
-        nxt = np.append(sync[1:], np.inf)
-        after = rpdo[np.minimum(k, len(rpdo) - 1)] - sync
-        answered = ok & (rpdo[np.minimum(k, len(rpdo) - 1)] < nxt)
-        lat = after[answered] * 1e6
-        if len(lat):
-            out["rpdo_after_sync_us"] = {"p50": float(np.percentile(lat, 50)),
-                                         "p99": float(np.percentile(lat, 99)),
-                                         "max": float(lat.max()), "cycles": len(lat)}
-    return out
+    hist = {int(k): int(v) for k, v in (wire.get("rx_per_sync") or {}).items()}
+    return {**wire, "frames_per_cycle_capacity": capacity,
+            "frames_per_cycle_max": max(hist, default=0),
+            "flood_cycles": sum(v for k, v in hist.items() if k > capacity)}

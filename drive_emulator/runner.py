@@ -260,26 +260,56 @@ class WireLog:
         if cob_id in self._rpdo_ids:
             self.rpdo_rx_s.append(now_s)
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """The log as arrays for the record file (``wire_*``)."""
-        return {"wire_sync_rx_s": np.asarray(self.sync_rx_s, dtype=float),
-                "wire_rpdo_rx_s": np.asarray(self.rpdo_rx_s, dtype=float),
-                "wire_rx_per_sync": np.asarray(self.rx_per_sync, dtype=np.int64),
-                "wire_stop": np.asarray(self.stop)}
+    def summary(self) -> dict[str, object]:
+        """The log in a few figures (JSON-ready; wall-clock figures in us).
+
+        ``cycle_time_us`` and ``jitter_us`` (p50 / p99 / max of |period - mean|)
+        are the SYNC period on arrival, the first period left out (it follows the
+        enable sequence); ``rpdo_after_sync_us`` is how long after each SYNC the
+        first RPDO before the next SYNC came; ``rx_per_sync`` counts the SYNC
+        intervals by the number of frames received in them (frames before the
+        first SYNC apart).
+        """
+        sync = np.asarray(self.sync_rx_s, dtype=float)
+        rpdo = np.asarray(self.rpdo_rx_s, dtype=float)
+        per = self.rx_per_sync[1:]
+        hist: dict[str, int] = {}
+        for n in per:
+            hist[str(n)] = hist.get(str(n), 0) + 1
+        out: dict[str, object] = {"stop": self.stop, "syncs": len(sync), "rpdos": len(rpdo),
+                                  "frames_before_first_sync": self.rx_per_sync[0],
+                                  "rx_per_sync": dict(sorted(hist.items(),
+                                                             key=lambda kv: int(kv[0])))}
+
+        def figures(values: np.ndarray) -> dict[str, float]:
+            return {"p50": float(np.percentile(values, 50)),
+                    "p99": float(np.percentile(values, 99)), "max": float(values.max())}
+        if len(sync) >= 3:
+            period = np.diff(sync)[1:]
+            out["cycle_time_us"] = float(period.mean() * 1e6)
+            out["jitter_us"] = figures(np.abs(period - period.mean()) * 1e6)
+        if len(sync) and len(rpdo):
+            k = np.minimum(np.searchsorted(rpdo, sync), len(rpdo) - 1)
+            nxt = np.append(sync[1:], np.inf)
+            answered = (rpdo[k] >= sync) & (rpdo[k] < nxt)
+            if answered.any():
+                out["rpdo_after_sync_us"] = {**figures((rpdo[k] - sync)[answered] * 1e6),
+                                             "cycles": int(answered.sum())}
+        return out
 
 
 def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None,
                 sync: dict[str, float | int] | None = None,
                 wire: WireLog | None = None) -> None:
     """Write the node's cycle record, counters, the serve loop's CPU time (s),
-    the SYNC period deviation (:func:`sync_period`) and the :class:`WireLog`
-    (numpy .npz, written atomically)."""
+    the SYNC period deviation (:func:`sync_period`) and the :class:`WireLog`'s
+    summary (numpy .npz, written atomically; the wall-clock figures go with the
+    counters in ``stats_json``: they differ from run to run)."""
     assert node.record is not None
     arrays = {k: np.asarray(v) for k, v in asdict(node.record).items()}
-    if wire is not None:
-        arrays.update(wire.arrays())
     # The CPU times and SYNC timing go with the counters: all differ from run to run.
     arrays["stats_json"] = np.asarray(json.dumps(
-        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}}))
+        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {},
+         "wire": wire.summary() if wire is not None else {}}))
     # A full disk must not leave a 0-byte temporary file that looks like a record.
     write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
