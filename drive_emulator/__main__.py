@@ -73,6 +73,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the per-cycle record into this directory as the run goes "
                    "(see bench.records)")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
+    p.add_argument("--run-for", type=number(gt=0, unit=" s"), metavar="S",
+                   help="stop (exit 0) once S simulated seconds have passed since the drive "
+                   "entered OPERATION ENABLED (default: serve until stopped)")
+    p.add_argument("--idle-timeout", type=number(gt=0, unit=" s"), metavar="S",
+                   help="stop (exit 6) when no SYNC has come from the bus for S wall-clock "
+                   "seconds: no master appeared, or it stalled (default: wait forever)")
+    p.add_argument("--ready-file", type=Path, metavar="FILE",
+                   help="create FILE once on the bus, boot-up sent (for orchestrators)")
+    p.add_argument("--start-timeout", type=number(gt=0, unit=" s"), metavar="S",
+                   help="the same before the first SYNC (default: --idle-timeout)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -117,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry)
+    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
+                 run_for_s=args.run_for, idle_timeout_s=args.idle_timeout,
+                 start_timeout_s=args.start_timeout, ready_file=args.ready_file)
 
 
 def _two_link(args: argparse.Namespace) -> int:

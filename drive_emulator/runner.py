@@ -8,6 +8,7 @@ import os
 import signal
 import threading
 import time
+from array import array
 from dataclasses import fields
 from pathlib import Path
 from types import FrameType
@@ -44,16 +45,32 @@ def serve(
     stop: threading.Event | None = None,
     fd: bool = False,
     telemetry: Publisher | None = None,
+    run_for_s: float | None = None,
+    idle_timeout_s: float | None = None,
+    start_timeout_s: float | None = None,
+    ready_file: Path | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
     Returns the process exit code: 0 after a requested stop, 3 if the parent
     process went away, 4 if the bus failed, 5 if the record could not be
-    written (the reason is logged with the file's name; no partial record is left).
+    written (the reason is logged with the file's name; no partial record is left),
+    6 if no SYNC came for ``idle_timeout_s`` wall-clock seconds (no master, or
+    one that stalled; before the first SYNC ``start_timeout_s`` if given).
+    With ``run_for_s`` it stops by itself (0) once that much simulated time
+    has passed since it entered OPERATION ENABLED: a run whose master is not
+    the bench's own ends on the drive's clock.
 
     With ``record_path`` the node's cycle record goes to that record directory
     (:mod:`bench.records`) every :data:`~bench.records.SPILL_ROWS` SYNCs as the
     run goes, so memory stays flat; the exit writes only the last rows.
+
+    ``ready_file`` is created once the drive is on the bus and has sent its
+    boot-up (an orchestrator starts a master only then).
+
+    Whatever the master, the record also says how it behaved on the wire
+    (:class:`WireLog`): when each SYNC and RPDO arrived, the frames between two
+    SYNCs, and why the loop stopped.
 
     With ``telemetry`` the node's cycle record is published as
     ``drive<id>/state`` (:func:`bench.telemetry.sources.drive_tap`): a length
@@ -89,7 +106,14 @@ def serve(
     # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
     # run really got, seen from the drive, whatever paced it.
     sync = SyncPeriods(node.axis.config.ts_s)
+    wire = WireLog(node.node_id)
+    enabled_at_s: float | None = None
+    last_sync = time.monotonic()
     timeout, nap = 0.5, 0.0
+    if idle_timeout_s is not None:
+        timeout = min(timeout, idle_timeout_s / 4)
+    if start_timeout_s is None:
+        start_timeout_s = idle_timeout_s
     writer: RecordWriter | None = None
     spill = None
     if record_path is not None and node.record is not None:
@@ -111,6 +135,9 @@ def serve(
     try:
         for cob_id, data in node.boot(now):
             send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
+        if ready_file is not None:
+            ready_file.touch()
+        last_sync = time.monotonic()
         while True:
             if realtime:
                 now = clock()
@@ -129,7 +156,18 @@ def serve(
                     log.error("parent process %d is gone; stopping", parent_pid)
                     code = 3
                     break
+            limit = idle_timeout_s if wire.sync_rx_s else start_timeout_s
+            if limit is not None and time.monotonic() - last_sync > limit:
+                wire.stop = "idle"
+                log.error("no SYNC on the bus for %g s; stopping", limit)
+                code = 6
+                break
+            if msg is None:
                 continue
+            arrived = time.monotonic()
+            wire.on_frame(msg.arbitration_id, arrived)
+            if msg.arbitration_id == cob.SYNC_ID:
+                last_sync = arrived
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 node.stats["ignored_frames"] += 1
                 continue
@@ -148,19 +186,29 @@ def serve(
                 tap.poll()
             if spill is not None and len(time_s) >= SPILL_ROWS:
                 spill()
+            if run_for_s is not None and msg.arbitration_id == cob.SYNC_ID:
+                if enabled_at_s is None and node.drive.state == State.OPERATION_ENABLED:
+                    enabled_at_s = node.axis.time_s
+                if (enabled_at_s is not None
+                        and node.axis.time_s - enabled_at_s >= run_for_s - 1e-9):
+                    wire.stop = "duration"
+                    break
     except StopRequested as why:
+        wire.stop = "signal"
         log.info("stop requested (%s)", why)
     except RecordError as err:
         log.error("cannot write the drive's record: %s", err)
         code = 5
         writer = None
     except (can.CanError, BusError, OSError) as err:
+        wire.stop = "bus_failed"
         log.error("bus failed: %s", err)
         code = 4
     finally:
         if main_thread:
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            # A stop request from now on waits for the record to be written.
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
         bus.shutdown()
@@ -168,10 +216,13 @@ def serve(
             telemetry.close(timeout_s=5.0)
         if writer is not None:
             try:
-                save_record(writer, node, cpu, sync.summary())
+                save_record(writer, node, cpu, sync.summary(), wire)
             except RecordError as err:
                 log.error("cannot write the drive's record: %s", err)
                 code = code or 5
+        if main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
     return code
 
 
@@ -260,11 +311,83 @@ def _columns(record: CycleRecord) -> dict[str, list[Any]]:
     return {f.name: getattr(record, f.name) for f in fields(record)}
 
 
+class WireLog:
+    """How the master behaved on the wire, seen from the drive.
+
+    Attributes
+    ----------
+    sync_rx_s : wall-clock arrival of every SYNC (monotonic s)
+    rpdo_rx_s : wall-clock arrival of every RPDO addressed to this node (monotonic s)
+    rx_per_sync : frames received between one SYNC and the next (the first entry
+        counts the frames before the first SYNC: boot, SDO configuration)
+    stop : why the serve loop ended (``duration``, ``idle``, ``signal``,
+        ``bus_failed``; empty while running)
+    """
+
+    def __init__(self, node_id: int) -> None:
+        # Compact arrays (8 or 4 bytes a cycle), not lists of Python objects: a long
+        # run's log stays a few tens of MiB.
+        self.sync_rx_s = array("d")
+        self.rpdo_rx_s = array("d")
+        self.rx_per_sync = array("l", [0])
+        self.stop = ""
+        self._rpdo_ids = frozenset(base + node_id for base in (0x200, 0x300, 0x400, 0x500))
+
+    def on_frame(self, cob_id: int, now_s: float) -> None:
+        """Count one received frame (any identifier) that arrived at ``now_s``."""
+        if cob_id == cob.SYNC_ID:
+            self.sync_rx_s.append(now_s)
+            self.rx_per_sync.append(1)
+            return
+        self.rx_per_sync[-1] += 1
+        if cob_id in self._rpdo_ids:
+            self.rpdo_rx_s.append(now_s)
+
+    def summary(self) -> dict[str, object]:
+        """The log in a few figures (JSON-ready; wall-clock figures in us).
+
+        ``cycle_time_us`` and ``jitter_us`` (p50 / p99 / max of |period - mean|)
+        are the SYNC period on arrival, the first period left out (it follows the
+        enable sequence); ``rpdo_after_sync_us`` is how long after each SYNC the
+        first RPDO before the next SYNC came; ``rx_per_sync`` counts the SYNC
+        intervals by the number of frames received in them (frames before the
+        first SYNC apart).
+        """
+        sync = np.asarray(self.sync_rx_s, dtype=float)
+        rpdo = np.asarray(self.rpdo_rx_s, dtype=float)
+        per = self.rx_per_sync[1:]
+        hist: dict[str, int] = {}
+        for n in per:
+            hist[str(n)] = hist.get(str(n), 0) + 1
+        out: dict[str, object] = {"stop": self.stop, "syncs": len(sync), "rpdos": len(rpdo),
+                                  "frames_before_first_sync": self.rx_per_sync[0],
+                                  "rx_per_sync": dict(sorted(hist.items(),
+                                                             key=lambda kv: int(kv[0])))}
+
+        def figures(values: np.ndarray) -> dict[str, float]:
+            return {"p50": float(np.percentile(values, 50)),
+                    "p99": float(np.percentile(values, 99)), "max": float(values.max())}
+        if len(sync) >= 3:
+            period = np.diff(sync)[1:]
+            out["cycle_time_us"] = float(period.mean() * 1e6)
+            out["jitter_us"] = figures(np.abs(period - period.mean()) * 1e6)
+        if len(sync) and len(rpdo):
+            k = np.minimum(np.searchsorted(rpdo, sync), len(rpdo) - 1)
+            nxt = np.append(sync[1:], np.inf)
+            answered = (rpdo[k] >= sync) & (rpdo[k] < nxt)
+            if answered.any():
+                out["rpdo_after_sync_us"] = {**figures((rpdo[k] - sync)[answered] * 1e6),
+                                             "cycles": int(answered.sum())}
+        return out
+
+
 def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | None = None,
-                sync: dict[str, float | int] | None = None) -> None:
+                sync: dict[str, float | int] | None = None,
+                wire: WireLog | None = None) -> None:
     """Write the rest of the node's cycle record, its counters, the serve loop's CPU
-    time (s) and the SYNC period deviation (:func:`sync_period`), and close the
-    record (a directory of :mod:`bench.records`)."""
+    time (s), the SYNC period deviation (:func:`sync_period`) and the
+    :class:`WireLog`'s summary, and close the record (a directory of
+    :mod:`bench.records`)."""
     assert node.record is not None
     t0 = time.perf_counter()
     take(writer, _columns(node.record))
@@ -273,4 +396,5 @@ def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | N
              for f in fields(node.record)}
     writer.close({"stats_json": json.dumps(
         {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {},
+         "wire": wire.summary() if wire is not None else {},
          "peak_rss_mib": peak_rss_mib(), "save_s": time.perf_counter() - t0})}, empty)

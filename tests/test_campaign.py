@@ -17,6 +17,7 @@ import pytest
 
 from bench.lifeline import child_env
 from bench.recording import read_columns
+from bench.records import load_record
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -164,7 +165,7 @@ def cluster(tmp_path: Path) -> Iterator[tuple[str, list[int]]]:
 
 
 def per_cycle(run: Path) -> dict[str, np.ndarray]:
-    with np.load(run / "drive.npz") as drive, np.load(run / "controller.npz") as ctrl:
+    with load_record(run / "drive.rec") as drive, load_record(run / "controller.rec") as ctrl:
         out = {**{f"drive.{k}": drive[k] for k in drive.files if k != "stats_json"},
                **{f"ctrl.{k}": ctrl[k] for k in ctrl.files
                   if k not in ("meta_json", "loop_wall_s")}}

@@ -33,7 +33,7 @@ from bench.commands._args import EXIT_OK
 from bench.lifeline import child_env
 
 #: Files of a run brought back from a worker that shares no directory with the client.
-RETURNED = ("metrics.json", "run.png", "recording.mcap", "drive.npz", "controller.npz",
+RETURNED = ("metrics.json", "run.png", "recording.mcap", "drive.rec", "controller.rec",
             "run.log", "drive.log", "controller.log", "recorder.log")
 #: A cell that has not finished after this long is stopped (s, times the timing slack).
 CELL_TIMEOUT_S = 900.0
@@ -149,12 +149,26 @@ def run_job(job: Job) -> Outcome:
             error = _last_error(out / "run.log")
         files: dict[str, bytes] = {}
         if tmp is not None:
-            files = {n: (out / n).read_bytes() for n in RETURNED if (out / n).is_file()}
+            files = _returned(out)
         return Outcome(job.index, job.name, code, metrics, time.monotonic() - started,
                        str(out), socket.gethostname(), error, os.getpid(), files)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _returned(out: Path) -> dict[str, bytes]:
+    """The :data:`RETURNED` files of a run directory (a record directory file by file),
+    by their path relative to it."""
+    files: dict[str, bytes] = {}
+    for name in RETURNED:
+        path = out / name
+        if path.is_file():
+            files[name] = path.read_bytes()
+        elif path.is_dir():
+            files.update({str(f.relative_to(out)): f.read_bytes()
+                          for f in sorted(path.rglob("*")) if f.is_file()})
+    return files
 
 
 #: The ``hilbench run`` processes this process is waiting for (stopped on Ctrl-C).
@@ -252,6 +266,9 @@ def run_dask(jobs: list[Job], scheduler: str, on_done: Callable[[Outcome], None]
                     out = local_results / jobs[outcome.index].dir_name
                     out.mkdir(parents=True, exist_ok=True)
                     for name, data in outcome.files.items():
+                        if Path(name).is_absolute() or ".." in Path(name).parts:
+                            continue  # only files inside the run directory come back
+                        (out / name).parent.mkdir(parents=True, exist_ok=True)
                         (out / name).write_bytes(data)
                     outcome.out_dir, outcome.files = str(out), {}
                 outcomes.append(outcome)

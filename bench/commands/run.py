@@ -22,6 +22,7 @@ from bench.commands._args import (
 )
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
+from bench.external import DEFAULT_STALL_S, DEFAULT_START_S, ExternalMaster, check_startable
 from bench.metrics import MAX_LATE_FRACTION
 from bench.runner import (
     RunError,
@@ -51,7 +52,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         "holds the torque at its limit for most of the run or (real time) runs more than "
         "--max-late-pct of its cycles late (the master had no samples of that SYNC, or the "
         "drive no command before it) is not a valid result (metrics.json 'verdict', exit "
-        "code 3); one that merely does not settle within the run is.",
+        "code 3); one that merely does not settle within the run is. With --controller-cmd "
+        "or --external the master is yours and the run is scored from the drive alone; a "
+        "master that breaks the contract (README 'Test your own controller') fails the run "
+        "(verdict 'failed', exit code 1) with the reason.",
         epilog=EXIT_CODES_HELP,
     )
     p.add_argument("scenario", nargs="?", type=Path, metavar="SCENARIO.toml",
@@ -92,7 +96,49 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "simulated time")
     t.add_argument("--params", type=Path, help="two-link arm parameter file (TOML)")
     add_recording_arguments(p)
+    g = p.add_argument_group(
+        "controller under test", "Run your own master instead of the bench's: the bench "
+        "starts the bus, the recorder and the drive, then CMD (or waits for a master "
+        "started elsewhere), ends the run on the drive's clock after --duration and scores "
+        "it from the drive's truth. The README's 'Test your own controller' is the contract.")
+    g.add_argument("--controller-cmd", metavar="'CMD ARGS'",
+                   help="start this program as the master, split like a shell would (no shell "
+                   "runs); placeholders {interface} {channel} {bitrate} {data_bitrate} {fd} "
+                   "{node} {reference} {duration} {ts_us} {clock} {out}, also in the "
+                   "environment as HILBENCH_CAN_INTERFACE, HILBENCH_CAN_CHANNEL, ..., "
+                   "HILBENCH_REFERENCE (a CSV time_s,arm_deg)")
+    g.add_argument("--external", action="store_true",
+                   help="start no controller: wait for a master started elsewhere (e.g. on "
+                   "can0) for --external-wait seconds")
+    g.add_argument("--external-wait", type=number(gt=0, unit=" s"), default=None, metavar="S",
+                   help="wall-clock seconds to wait for the master's first SYNC (default: "
+                   f"{DEFAULT_START_S:g}; with --external 60)")
+    g.add_argument("--stall-timeout", type=number(gt=0, unit=" s"), default=DEFAULT_STALL_S,
+                   metavar="S", help="no SYNC for S wall-clock seconds mid-run: the master "
+                   "stalled, a failed run (default: %(default)g)")
+    g.add_argument("--controller-timeout", type=number(gt=0, unit=" s"), default=None,
+                   metavar="S", help="wall-clock limit of the whole run with an external "
+                   "master (default: from --duration)")
     p.set_defaults(func=_run)
+
+
+def _external(args: argparse.Namespace) -> ExternalMaster | None:
+    """The controller under test of the flags, checked before anything starts."""
+    if args.controller_cmd is None and not args.external:
+        return None
+    if args.controller_cmd is not None and args.external:
+        raise ConfigError("--controller-cmd and --external exclude each other: the first "
+                          "starts the master, the second waits for one started elsewhere")
+    if args.controller is not None:
+        raise ConfigError("--controller (a controller file for the bench's master) and an "
+                          "external master exclude each other")
+    wait = args.external_wait if args.external_wait is not None else (
+        60.0 if args.external else DEFAULT_START_S)
+    ext = ExternalMaster(args.controller_cmd, start_timeout_s=wait,
+                         stall_timeout_s=args.stall_timeout, timeout_s=args.controller_timeout)
+    if ext.command is not None:
+        check_startable(ext.command)
+    return ext
 
 
 def _controller_file(path: Path, ts_us: float) -> str:
@@ -147,7 +193,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.law in MIMO_LAWS:
         raise ConfigError(f"--law {args.law} is a law of the two-link arm: add --robot two-link")
-    name = args.controller.stem if args.controller else args.law
+    ext = _external(args)
+    name = args.controller.stem if args.controller else ("external" if ext else args.law)
     scenario = scenario_of(args)
     bus = _bus(args)
     plan = recording_plan_from_args(args)
@@ -169,7 +216,7 @@ def _run(args: argparse.Namespace) -> int:
                                        ("scenario_file", canonical(scenario_file))))
     try:
         result = run(scenario, bus, out, recording=plan,
-                     max_late_fraction=args.max_late_pct / 100.0)
+                     max_late_fraction=args.max_late_pct / 100.0, external=ext)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")
