@@ -479,7 +479,7 @@ def _load_record(path: Path, who: str) -> Record:
 
 
 #: Frames handled at once by :func:`bus_load` (bounds its memory on long runs).
-_LOAD_CHUNK = 1 << 18
+_LOAD_CHUNK = 1 << 16
 
 
 def bus_load(ctrl: Mapping[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[str, Any]:
@@ -498,31 +498,34 @@ def bus_load(ctrl: Mapping[str, np.ndarray], bus: BusConfig, ts_s: float) -> dic
     n_cycles = int(np.max(cycles)) + 1
     per_cycle_s = np.zeros(n_cycles)
     frames_per_cycle = np.zeros(n_cycles, dtype=np.int64)
-    cache: dict[bytes, float] = {}
+    cache: dict[tuple[int, int], float] = {}
     for lo in range(0, len(cycles), _LOAD_CHUNK):
         hi = lo + _LOAD_CHUNK
         c = np.asarray(cycles[lo:hi])
-        key = np.concatenate([np.asarray(ctrl["frame_id"][lo:hi], dtype="<i8").view(np.uint8)
-                              .reshape(-1, 8),
-                              np.asarray(ctrl["frame_len"][lo:hi], dtype="<i8").view(np.uint8)
-                              .reshape(-1, 8),
-                              np.asarray(ctrl["frame_data"][lo:hi], dtype=np.uint8)], axis=1)
-        rows = np.ascontiguousarray(key).view(np.dtype((np.void, key.shape[1]))).ravel()
-        uniq, inverse = np.unique(rows, return_inverse=True)
-        seconds = np.empty(len(uniq))
-        for i, u in enumerate(uniq):
-            raw = u.tobytes()
-            hit = cache.get(raw)
+        # A frame is (COB-ID, length, 8 payload bytes): two 64-bit keys, grouped by sort.
+        head = (np.asarray(ctrl["frame_id"][lo:hi], dtype=np.uint64) << np.uint64(8)) \
+            | np.asarray(ctrl["frame_len"][lo:hi], dtype=np.uint64)
+        body = np.ascontiguousarray(ctrl["frame_data"][lo:hi], dtype=np.uint8) \
+            .view("<u8").ravel()
+        order = np.lexsort((body, head))
+        h, b = head[order], body[order]
+        new = np.ones(len(order), dtype=bool)
+        new[1:] = (h[1:] != h[:-1]) | (b[1:] != b[:-1])
+        group = np.cumsum(new) - 1
+        seconds = np.empty(int(new.sum()))
+        for g, (hk, bk) in enumerate(zip(h[new].tolist(), b[new].tolist(), strict=True)):
+            hit = cache.get((hk, bk))
             if hit is None:
-                cob_id = int.from_bytes(raw[:8], "little")
-                n = int.from_bytes(raw[8:16], "little")
-                hit = cache[raw] = frame_bits(cob_id, raw[16:16 + n], fd=bus.fd,
-                                              brs=bus.fd).duration_s(bus.bitrate,
-                                                                     bus.data_bitrate)
-            seconds[i] = hit
+                n = hk & 0xFF
+                data = int(bk).to_bytes(8, "little")[:n]
+                hit = cache[(hk, bk)] = frame_bits(hk >> 8, data, fd=bus.fd, brs=bus.fd) \
+                    .duration_s(bus.bitrate, bus.data_bitrate)
+            seconds[g] = hit
         if len(cache) > 1 << 16:
             cache.clear()
-        per_cycle_s += np.bincount(c, weights=seconds[inverse.ravel()], minlength=n_cycles)
+        per_frame = np.empty(len(order))
+        per_frame[order] = seconds[group]
+        per_cycle_s += np.bincount(c, weights=per_frame, minlength=n_cycles)
         frames_per_cycle += np.bincount(c, minlength=n_cycles)
     load = per_cycle_s / ts_s
     first = int(ctrl["enable_cycle"]) if "enable_cycle" in ctrl else 0

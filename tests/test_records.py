@@ -157,3 +157,31 @@ def test_sync_periods_in_constant_memory_match_the_exact_figures() -> None:
     for k in ("p50_us", "p99_us"):
         assert abs(got[k] - exact[k]) <= 0.1, k  # the histogram's bin
     assert drive_runner.SyncPeriods(ts).summary()["count"] == 0
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_bus_load_in_chunks_equals_the_wire_time_of_every_frame(
+        fd: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    from bench.config import BusConfig
+    from bench.embedded_bus.wire import frame_bits
+    from bench.runner import bus_load
+
+    rng = np.random.default_rng(3)
+    n = 5000
+    lengths = rng.integers(0, 9, size=n)
+    data = rng.integers(0, 4, size=(n, 8), dtype=np.uint8)  # repeats, as real traffic has
+    for i, k in enumerate(lengths):
+        data[i, k:] = 0
+    ctrl = {"frame_cycle": np.sort(rng.integers(0, 1200, size=n)),
+            "frame_id": rng.choice([0x080, 0x181, 0x201, 0x281], size=n),
+            "frame_len": lengths, "frame_data": data, "enable_cycle": np.asarray(3)}
+    bus = BusConfig(channel="x", fd=fd)
+    monkeypatch.setattr("bench.runner._LOAD_CHUNK", 777)  # chunks that split cycles
+    got = bus_load(ctrl, bus, TS_S)
+    seconds = [frame_bits(int(i), bytes(d[:k]), fd=fd, brs=fd).duration_s(
+        bus.bitrate, bus.data_bitrate)
+        for i, d, k in zip(ctrl["frame_id"], data, lengths, strict=True)]
+    load = np.bincount(ctrl["frame_cycle"], weights=seconds)[3:] / TS_S
+    assert got["mean_pct"] == pytest.approx(100 * load.mean(), rel=1e-12)
+    assert got["max_pct"] == pytest.approx(100 * load.max(), rel=1e-12)
+    assert got["overloaded_cycles"] == int(np.count_nonzero(load > 1.0))
