@@ -80,7 +80,7 @@ def drive_tap(publisher: Publisher, node: DriveNode, drain: bool) -> ColumnTap:
     ----------
     publisher : the drive process's publisher
     node : a node that keeps a record (``record=True``)
-    drain : the record is kept only for telemetry (no .npz asked for)
+    drain : the record is kept only for telemetry (no record directory asked for)
     """
     rec = node.record
     if rec is None:
@@ -112,7 +112,7 @@ class ControllerTelemetry:
     publisher : the controller process's publisher
     master : the master (its record, law and config are read, never changed)
     bitrate, data_bitrate, fd : the bus, for the wire time of each frame
-    drain : the records are kept only for telemetry (no .npz asked for)
+    drain : the records are kept only for telemetry (no record directory asked for)
     """
 
     def __init__(self, publisher: Publisher, master: Master, bitrate: int, data_bitrate: int,
