@@ -273,7 +273,10 @@ def test_a_full_disk_is_named_and_leaves_readable_files(tmp_path: Path) -> None:
         first = proc.stdout.splitlines()[0]
         assert first.startswith("error: ") and "No space left on device" in first
         assert str(out) in first and "Traceback" not in proc.stdout + proc.stderr
-        assert "recover" in first
+        # Whichever file the disk refused first (the recording, or a per-cycle
+        # record, which go to disk as the run goes) is named; a refused recording
+        # says how to recover it.
+        assert "recover" in first or "record:" in first, first
         saved = tmp_path / "saved"
         shutil.copytree(out, saved)  # out of the full disk, for the recovery
     finally:
@@ -282,9 +285,10 @@ def test_a_full_disk_is_named_and_leaves_readable_files(tmp_path: Path) -> None:
 
 
 def test_a_file_size_limit_is_named_and_leaves_readable_files(tmp_path: Path) -> None:
-    # RLIMIT_FSIZE (no root needed) makes every write past 600 kB fail with EFBIG, in the
-    # run and in every process it starts: a portable stand-in for a full disk.
-    limit = 600_000
+    # RLIMIT_FSIZE (no root needed) makes every write past 100 kB fail with EFBIG, in the
+    # run and in every process it starts: a portable stand-in for a full disk. (Per
+    # file: the records' columns of a 1 s run stay under 600 kB each.)
+    limit = 100_000
 
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
