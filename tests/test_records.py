@@ -109,7 +109,8 @@ def run_loop(channel: str, out: Path, cycles: int) -> int:
 
 def columns(path: Path) -> dict[str, np.ndarray]:
     with load_record(path) as rec:
-        return {k: np.asarray(rec[k]) for k in rec.files if k not in ("stats_json", "loop_wall_s")}
+        return {k: np.asarray(rec[k]) for k in rec.files
+                if k not in ("stats_json", "meta_json", "loop_wall_s")}
 
 
 def test_spilled_records_are_whole_and_memory_does_not_grow(
