@@ -35,11 +35,7 @@ from protocols.cia402 import (
 from protocols.nmt import NmtCommand
 from protocols.od import AbortCode
 
-_INVALID = COB_INVALID
 _RESPONSE_S = 0.1
-
-
-_remap = remap
 
 
 @check("pdo.default_mapping", "PDO", "PDO parameters read back as the EDS defaults")
@@ -63,7 +59,7 @@ def remap_tpdo(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = Tester(bus, node_id)
     t.pre_operational()
     try:
-        cob_id = _remap(t, 0x1800, 0x1A00, [(0x6041, 0, 16), (0x6061, 0, 8)], 1)
+        cob_id = remap(t, 0x1800, 0x1A00, [(0x6041, 0, 16), (0x6061, 0, 8)], 1)
         t.nmt(NmtCommand.START)
         t.drain()
         t.sync()
@@ -89,7 +85,7 @@ def remap_rpdo(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     if not is_drive(t):
         return _remap_rpdo_generic(t, eds)
     try:
-        cob_id = _remap(t, 0x1400, 0x1600, [(0x6040, 0, 16)], 1)
+        cob_id = remap(t, 0x1400, 0x1600, [(0x6040, 0, 16)], 1)
         t.nmt(NmtCommand.START)
         t.drain()
         t.send(cob_id, CONTROLWORD_SHUTDOWN.to_bytes(2, "little"))
@@ -121,7 +117,7 @@ def _remap_rpdo_generic(t: Tester, eds: EdsFile) -> Result:
     old = t.upload(e.index, e.sub)
     value = int.from_bytes(old, "little") ^ 0x5A
     try:
-        cob_id = _remap(t, 0x1400, 0x1600, [(e.index, e.sub, 8 * size)], 1)
+        cob_id = remap(t, 0x1400, 0x1600, [(e.index, e.sub, 8 * size)], 1)
         t.nmt(NmtCommand.START)
         t.drain()
         t.send(cob_id, value.to_bytes(size, "little"))
@@ -211,7 +207,7 @@ def inhibit_time(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     tpdo = cob.tpdo_id(2, node_id)
     try:
         cob_id = t.read_uint(0x1801, 1)
-        t.write_uint(0x1801, 1, cob_id | _INVALID, 4)  # inhibit time only while invalid
+        t.write_uint(0x1801, 1, cob_id | COB_INVALID, 4)  # inhibit time only while invalid
         t.write_uint(0x1801, 2, 254, 1)
         t.write_uint(0x1801, 3, 1000, 2)  # 100 us units
         t.write_uint(0x1801, 1, cob_id, 4)
@@ -277,7 +273,7 @@ def map_only_when_invalid(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result
         if count:
             entry = t.read_uint(0x1A00, 1)
             cob_id = t.read_uint(0x1800, 1)
-            t.write_uint(0x1800, 1, cob_id | _INVALID, 4)
+            t.write_uint(0x1800, 1, cob_id | COB_INVALID, 4)
             entry_code = t.try_abort(lambda: t.write_uint(0x1A00, 1, entry, 4))
             expect(entry_code is not None,
                    f"0x1A00:01 written with the PDO invalid but 0x1A00:00 = {count}")
