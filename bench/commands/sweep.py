@@ -182,12 +182,15 @@ def _offline_difference(scenario: Any, cell_dir: Path) -> float | None:
 
 def _arm_series(cell_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Time (s), arm counts and reference (deg) of a run, from its recording."""
-    from bench.recording import read_series
+    from bench.recording import RecordingError, read_series
 
     path = cell_dir / "recording.mcap"
     if not path.exists():
         return None
-    rows = read_series(path, "controller/state")
+    try:
+        rows = read_series(path, "controller/state")
+    except RecordingError:  # a run that failed before the controller published
+        return None
     if not rows:
         return None
     return (np.array([r["time_s"] for r in rows]), np.array([r["arm_counts"] for r in rows]),
