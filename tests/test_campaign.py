@@ -58,7 +58,8 @@ start_s = 0.005
 iae_deg_s = 1e-9
 """
 
-# Real runs: about a minute on an idle 2-core machine, many more under load.
+# Twenty real runs (seven local cells, six Dask tasks, the seven shipped cells), each
+# a few seconds of process start-up on an idle machine and minutes under heavy load.
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
