@@ -20,16 +20,13 @@ from bench.recording import read_columns
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: Six cells of 0.06 s (240 cycles) each: the campaign's cost is the processes' start.
+#: Six cells of 0.15 s (600 cycles) each, the S-curve done by 0.11 s: the campaign's
+#: cost is the processes' start.
 SIX = """
 [scenario]
 name = "six"
 [clock]
-duration = 0.06
-[reference]
-kind = "step"
-amplitude_deg = 0.2
-start_s = 0.005
+duration = 0.15
 [matrix]
 "plant.load" = [15.0, 12.5, 10.0]
 "controller.law" = ["2dof-ppi", "ppi"]
@@ -38,9 +35,10 @@ late_cycles = 0
 emcy = "none"
 peak_torque_nm = 3.8
 [[relation]]
-name = "the lighter arm needs less torque"
+name = "the 15 kg feedforward pushes the 10 kg arm harder"
 metric = "peak_torque_nm"
-op = "<"
+op = ">"
+where = {"controller.law" = "2dof-ppi"}
 a = {"plant.load" = 10.0}
 b = {"plant.load" = 15.0}
 """
@@ -49,11 +47,7 @@ STRICT = """
 [scenario]
 name = "strict"
 [clock]
-duration = 0.06
-[reference]
-kind = "step"
-amplitude_deg = 0.2
-start_s = 0.005
+duration = 0.15
 [criteria]
 iae_deg_s = 1e-9
 """
@@ -93,7 +87,7 @@ def test_the_campaign_judges_every_cell(local: tuple[subprocess.CompletedProcess
     assert len(lines) == 8  # 7 cells and the relation, one line each as they finish
     assert sum(ln.startswith("PASS  six[") for ln in lines) == 6
     assert any(ln.startswith("FAIL  strict") for ln in lines)
-    assert "the lighter arm needs less torque" in proc.stdout
+    assert "the 15 kg feedforward pushes the 10 kg arm harder" in proc.stdout
     assert "test: 100%" in proc.stderr  # the progress bar
     summary = json.loads((out / "runs" / "campaign.json").read_text())
     assert [c["passed"] for c in summary["cells"]] == [True] * 6 + [False]
@@ -124,7 +118,7 @@ def test_the_report_links_every_run(local: tuple[subprocess.CompletedProcess[str
         png = line.split("[png](")[1].split(")")[0]
         mcap = line.split("[mcap](")[1].split(")")[0]
         assert (out / "report" / png).stat().st_size > 10_000
-        assert len(read_columns(out / "report" / mcap, "controller/state")) == 240
+        assert len(read_columns(out / "report" / mcap, "controller/state")) == 600
     assert "<table>" in (out / "report" / "summary.html").read_text()
 
 
@@ -188,7 +182,7 @@ def test_a_dask_cluster_gives_the_local_verdicts_and_per_cycle_data(
     assert [(c["name"], c["passed"]) for c in remote] == [(c["name"], c["passed"]) for c in here]
     for r, h in zip(remote, here, strict=True):
         a, b = per_cycle(Path(r["out_dir"])), per_cycle(Path(h["out_dir"]))
-        assert a.keys() == b.keys() and len(a["ctrl.time_s"]) == 240
+        assert a.keys() == b.keys() and len(a["ctrl.time_s"]) == 600
         for k in a:
             assert np.array_equal(a[k], b[k]), (r["name"], k)
         ma = json.loads((Path(r["out_dir"]) / "metrics.json").read_text())
