@@ -363,18 +363,21 @@ name = "steps"
 [plant]
 load = 12.5
 [clock]
-duration = 0.12
+duration = 0.3
 [reference]
 kind = "sequence"
-start_s = 0.005
+start_s = 0.01
 [[reference.segments]]
-shape = "step"
-to_deg = 0.2
+shape = "scurve"
+to_deg = 1.0
+time_s = 0.1
+[[reference.segments]]
+shape = "hold"
 time_s = 0.05
 [[reference.segments]]
 shape = "trapezoid"
-to_deg = 0.4
-time_s = 0.05
+to_deg = 0.5
+time_s = 0.1
 [criteria]
 late_cycles = 0
 emcy = "none"
@@ -388,7 +391,8 @@ iae_deg_s = 1e-9
     assert "criterion FAILED: iae_deg_s" in proc.stdout
     m = json.loads((out / "metrics.json").read_text())
     assert m["scenario"]["load_kg"] == 10.0
-    assert m["scenario"]["reference"].startswith("sequence:start=0.005,segments=step/0.2/0.05")
+    assert m["scenario"]["reference"] == ("sequence:start=0.01,segments=scurve/1/0.1;hold//0.05;"
+                                          "trapezoid/0.5/0.1")
     by = {r["name"]: r for r in m["criteria"]}
     assert by["late_cycles"]["passed"] and by["emcy"]["passed"] and by["peak_torque_nm"]["passed"]
     assert not by["iae_deg_s"]["passed"] and by["iae_deg_s"]["measured"] > 1e-9
