@@ -76,13 +76,13 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="single-axis: the three-mass flexible arm on one node; two-link: the "
                    "two-link arm on nodes 1 and 2 in the voltage mode, --law h2 (what the "
                    "default law means there) or pid2 (default: %(default)s)")
-    t.add_argument("--reference", choices=["step", "sine"], default="step",
+    t.add_argument("--joint-reference", choices=["step", "sine"], default="step",
                    help="two-link reference: step = 30 deg, then 60 deg at 0.5 s; sine = "
                    "30 deg sin(t), 30 deg sin(2t) (default: %(default)s)")
     t.add_argument("--m2-step", metavar="AT_S:KG",
                    help="two-link: the gripper mass m2 becomes KG kg at AT_S s of the drives' "
                    "simulated time")
-    t.add_argument("--params", type=Path, help="two-link arm parameter file (TOML)")
+    t.add_argument("--arm-params", type=Path, help="two-link arm parameter file (TOML)")
     add_recording_arguments(p)
     p.set_defaults(func=_run)
 
@@ -192,9 +192,9 @@ def _run_two_link(args: argparse.Namespace) -> int:
             raise ConfigError(f"controller file {args.controller} is for Ts = "
                               f"{spec.ts_s * 1e6:g} us, the two-link bench cycles at {ts_us:g} us")
         controller = str(args.controller.resolve())
-    if args.params is not None:
-        existing_file(args.params, "parameter file")
-        load_params(args.params)
+    if args.arm_params is not None:
+        existing_file(args.arm_params, "parameter file")
+        load_params(args.arm_params)
     m2 = None
     if args.m2_step is not None:
         at, sep, kg = args.m2_step.partition(":")
@@ -210,9 +210,10 @@ def _run_two_link(args: argparse.Namespace) -> int:
         raise ConfigError("--robot two-link runs in lockstep only")
     law = "custom" if controller else args.law
     scenario = TwoLinkScenario(law=args.law if controller is None else "h2",
-                               controller_file=controller, reference=args.reference,
+                               controller_file=controller, reference=args.joint_reference,
                                duration_s=args.duration, ts_us=ts_us, m2_step=m2,
-                               params_file=str(args.params.resolve()) if args.params else None)
+                               params_file=(str(args.arm_params.resolve()) if args.arm_params
+                                            else None))
     bus = _bus(args)
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-two-link-{law}"
     writable_dir(out, "output directory")
