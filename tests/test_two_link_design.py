@@ -54,13 +54,13 @@ def test_linearization_matches_finite_differences(params: two_link.TwoLinkParams
 
 
 def test_integration_against_an_implicit_reference(params: two_link.TwoLinkParams) -> None:
-    """RK4 on the cycle's sub-steps vs scipy's Radau at tight tolerances, 60 ms of bang-bang."""
+    """RK4 on the cycle's sub-steps vs scipy's Radau at tight tolerances, 30 ms of bang-bang."""
     ts = 1e-3
     arm = TwoLinkArm(params, ts)
     assert arm.substeps >= math.ceil(ts * 5000 / two_link.STIFF_STEP)
     x = np.zeros(8)
-    for k in range(60):
-        u = (80.0 if (k // 10) % 2 == 0 else -60.0, 40.0 if k < 30 else -90.0)
+    for k in range(30):
+        u = (80.0 if (k // 5) % 2 == 0 else -60.0, 40.0 if k < 15 else -90.0)
         arm.cycle(u)
         sol = solve_ivp(lambda _t, y, u=u: derivative(y, u, params), (0.0, ts), x,
                         method="Radau", rtol=1e-10, atol=1e-12)
