@@ -88,13 +88,14 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     t.add_argument("--robot", choices=["single-axis", "two-link"], default="single-axis",
                    help="single-axis: the three-mass flexible arm on one node; two-link: the "
                    "two-link arm on nodes 1 and 2 in the voltage mode, --law h2 (what the "
-                   "default law means there) or pid2, --reference step (30 deg, then 60 deg "
-                   "at 0.5 s; the default) or sine (30 deg sin(t), 30 deg sin(2t)) "
-                   "(default: %(default)s)")
+                   "default law means there) or pid2 (default: %(default)s)")
+    t.add_argument("--joint-reference", choices=["step", "sine"], default="step",
+                   help="two-link reference: step = 30 deg, then 60 deg at 0.5 s; sine = "
+                   "30 deg sin(t), 30 deg sin(2t) (default: %(default)s)")
     t.add_argument("--m2-step", metavar="AT_S:KG",
                    help="two-link: the gripper mass m2 becomes KG kg at AT_S s of the drives' "
                    "simulated time")
-    t.add_argument("--params", type=Path, help="two-link arm parameter file (TOML)")
+    t.add_argument("--arm-params", type=Path, help="two-link arm parameter file (TOML)")
     add_recording_arguments(p)
     g = p.add_argument_group(
         "controller under test", "Run your own master instead of the bench's: the bench "
@@ -257,9 +258,9 @@ def _run_two_link(args: argparse.Namespace) -> int:
             raise ConfigError(f"controller file {args.controller} is for Ts = "
                               f"{spec.ts_s * 1e6:g} us, the two-link bench cycles at {ts_us:g} us")
         controller = str(args.controller.resolve())
-    if args.params is not None:
-        existing_file(args.params, "parameter file")
-        load_params(args.params)
+    if args.arm_params is not None:
+        existing_file(args.arm_params, "parameter file")
+        load_params(args.arm_params)
     m2 = None
     if args.m2_step is not None:
         at, sep, kg = args.m2_step.partition(":")
@@ -273,14 +274,15 @@ def _run_two_link(args: argparse.Namespace) -> int:
                               f"KG > 0")
     if args.clock != "lockstep":
         raise ConfigError("--robot two-link runs in lockstep only")
-    reference = args.reference or "step"
-    if reference not in ("step", "sine"):
-        raise ConfigError(f"--robot two-link takes --reference step or sine, not {reference!r}")
+    if args.reference is not None:
+        raise ConfigError("--robot two-link takes --joint-reference step or sine, not "
+                          "--reference")
     law = "custom" if controller else args.law
     scenario = TwoLinkScenario(law=args.law if controller is None else "h2",
-                               controller_file=controller, reference=reference,
+                               controller_file=controller, reference=args.joint_reference,
                                duration_s=args.duration, ts_us=ts_us, m2_step=m2,
-                               params_file=str(args.params.resolve()) if args.params else None)
+                               params_file=(str(args.arm_params.resolve()) if args.arm_params
+                                            else None))
     bus = _bus(args)
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-two-link-{law}"
     writable_dir(out, "output directory")
