@@ -39,6 +39,7 @@ from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
+from bench.telemetry.bustap import RunTap
 from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
@@ -404,8 +405,9 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     timeout = timeout_s if timeout_s is not None else 120.0 + 200.0 * s.duration_s
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
     # The tees close after the processes stopped, with their last lines read.
-    with _tees(logs) as tees, _processes() as procs:
+    with _tees(logs) as tees, _processes() as procs, contextlib.ExitStack() as stack:
         recorder = None
+        tap: RunTap | None = None
         telemetry: list[str] = []
         if plan.telemetry:
             connect = list(plan.net.connect)
@@ -423,13 +425,20 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
                                   plan.net.zenoh_config)
             telemetry = [*net.to_args(), *PublishOptions(
                 run_name, plan.batch_cycles, plan.queue_batches, wait_s).to_args()]
+            # The bus channel is the bus: a listening client, on before the drive boots.
+            tap = RunTap(bus, net, PublishOptions(run_name, plan.batch_cycles,
+                                                  plan.queue_batches, wait_s), s.ts_us * 1e-6)
+            stack.callback(tap.close)
         drive = tees["drive"].start(_drive_args(s, bus, out_dir / "drive.npz", telemetry), env)
         procs.append(drive)
+        ctrl_telemetry = [*telemetry, "--frames-as", "controller"] if tap else telemetry
         ctrl = tees["controller"].start(
-            _controller_args(s, bus, out_dir / "controller.npz", telemetry), env)
+            _controller_args(s, bus, out_dir / "controller.npz", ctrl_telemetry), env)
         procs.append(ctrl)
         try:
             _wait_for(drive, ctrl, tees, timeout)
+            if tap is not None:
+                tap.close()  # after the drive's last frame, before the recorder stops
         except RunError as err:
             # Say what became of the recording too: on a full disk it is the first to know.
             if recorder is None:

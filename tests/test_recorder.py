@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -87,7 +88,8 @@ def test_a_lockstep_run_is_recorded_with_zero_loss(recorded_run: tuple[Path, dic
     assert tel["error"] is None and tel["lost_samples"] == 0 and tel["gaps"] == 0
     drive, ctrl = npz(d / "drive.npz"), npz(d / "controller.npz")
     expected = {"drive1/state": len(drive["time_s"]), "controller/state": m["cycles"],
-                "bus/frames": len(ctrl["frame_id"]),
+                "controller/frames": len(ctrl["frame_id"]),
+                # The bus tap's cycles: 0 (before SYNC 1) up to the last SYNC.
                 "bus/load": int(ctrl["frame_cycle"].max()) + 1}
     streams = {k.split("/", 2)[2]: v for k, v in tel["streams"].items()}
     for name, count in expected.items():
@@ -122,18 +124,21 @@ def test_the_recording_equals_what_was_published(recorded_run: tuple[Path, dict]
     # Sample k of the controller is the drive's SYNC enable + k, on one time axis.
     enable = int(ctrl["enable_cycle"])
     assert cs[0].t == pytest.approx(ds[enable - 1].t)
-    frames = got["bus/frames"]
+    frames = got["controller/frames"]  # the master's own view; bus/frames: test_bustap
     assert [f.id for f in frames] == ctrl["frame_id"].tolist()
     assert [f.is_rx for f in frames] == (~ctrl["frame_tx"]).tolist()
     for f, data, n in zip(frames[:500], ctrl["frame_data"], ctrl["frame_len"], strict=False):
         assert f.dlc == n and bytes(f.data[:n]) == bytes(data[:n])
     # 2. python-can through the .mcap plugin (can.LogReader).
     msgs = list(can.LogReader(str(d / "recording.mcap")))
-    assert [msg.arbitration_id for msg in msgs] == ctrl["frame_id"].tolist()
-    assert [bytes(msg.data) for msg in msgs[:500]] == \
-        [bytes(x[:n]) for x, n in zip(ctrl["frame_data"][:500], ctrl["frame_len"][:500],
-                                      strict=True)]
-    assert msgs[-1].timestamp == pytest.approx(ctrl["frame_cycle"][-1] * 250e-6)
+    bus = got["bus/frames"]
+    assert [msg.arbitration_id for msg in msgs] == [f.id for f in bus]
+    assert [bytes(msg.data) for msg in msgs[:500]] == [bytes(f.data[:f.dlc]) for f in bus[:500]]
+    # Every frame the master sent or received is on the bus (its log has its own order).
+    on_bus = Counter((f.id, bytes(f.data[:f.dlc])) for f in bus)
+    assert not Counter((f.id, bytes(f.data[:f.dlc])) for f in frames) - on_bus
+    assert bus[-1].cycle == ctrl["frame_cycle"][-1]
+    assert 0 <= msgs[-1].timestamp - bus[-1].cycle * 250e-6 < 250e-6
 
 
 def test_inspect_shows_counts_gaps_bus_load_and_config(recorded_run: tuple[Path, dict],

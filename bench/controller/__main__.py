@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eds", type=Path,
                    help="the drive's EDS, for its process data layout (default: the emulator's)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
+    p.add_argument("--frames-as", choices=("bus", "controller"), default="bus",
+                   help="publish the master's frame log as bus/frames and bus/load (bus), or "
+                   "as controller/frames when a bus tap records the bus (default: %(default)s)")
     p.add_argument("--boot-timeout", type=number(gt=0, unit=" s"), default=20.0,
                    help="seconds to wait for the drive's boot-up (default: %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -183,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     if telemetry is not None:
         tap = ControllerTelemetry(telemetry, master, bus_config.bitrate,
                                   bus_config.data_bitrate, bus_config.fd,
-                                  drain=args.record is None)
+                                  drain=args.record is None, frames_as=args.frames_as)
         telemetry.config("controller", {
             "name": spec.name, "law": args.law if not args.controller else str(args.controller),
             "ts_s": ts_s, "gear_ratio": cfg.gear_ratio, "node_id": args.node,

@@ -63,6 +63,11 @@ log = logging.getLogger(__name__)
 #: GIL switch interval while a publisher thread runs (s), see :class:`Publisher`.
 SWITCH_INTERVAL_S = 250e-6
 
+#: The master's own frame log when a bus tap records ``bus/frames``: the CAN frame
+#: record under another name, so that readers of the bus (the ``.mcap`` plugin,
+#: replay) never mistake the master's view for the bus.
+LOGGED_FRAME_SCHEMA = StreamSchema("hilbench_msgs/msg/LoggedCanFrame", CAN_FRAME_SCHEMA.fields)
+
 #: One frame of the master's log: (SYNC cycle, "rx" / "tx", COB-ID, payload).
 LoggedFrame = tuple[int, str, int, bytes]
 
@@ -333,13 +338,21 @@ class FrameTap:
     bitrate, data_bitrate : nominal and CAN FD data bit rates (bit/s)
     fd : frames are CAN FD with bit rate switch
     drain : delete frames from the log once handed over
+    source : ``bus``: the log stands for the bus (``bus/frames`` and ``bus/load``);
+        ``controller``: a bus tap (:mod:`bench.telemetry.bustap`) records the bus,
+        and the log is published as the master's own view, ``controller/frames``
+        (schema :data:`LOGGED_FRAME_SCHEMA`), without a load stream
     """
 
     def __init__(self, publisher: Publisher, frames: list[LoggedFrame], ts_s: float,
-                 bitrate: int, data_bitrate: int, fd: bool, drain: bool = False) -> None:
+                 bitrate: int, data_bitrate: int, fd: bool, drain: bool = False,
+                 source: str = "bus") -> None:
+        if source not in ("bus", "controller"):
+            raise ValueError(f"frame log source must be 'bus' or 'controller', not {source!r}")
         self._pub = publisher
-        self._frames_stream = publisher.stream("bus", "frames")
-        self._load_stream = publisher.stream("bus", "load")
+        self._schema = CAN_FRAME_SCHEMA if source == "bus" else LOGGED_FRAME_SCHEMA
+        self._frames_stream = publisher.stream(source, "frames")
+        self._load_stream = publisher.stream("bus", "load") if source == "bus" else None
         self._frames = frames
         self._ts_s = ts_s
         self._bitrate, self._data_bitrate, self._fd = bitrate, data_bitrate, fd
@@ -372,8 +385,13 @@ class FrameTap:
             self._done = hi
         c0, self._next_cycle = self._next_cycle, upto
         fs, ls = self._frames_stream, self._load_stream
-        first_frame, first_cycle = fs.published, ls.published
+        first_frame = fs.published
         fs.published += len(chunk)
+        if ls is None:
+            self._pub.submit(partial(self._send, chunk, first_frame, c0, upto, 0),
+                             (fs, len(chunk)))
+            return
+        first_cycle = ls.published
         ls.published += upto - c0
         self._pub.submit(partial(self._send, chunk, first_frame, c0, upto, first_cycle),
                          (fs, len(chunk)), (ls, upto - c0))
@@ -406,8 +424,10 @@ class FrameTap:
                 "cycle": cycles, "id": [f[2] for f in chunk], "dlc": lengths,
                 "is_rx": [f[1] == "rx" for f in chunk], "is_fd": self._fd,
                 "bitrate_switch": self._fd, "data": data}
-            records = encode_records(CAN_FRAME_SCHEMA, first_frame, cycles * ts, cols)
-            self._frames_stream.put(encode_batch(CAN_FRAME_SCHEMA, first_frame, n, records))
+            records = encode_records(self._schema, first_frame, cycles * ts, cols)
+            self._frames_stream.put(encode_batch(self._schema, first_frame, n, records))
+        if self._load_stream is None:
+            return
         bits = np.zeros(upto - c0, dtype=np.int64)
         busy = np.zeros(upto - c0, dtype=np.float64)
         count = np.zeros(upto - c0, dtype=np.int64)

@@ -7,7 +7,10 @@
 * ``controller/state`` -- every control cycle: reference, the measurements
   the law used, its errors and command, its internal states. Fields follow
   :class:`bench.controller.master.ControllerRecord` plus the law's signals.
-* ``bus/frames``, ``bus/load`` -- see :class:`~bench.telemetry.publisher.FrameTap`.
+* ``bus/frames``, ``bus/load`` -- the bus: a tap on the bus itself
+  (:mod:`bench.telemetry.bustap`, as ``hilbench run`` records it), else the
+  master's frame log (:class:`~bench.telemetry.publisher.FrameTap`); with a tap,
+  the master's log is ``controller/frames``.
 
 Both read the records their process keeps anyway (hooked in
 ``drive_emulator.runner.serve`` and through ``Master.on_cycle``), so neither
@@ -113,10 +116,12 @@ class ControllerTelemetry:
     master : the master (its record, law and config are read, never changed)
     bitrate, data_bitrate, fd : the bus, for the wire time of each frame
     drain : the records are kept only for telemetry (no .npz asked for)
+    frames_as : ``bus``: the master's frame log is the bus channel; ``controller``: a
+        bus tap records the bus and the log is ``controller/frames``
     """
 
     def __init__(self, publisher: Publisher, master: Master, bitrate: int, data_bitrate: int,
-                 fd: bool, drain: bool) -> None:
+                 fd: bool, drain: bool, frames_as: str = "bus") -> None:
         self.master = master
         rec = master.record
         cfg = master.cfg
@@ -136,7 +141,8 @@ class ControllerTelemetry:
         self.state = ColumnTap(publisher, "controller", "state",
                                "hilbench_msgs/msg/ControllerState", self._t,
                                {**columns, **self._signals}, CONTROLLER_DOCS, drain)
-        self.bus = FrameTap(publisher, rec.frames, cfg.ts_s, bitrate, data_bitrate, fd, drain)
+        self.bus = FrameTap(publisher, rec.frames, cfg.ts_s, bitrate, data_bitrate, fd, drain,
+                            source=frames_as)
         self._drain = drain
 
     def on_cycle(self, cycle: int) -> None:
