@@ -42,6 +42,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, os.fspath(ROOT))
 
@@ -62,7 +64,7 @@ def _recorder(out: Path, endpoint: str, stats: Path) -> subprocess.Popen[bytes]:
     ready = out.with_suffix(".ready")
     proc = subprocess.Popen([sys.executable, "-m", "bench.commands.record", "--out", str(out),
                              "--listen", endpoint, "--stats", str(stats), "--ready-file",
-                             str(ready), "--quiet"], cwd=ROOT)
+                             str(ready), "--quiet", "--linger", "10"], cwd=ROOT)
     while not ready.exists():
         if proc.poll() is not None:
             raise SystemExit("recorder failed to start")
@@ -182,6 +184,134 @@ def end_to_end(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, A
             "samples_per_s": total / wall, "per_stream_per_s": samples / wall}
 
 
+# -- 2b. the pipeline beside raw Zenoh --------------------------------------------------
+
+
+def _packets(streams: int, samples: int, batch: int) -> list[tuple[str, list[bytes]]]:
+    """Pre-encoded batch packets of the drive's state record, per stream key."""
+    from bench.telemetry.encoding import StreamSchema, encode_batch, encode_records, infer_field
+
+    schema = StreamSchema.build("hilbench_msgs/msg/DriveState",
+                                [infer_field(f, 1.0) for f in DRIVE_FIELDS])
+    t = np.arange(samples) * 250e-6
+    cols = {f: np.arange(samples, dtype=np.float64) for f in DRIVE_FIELDS}
+    records = memoryview(encode_records(schema, 0, t, cols))
+    size = schema.record_size
+    out = []
+    for s in range(streams):
+        key = f"hilbench/pipe/drive{s + 1}/state"
+        out.append((key, [encode_batch(schema, k, min(batch, samples - k),
+                                       bytes(records[k * size:(k + batch) * size]))
+                          for k in range(0, samples, batch)]))
+    return out
+
+
+def _put_all(ep: str, packets: list[tuple[str, list[bytes]]], samples: int) -> float:
+    """Put every packet (streams interleaved) with the telemetry QoS; start time (Unix s)."""
+    from bench.telemetry.encoding import encode_end
+    from bench.telemetry.publisher import declare
+
+    session = TelemetryConfig(connect=(ep,)).open("publisher")
+    pubs = [(declare(session, key), pk) for key, pk in packets]
+    for zp, _ in pubs:
+        while not getattr(zp.matching_status, "matching", False):
+            time.sleep(0.005)
+    start = time.time()
+    for i in range(len(packets[0][1])):
+        for zp, pk in pubs:
+            zp.put(pk[i])
+    for zp, _ in pubs:
+        zp.put(encode_end(samples))
+    time.sleep(0.5)  # let the session drain before it closes
+    session.close()
+    return start
+
+
+def raw_sink(ep: str, expect: int, out: Path) -> int:
+    """A bare Zenoh subscriber (the baseline): count packets, note the last one's time."""
+    import threading
+
+    import zenoh
+
+    session = TelemetryConfig(listen=(ep,)).open("recorder")
+    state = {"n": 0, "bytes": 0, "last": 0.0}
+    done = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        state["bytes"] += len(sample.payload.to_bytes())
+        state["n"] += 1
+        state["last"] = time.time()
+        if state["n"] >= expect:
+            done.set()
+
+    sub = session.declare_subscriber("hilbench/**", on_sample)
+    out.with_suffix(".ready").write_text("1")
+    done.wait(300)
+    sub.undeclare()
+    session.close()
+    out.write_text(json.dumps(state))
+    return 0
+
+
+def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any]:
+    """Pre-encoded batches through raw Zenoh, then through ``hilbench record`` to disk."""
+    packets = _packets(streams, samples, batch)
+    n_packets = sum(len(p) + 1 for _, p in packets)
+    total = samples * streams
+    # Raw Zenoh: the same packets, QoS and peer mode on loopback, a subscriber that counts.
+    ep = f"tcp/127.0.0.1:{_port()}"
+    res = tmp / f"raw{streams}.json"
+    sink = subprocess.Popen([sys.executable, __file__, "--raw-sink", ep, "--expect",
+                             str(n_packets), "--raw-out", str(res)], cwd=ROOT)
+    while not res.with_suffix(".ready").exists():
+        if sink.poll() is not None:
+            raise SystemExit("raw sink failed to start")
+        time.sleep(0.01)
+    start = _put_all(ep, packets, samples)
+    sink.wait(timeout=300)
+    raw = json.loads(res.read_text())
+    raw_rate = total / (raw["last"] - start)
+    # The recorder: same packets, every sample into the MCAP file.
+    ep = f"tcp/127.0.0.1:{_port()}"
+    out, stats_path = tmp / f"pipe{streams}.mcap", tmp / f"pipe{streams}.json"
+    rec = _recorder(out, ep, stats_path)
+    start = _put_all(ep, packets, samples)
+    rec.send_signal(signal.SIGINT)
+    rec.wait(timeout=300)
+    st = json.loads(stats_path.read_text())
+    received = sum(v["received"] for v in st["streams"].values())
+    rec_rate = total / (st["last_packet_unix_s"] - start)
+    return {"streams": streams, "samples": total, "batch": batch, "received": received,
+            "lost": st["lost_samples"], "raw_zenoh_samples_per_s": raw_rate,
+            "raw_packets": raw["n"], "recorder_samples_per_s": rec_rate,
+            "ratio": rec_rate / raw_rate, "mcap_bytes": out.stat().st_size}
+
+
+def recorder_cpu(samples: int, batch: int, tmp: Path) -> dict[str, float]:
+    """CPU per sample of the recorder's own work (decode, check, write to the file), in
+    this process, without the network: the batch writer against the ``mcap`` library's
+    writer one message at a time (what the recorder used before), same packets."""
+    from bench.recording import RecordingWriter
+    from bench.telemetry.mcapwriter import BatchWriter
+    from bench.telemetry.recorder import Recorder, RecorderConfig
+
+    key, packets = _packets(1, samples, batch)[0]
+    out: dict[str, float] = {}
+    for name, make in (("mcap_library", RecordingWriter), ("batch_writer", BatchWriter)):
+        path = tmp / f"cpu-{name}.mcap"
+        rec = Recorder(RecorderConfig(out=path))
+        rec._writer = make(path)  # type: ignore[assignment]
+        c0, w0 = time.process_time(), time.perf_counter()
+        for p in packets:
+            rec._process(key, p)
+        rec._writer.finish()
+        out[f"{name}_cpu_ns_per_sample"] = (time.process_time() - c0) / samples * 1e9
+        out[f"{name}_wall_samples_per_s"] = samples / (time.perf_counter() - w0)
+    out["cpu_speedup"] = out["mcap_library_cpu_ns_per_sample"] / \
+        out["batch_writer_cpu_ns_per_sample"]
+    return out
+
+
 # -- 3. a real run ---------------------------------------------------------------------
 
 
@@ -230,9 +360,14 @@ def main() -> int:
     p.add_argument("--samples", type=int, default=400_000, help="samples per stream (e2e)")
     p.add_argument("--batch", type=int, default=64, help="samples per put (e2e)")
     p.add_argument("--cycles", type=int, default=200_000, help="cycles (hot path)")
-    p.add_argument("--only", default="hot,e2e,run", help="which parts, comma-separated")
+    p.add_argument("--only", default="hot,e2e,cpu,pipe,run", help="which parts, comma-separated")
     p.add_argument("--json", type=Path, help="also write the figures here")
+    p.add_argument("--raw-sink", help=argparse.SUPPRESS)
+    p.add_argument("--expect", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--raw-out", type=Path, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.raw_sink:
+        return raw_sink(args.raw_sink, args.expect, args.raw_out)
     parts = set(args.only.split(","))
     figures: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="bench-telemetry-") as tmp_dir:
@@ -251,6 +386,23 @@ def main() -> int:
                       f"{e['received']} recorded, {e['lost']} lost; "
                       f"{e['samples_per_s']:,.0f} samples/s ({e['per_stream_per_s']:,.0f} per "
                       f"stream = {e['per_stream_per_s'] / 4000:.1f}x the 4 kHz rate)")
+        if "cpu" in parts:
+            c = figures["recorder_cpu"] = recorder_cpu(args.samples, args.batch, tmp)
+            print(f"recorder CPU per sample ({args.batch} per put, no network): mcap library "
+                  f"writer {c['mcap_library_cpu_ns_per_sample']:.0f} ns, batch writer "
+                  f"{c['batch_writer_cpu_ns_per_sample']:.0f} ns: {c['cpu_speedup']:.1f}x "
+                  f"(= {1e9 / c['batch_writer_cpu_ns_per_sample']:,.0f} samples per CPU "
+                  f"second)")
+        if "pipe" in parts:
+            figures["pipeline"] = []
+            for streams in (1, 4):
+                e = pipeline(args.samples, streams, args.batch, tmp)
+                figures["pipeline"].append(e)
+                print(f"pipeline, {streams} stream(s), {args.batch} samples per put: raw Zenoh "
+                      f"{e['raw_zenoh_samples_per_s']:,.0f} samples/s; recorder to MCAP "
+                      f"{e['recorder_samples_per_s']:,.0f} samples/s ({e['received']} of "
+                      f"{e['samples']} recorded, {e['lost']} lost); recorder / raw Zenoh = "
+                      f"{e['ratio']:.2f}")
         if "run" in parts:
             r = figures["runs"] = runs(args.duration, args.repeat, tmp)
             tel, plain = r["telemetry"], r["no_telemetry"]

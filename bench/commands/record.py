@@ -55,8 +55,33 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ready-file", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--parent-pid", type=integer(ge=1), help="stop (and finish the file) when this "
                    "process is gone")
+    add_live_arguments(p)
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing when done")
     p.set_defaults(func=_record)
+
+
+def add_live_arguments(p: argparse.ArgumentParser) -> None:
+    """``--live``, ``--live-host``, ``--live-port`` (also of ``hilbench run``)."""
+    from bench.telemetry.live import DEFAULT_HOST, DEFAULT_PORT
+
+    g = p.add_argument_group("live view (Foxglove WebSocket)")
+    g.add_argument("--live", action="store_true",
+                   help="serve the recorded channels to Foxglove while recording: open "
+                   "ws://HOST:PORT in Foxglove (Open connection, Foxglove WebSocket)")
+    g.add_argument("--live-host", default=DEFAULT_HOST,
+                   help="address the live view listens on (default: %(default)s, this host "
+                   "only)")
+    g.add_argument("--live-port", type=integer(ge=0, le=65535), default=DEFAULT_PORT,
+                   help="its port; 0 picks a free one (default: %(default)s)")
+
+
+def live_from_args(args: argparse.Namespace) -> tuple[str, int] | None:
+    """(host, port) of the live view, None without ``--live``."""
+    if not args.live:
+        return None
+    if not args.live_host or any(c.isspace() for c in args.live_host):
+        raise ConfigError(f"--live-host {args.live_host!r}: expected a host name or address")
+    return (args.live_host, args.live_port)
 
 
 def _metadata(items: list[str]) -> dict[str, dict[str, Any]]:
@@ -89,7 +114,11 @@ def _record(args: argparse.Namespace) -> int:
         flush_interval_s=args.flush_ms / 1000.0, linger_s=args.linger,
         metadata=_metadata(args.metadata), stats_path=args.stats,
         ready_path=args.ready_file, duration_s=args.duration, parent_pid=args.parent_pid,
-        sources=tuple(check_chunk(x, "--source") for x in args.source))
+        sources=tuple(check_chunk(x, "--source") for x in args.source),
+        live=live_from_args(args))
+    if config.live is not None and not args.quiet:
+        print(f"live view: ws://{config.live[0]}:{config.live[1]} (Foxglove: Open connection, "
+              "Foxglove WebSocket)", flush=True)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:

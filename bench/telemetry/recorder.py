@@ -3,7 +3,8 @@
 Threads: Zenoh's receive thread only copies each sample into an in-memory
 inbox (so the network is drained at the speed of a memcpy, whatever the
 disk does); the recorder's own loop decodes batches, counts sequence gaps
-and writes MCAP messages (:class:`bench.recording.RecordingWriter`).
+and writes MCAP messages, a whole batch at a time
+(:class:`bench.telemetry.mcapwriter.BatchWriter`).
 
 Durability: every ``flush_interval_s`` (default 0.1 s of wall time) the open
 chunk is closed and handed to the OS, so a recorder killed with SIGKILL
@@ -53,7 +54,7 @@ from typing import Any
 
 import zenoh
 
-from bench.recording import RecordingError, RecordingWriter
+from bench.recording import RecordingError
 from bench.telemetry.config import TelemetryConfig, TelemetryError
 from bench.telemetry.encoding import (
     KIND_BATCH,
@@ -62,8 +63,13 @@ from bench.telemetry.encoding import (
     StreamSchema,
     decode_packet,
 )
+from bench.telemetry.live import LiveView, LiveViewError
+from bench.telemetry.mcapwriter import BatchWriter
 
 log = logging.getLogger(__name__)
+
+#: Packets the loop takes from its inbox per turn at most (then flushes and checks).
+_TURN_PACKETS = 512
 
 
 @dataclass(frozen=True)
@@ -87,6 +93,8 @@ class RecorderConfig:
     parent_pid : stop when this process is gone (an orchestrator that was killed)
     sources : the sources (``drive1``, ``controller``, ``bus``) whose samples are
         taken; empty: any source under ``key``
+    live : (host, port) to serve the recorded channels to Foxglove on while recording
+        (:mod:`bench.telemetry.live`); None: no live view
     """
 
     out: Path
@@ -101,6 +109,7 @@ class RecorderConfig:
     duration_s: float | None = None
     parent_pid: int | None = None
     sources: tuple[str, ...] = ()
+    live: tuple[str, int] | None = None
 
 
 @dataclass
@@ -145,7 +154,8 @@ class Recorder:
         self._schemas: dict[tuple[str, str], StreamSchema] = {}
         self._channels: dict[str, tuple[int, StreamSchema]] = {}
         self._attached: dict[str, bytes] = {}
-        self._writer: RecordingWriter | None = None
+        self._writer: BatchWriter | None = None
+        self._live: LiveView | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh's thread: copy and go, never block the network.
@@ -165,7 +175,7 @@ class Recorder:
         cfg = self.config
         started = time.time()
         try:
-            self._writer = RecordingWriter(cfg.out)
+            self._writer = BatchWriter(cfg.out)
             self._writer.metadata("recorder", {
                 "key": cfg.key, "connect": list(cfg.net.endpoints("recorder")[0]),
                 "listen": list(cfg.net.endpoints("recorder")[1]),
@@ -178,16 +188,24 @@ class Recorder:
             self._write_stats()
             raise
         try:
+            if cfg.live is not None:
+                self._live = LiveView(*cfg.live)
             session = cfg.net.open("recorder")
-        except TelemetryError as err:
+        except (TelemetryError, LiveViewError) as err:
             self.error = str(err)
+            if self._live is not None:
+                self._live.close()
+                self._live = None
             self._writer.abandon()
             self._write_stats()
             raise
         try:
             sub = session.declare_subscriber(cfg.key, self._on_sample)
             if cfg.ready_path is not None:
-                cfg.ready_path.write_text(json.dumps({"pid": os.getpid()}))
+                ready: dict[str, Any] = {"pid": os.getpid()}
+                if self._live is not None:
+                    ready["live_port"] = self._live.port
+                cfg.ready_path.write_text(json.dumps(ready))
             try:
                 self._loop(stop, started)
             finally:
@@ -196,7 +214,11 @@ class Recorder:
             self.error = str(err)
         finally:
             session.close()
-        self._close()
+        try:
+            self._close()
+        finally:
+            if self._live is not None:
+                self._live.close()
         return self.stats()
 
     def _loop(self, stop: threading.Event, started: float) -> None:
@@ -218,13 +240,21 @@ class Recorder:
                 linger, longest = (0.1, 0.5) if orphaned else (cfg.linger_s, cfg.max_linger_s)
                 if (ended and quiet > 0.2) or quiet > linger or now - stop_at > longest:
                     return
+            inbox = self._inbox
             try:
-                key, payload = self._inbox.get(timeout=min(0.05, cfg.flush_interval_s))
+                key, payload = inbox.get(timeout=min(0.05, cfg.flush_interval_s))
             except queue.Empty:
                 pass
             else:
-                self.max_backlog = max(self.max_backlog, self._inbox.qsize())
-                self._process(key, payload)
+                # What else has arrived is taken in the same turn: the loop's own
+                # bookkeeping (clocks, flush, stop checks) is paid once per turn, not
+                # once per packet.
+                self.max_backlog = max(self.max_backlog, inbox.qsize())
+                process = self._process
+                process(key, payload)
+                for _ in range(min(inbox.qsize(), _TURN_PACKETS)):
+                    key, payload = inbox.get_nowait()
+                    process(key, payload)
                 last_packet = time.monotonic()
                 self.last_packet_unix_s = time.time()
                 if self.first_packet_unix_s is None:
@@ -333,6 +363,8 @@ class Recorder:
             chan = (self._writer.channel(key, schema), schema)
             self._channels[key] = chan
         self._writer.write_batch(chan[0], schema, first, count, records)
+        if self._live is not None:
+            self._live.offer(key, schema, records, count)
         t = records_time(schema, records, count)
         if st.first_t is None:
             st.first_t = t[0]
@@ -389,6 +421,7 @@ class Recorder:
             "first_packet_unix_s": self.first_packet_unix_s,
             "last_packet_unix_s": self.last_packet_unix_s,
             "error": self.error,
+            **({"live": self._live.stats.to_dict()} if self._live is not None else {}),
         }
 
     def _close(self) -> None:

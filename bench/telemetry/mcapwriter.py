@@ -1,0 +1,378 @@
+"""The recorder's MCAP writer: whole batches of fixed-size records at numpy speed.
+
+A telemetry batch is ``count`` CDR records of one fixed size
+(:mod:`bench.telemetry.encoding`), so its MCAP Message records have one fixed
+layout too: opcode, length, channel id, sequence, log time, publish time, the
+CDR encapsulation header and the record. :meth:`BatchWriter.write_batch`
+builds all of them with one structured numpy array, and their Message Index
+entries with two ``arange``; the per-message Python work of a general MCAP
+writer (a call, a ``struct.pack``, an index append per message) is gone.
+
+The file follows the MCAP specification (https://mcap.dev/spec), as written
+by the ``mcap`` library's writer: header; Schema and Channel records as they
+are first used; chunks (lz4) each followed by its Message Index records;
+Metadata and Attachment records; Data End; a summary with the schemas,
+channels, Statistics, Chunk / Attachment / Metadata indexes and Summary
+Offsets; footer. Every chunk carries the CRC-32 of its records, the data and
+summary sections theirs. Readers that did not write it check it in the tests
+(the ``mcap`` library's reader, python-can's through the plugin, and the
+Rust ``mcap`` crate where cargo is at hand).
+
+Durability is the recorder's: :meth:`flush` closes the open chunk and hands
+everything to the OS, so a recorder killed later loses only the chunk it was
+filling (:func:`bench.recording.recover` rewrites the rest as a whole file).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import struct
+import threading
+import zlib
+from collections.abc import Callable, Mapping
+from functools import partial
+from pathlib import Path
+from typing import IO, Any
+
+import lz4.frame
+import numpy as np
+
+from bench.recording import LIBRARY, MESSAGE_ENCODING, SCHEMA_ENCODING, RecordingError
+from bench.telemetry.encoding import CDR_LE_HEADER, StreamSchema
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
+OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 7, 8, 9, 10
+OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 11, 12, 13, 14, 15
+
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_OPLEN = struct.Struct("<BQ")
+_MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8  # opcode, length, channel, sequence, log and publish time
+
+
+def _str(s: str) -> bytes:
+    b = s.encode()
+    return _U32.pack(len(b)) + b
+
+
+def _map(d: Mapping[str, str]) -> bytes:
+    body = b"".join(_str(k) + _str(v) for k, v in sorted(d.items()))
+    return _U32.pack(len(body)) + body
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return _OPLEN.pack(op, len(body)) + body
+
+
+class BatchWriter:
+    """Writes a recording; the interface of :class:`bench.recording.RecordingWriter`.
+
+    Parameters
+    ----------
+    path : output file
+    chunk_size : uncompressed bytes after which a chunk is closed even before
+        :meth:`flush`
+    compression : ``lz4`` (default: about 4:1 on these records at four times the speed
+        of zstd's fastest level) or ``zstd``
+
+    Raises
+    ------
+    RecordingError
+        If the file cannot be created or written.
+    """
+
+    def __init__(self, path: Path, chunk_size: int = 4 << 20, compression: str = "lz4") -> None:
+        self.path = Path(path)
+        self._chunk_size = chunk_size
+        if compression == "lz4":
+            self._compress: Callable[[bytes], bytes] = lz4.frame.compress
+        elif compression == "zstd":
+            import zstandard
+
+            self._compress = zstandard.ZstdCompressor(level=1).compress
+        else:
+            raise ValueError(f"chunk compression must be lz4 or zstd, not {compression!r}")
+        self._compression = compression
+        self._pos = 0
+        self._data_crc = 0
+        self._schemas: dict[tuple[str, str], int] = {}
+        self._schema_records: list[bytes] = []
+        self._channels: dict[str, int] = {}
+        self._channel_records: list[bytes] = []
+        self._templates: dict[int, np.ndarray] = {}
+        self._schemas_of: dict[int, StreamSchema] = {}
+        self._counts: dict[int, int] = {}
+        self._start: int | None = None
+        self._end = 0
+        self._chunk_indexes: list[bytes] = []
+        self._attachment_indexes: list[bytes] = []
+        self._metadata_indexes: list[bytes] = []
+        self._new_chunk()
+        try:
+            self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in finish()
+            self._write(MAGIC, crc=True)
+            self._write(_record(OP_HEADER, _str("") + _str(LIBRARY)), crc=True)
+            self._file.flush()
+        except OSError as err:
+            raise RecordingError(f"cannot write recording {self.path}: {err}") from err
+        # Building, compressing and writing chunks runs in a thread of its own (numpy and
+        # zstd release the GIL), so that the recorder's loop keeps receiving meanwhile.
+        # Every write goes through it, in order; a few chunks may wait (bounded memory).
+        self._error: OSError | None = None
+        self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=4)
+        self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._error is None:
+                    job()
+            except OSError as err:
+                self._error = err
+            finally:
+                self._jobs.task_done()
+
+    def _submit(self, job: Callable[[], None]) -> None:
+        self._check()
+        self._jobs.put(job)
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._guard(str(self._error.strerror or self._error)) from self._error
+
+    def _stop_thread(self, timeout_s: float | None = None) -> None:
+        if self._thread.is_alive():
+            self._jobs.put(None)
+            self._thread.join(timeout_s)
+
+    def _guard(self, what: str) -> RecordingError:
+        return RecordingError(f"writing recording {self.path} failed ({what})")
+
+    def _write(self, data: bytes, crc: bool = True) -> None:
+        self._file.write(data)
+        self._pos += len(data)
+        if crc:
+            self._data_crc = zlib.crc32(data, self._data_crc)
+
+    def _new_chunk(self) -> None:
+        self._pending: dict[int, list[tuple[int, int, bytes | memoryview]]] = {}
+        self._chunk_len = 0
+
+    # -- the recorder's interface -----------------------------------------------------------
+    def channel(self, topic: str, schema: StreamSchema) -> int:
+        """The channel id of ``topic`` (registered on first use)."""
+        cid = self._channels.get(topic)
+        if cid is not None:
+            return cid
+        text = schema.text()
+        try:
+            sid = self._schemas.get((schema.name, text))
+            if sid is None:
+                sid = self._schemas[(schema.name, text)] = len(self._schemas) + 1
+                rec = _record(OP_SCHEMA, _U16.pack(sid) + _str(schema.name)
+                              + _str(SCHEMA_ENCODING) + _U32.pack(len(text.encode()))
+                              + text.encode())
+                self._schema_records.append(rec)
+                self._submit(partial(self._write, rec))
+            cid = self._channels[topic] = len(self._channels)
+            rec = _record(OP_CHANNEL, _U16.pack(cid) + _U16.pack(sid) + _str(topic)
+                          + _str(MESSAGE_ENCODING) + _map({}))
+            self._channel_records.append(rec)
+            self._submit(partial(self._write, rec))
+        except OSError as err:
+            raise self._guard(str(err)) from err
+        head = np.zeros(_MSG_HEAD + 4 + schema.record_size, dtype=np.uint8)
+        head[:_MSG_HEAD] = np.frombuffer(_OPLEN.pack(OP_MESSAGE, _MSG_HEAD - 9 + 4
+                                                     + schema.record_size)
+                                         + _U16.pack(cid) + bytes(20), dtype=np.uint8)
+        head[_MSG_HEAD:_MSG_HEAD + 4] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
+        self._templates[cid] = head
+        self._schemas_of[cid] = schema
+        self._counts[cid] = 0
+        return cid
+
+    def write_batch(self, channel_id: int, schema: StreamSchema, first_seq: int, count: int,
+                    records: bytes | memoryview) -> None:
+        """``count`` consecutive samples, one message each (seq = ``first_seq`` + i).
+
+        The batch is kept as it came until its chunk closes; then all batches of a
+        channel in the chunk become Message records in one go.
+        """
+        if count <= 0:
+            return
+        step = _MSG_HEAD + 4 + schema.record_size
+        self._pending.setdefault(channel_id, []).append((first_seq, count, records))
+        self._chunk_len += count * step
+        self._counts[channel_id] += count
+        if self._chunk_len >= self._chunk_size:
+            self._close_chunk()
+
+    def _messages(self, cid: int, pending: list[tuple[int, int, bytes | memoryview]],
+                  base: int) -> tuple[bytes, np.ndarray, np.ndarray]:
+        """Message records of a channel's batches; their log times and chunk offsets."""
+        schema = self._schemas_of[cid]
+        size = schema.record_size
+        step = _MSG_HEAD + 4 + size
+        counts = np.fromiter((p[1] for p in pending), dtype=np.int64, count=len(pending))
+        firsts = np.fromiter((p[0] for p in pending), dtype=np.int64, count=len(pending))
+        n = int(counts.sum())
+        records = b"".join(p[2] for p in pending)
+        out = np.empty((n, step), dtype=np.uint8)
+        out[:] = self._templates[cid]  # opcode, length, channel, CDR header
+        out[:, _MSG_HEAD + 4:] = np.frombuffer(records, dtype=np.uint8).reshape(n, size)
+        starts = np.cumsum(counts) - counts
+        seq = (np.arange(n, dtype=np.int64) + np.repeat(firsts - starts, counts)) & 0xFFFFFFFF
+        out[:, 11:15] = seq.astype("<u4").view(np.uint8).reshape(n, 4)
+        log_ns = np.rint(np.frombuffer(records, dtype=schema.dtype)["t"] * 1e9
+                         ).clip(0).astype("<u8")
+        stamp = log_ns.view(np.uint8).reshape(n, 8)
+        out[:, 15:23] = stamp
+        out[:, 23:31] = stamp
+        offsets = base + np.arange(n, dtype=np.uint64) * np.uint64(step)
+        return out.tobytes(), log_ns, offsets
+
+    def metadata(self, name: str, values: Mapping[str, Any]) -> None:
+        """A metadata record; values that are not strings are stored as JSON."""
+        body = _str(name) + _map({k: v if isinstance(v, str) else json.dumps(v)
+                                  for k, v in values.items()})
+        rec = _record(OP_METADATA, body)
+
+        def write() -> None:
+            offset = self._pos
+            self._write(rec)
+            self._metadata_indexes.append(_record(OP_METADATA_INDEX, _U64.pack(offset)
+                                                  + _U64.pack(len(rec)) + _str(name)))
+
+        self._close_chunk()
+        self._submit(write)
+
+    def attach(self, name: str, media_type: str, data: bytes, log_time_ns: int = 0) -> None:
+        """An attachment (EDS, controller file, ...)."""
+        head = (_U64.pack(log_time_ns) + _U64.pack(0) + _str(name) + _str(media_type)
+                + _U64.pack(len(data)))
+        crc = zlib.crc32(data, zlib.crc32(head))
+        rec = _record(OP_ATTACHMENT, head + data + _U32.pack(crc))
+
+        def write() -> None:
+            offset = self._pos
+            self._write(rec)
+            self._attachment_indexes.append(_record(
+                OP_ATTACHMENT_INDEX, _U64.pack(offset) + _U64.pack(len(rec))
+                + _U64.pack(log_time_ns) + _U64.pack(0) + _U64.pack(len(data)) + _str(name)
+                + _str(media_type)))
+
+        self._close_chunk()
+        self._submit(write)
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything to the OS (survives SIGKILL)."""
+        self._close_chunk()
+        self._submit(self._file.flush)
+        self._jobs.join()
+        self._check()
+
+    def finish(self) -> None:
+        """Write the summary (statistics, indexes) and close the file."""
+        self._close_chunk()
+        self._stop_thread()
+        self._check()
+        try:
+            self._write(_record(OP_DATA_END, _U32.pack(self._data_crc)), crc=False)
+            summary_start = self._pos
+            groups: list[tuple[int, list[bytes]]] = [
+                (OP_SCHEMA, self._schema_records), (OP_CHANNEL, self._channel_records),
+                (OP_STATISTICS, [self._statistics()]), (OP_CHUNK_INDEX, self._chunk_indexes),
+                (OP_ATTACHMENT_INDEX, self._attachment_indexes),
+                (OP_METADATA_INDEX, self._metadata_indexes)]
+            summary = bytearray()
+            offsets = bytearray()
+            for op, recs in groups:
+                if not recs:
+                    continue
+                start = summary_start + len(summary)
+                body = b"".join(recs)
+                summary += body
+                offsets += _record(OP_SUMMARY_OFFSET, bytes([op]) + _U64.pack(start)
+                                   + _U64.pack(len(body)))
+            offset_start = summary_start + len(summary)
+            summary += offsets
+            # The summary CRC covers the summary, the offsets and the footer up to the CRC.
+            footer_head = _OPLEN.pack(OP_FOOTER, 20) + _U64.pack(summary_start) + \
+                _U64.pack(offset_start)
+            crc = zlib.crc32(footer_head, zlib.crc32(bytes(summary)))
+            self._write(bytes(summary) + footer_head + _U32.pack(crc) + MAGIC, crc=False)
+            self._file.close()
+        except OSError as err:
+            raise self._guard(str(err)) from err
+
+    def abandon(self) -> None:
+        """Close the file without a summary (after a write error)."""
+        self._stop_thread(5.0)
+        with contextlib.suppress(OSError):  # the error that brought us here was reported
+            self._file.close()
+
+    # -- internals -----------------------------------------------------------------------
+    def _statistics(self) -> bytes:
+        counts = b"".join(_U16.pack(c) + _U64.pack(n) for c, n in sorted(self._counts.items()))
+        return _record(OP_STATISTICS, _U64.pack(sum(self._counts.values()))
+                       + _U16.pack(len(self._schemas)) + _U32.pack(len(self._channels))
+                       + _U32.pack(len(self._attachment_indexes))
+                       + _U32.pack(len(self._metadata_indexes))
+                       + _U32.pack(len(self._chunk_indexes))
+                       + _U64.pack(self._start or 0) + _U64.pack(self._end)
+                       + _U32.pack(len(counts)) + counts)
+
+    def _close_chunk(self) -> None:
+        if not self._pending:
+            return
+        self._submit(partial(self._write_chunk, self._pending))
+        self._new_chunk()
+
+    def _write_chunk(self, pending: dict[int, list[tuple[int, int, bytes | memoryview]]]
+                     ) -> None:
+        """Build, compress and write one chunk and its message indexes (writer thread)."""
+        parts: list[bytes] = []
+        index: list[tuple[int, np.ndarray, np.ndarray]] = []
+        base = 0
+        for cid, batches in sorted(pending.items()):
+            blob, log_ns, offsets = self._messages(cid, batches, base)
+            parts.append(blob)
+            index.append((cid, log_ns, offsets))
+            base += len(blob)
+        records = b"".join(parts)
+        start = min(int(x[1].min()) for x in index)
+        end = max(int(x[1].max()) for x in index)
+        compressed = self._compress(records)
+        body = (_U64.pack(start) + _U64.pack(end) + _U64.pack(len(records))
+                + _U32.pack(zlib.crc32(records)) + _str(self._compression)
+                + _U64.pack(len(compressed)))
+        chunk_offset = self._pos
+        self._write(_OPLEN.pack(OP_CHUNK, len(body) + len(compressed)) + body)
+        self._write(compressed)
+        chunk_length = self._pos - chunk_offset
+        index_offsets: list[tuple[int, int]] = []
+        index_start = self._pos
+        for cid, times, offs in index:
+            order = np.argsort(times, kind="stable")
+            pairs = np.empty((len(times), 2), dtype="<u8")
+            pairs[:, 0] = times[order]
+            pairs[:, 1] = offs[order]
+            entries = pairs.tobytes()
+            index_offsets.append((cid, self._pos))
+            self._write(_record(OP_MESSAGE_INDEX, _U16.pack(cid) + _U32.pack(len(entries))
+                                + entries))
+        index_length = self._pos - index_start
+        offsets_map = b"".join(_U16.pack(c) + _U64.pack(o) for c, o in index_offsets)
+        self._chunk_indexes.append(_record(
+            OP_CHUNK_INDEX, _U64.pack(start) + _U64.pack(end) + _U64.pack(chunk_offset)
+            + _U64.pack(chunk_length) + _U32.pack(len(offsets_map)) + offsets_map
+            + _U64.pack(index_length) + _str(self._compression) + _U64.pack(len(compressed))
+            + _U64.pack(len(records))))
+        self._start = start if self._start is None else min(self._start, start)
+        self._end = max(self._end, end)

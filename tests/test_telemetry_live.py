@@ -1,0 +1,132 @@
+"""The live view: a WebSocket client subscribes to a recorded channel and decodes it."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import secrets
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import websockets
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory
+
+from bench.telemetry.config import PublishOptions, TelemetryConfig, local_endpoint
+from bench.telemetry.publisher import ColumnTap, Publisher
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBPROTOCOL = "foxglove.sdk.v1"  # what the foxglove-sdk server speaks (ws-protocol v1 messages)
+OP_MESSAGE_DATA = 0x01
+
+
+def _start(out: Path, endpoint: str, *extra: str) -> tuple[subprocess.Popen[bytes], dict]:
+    ready = out.with_suffix(".ready")
+    proc = subprocess.Popen([sys.executable, "-m", "bench.commands.record", "--out", str(out),
+                             "--listen", endpoint, "--ready-file", str(ready), "--linger",
+                             "0.5", *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 30
+    while not (ready.exists() and ready.read_text()):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "recorder did not get ready"
+        time.sleep(0.02)
+    return proc, json.loads(ready.read_text())
+
+
+async def _first_messages(port: int, topic: str, want: int) -> tuple[dict, list[Any]]:
+    """Subscribe to ``topic`` as Foxglove does; decode ``want`` messages."""
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL],
+                                  open_timeout=10) as ws:
+        assert ws.subprotocol == SUBPROTOCOL
+        channel: dict | None = None
+        while channel is None:
+            msg = json.loads(await asyncio.wait_for(ws.recv(), 20))
+            if msg["op"] == "advertise":
+                channel = next((c for c in msg["channels"] if c["topic"] == topic), None)
+        await ws.send(json.dumps({"op": "subscribe",
+                                  "subscriptions": [{"id": 7, "channelId": channel["id"]}]}))
+        decode = DecoderFactory().decoder_for(channel["encoding"], Schema(
+            id=1, name=channel["schemaName"], encoding=channel["schemaEncoding"],
+            data=channel["schema"].encode()))
+        assert decode is not None
+        got: list[Any] = []
+        while len(got) < want:
+            frame = await asyncio.wait_for(ws.recv(), 20)
+            if isinstance(frame, bytes) and frame[0] == OP_MESSAGE_DATA:
+                sub, stamp = struct.unpack_from("<IQ", frame, 1)
+                assert sub == 7
+                sample = decode(frame[13:])
+                assert stamp == round(sample.t * 1e9)
+                got.append(sample)
+        return channel, got
+
+
+def test_a_websocket_client_subscribes_to_a_live_channel_and_decodes_it(tmp_path: Path) -> None:
+    endpoint = local_endpoint(f"live{os.getpid()}-{secrets.token_hex(3)}")
+    out = tmp_path / "live.mcap"
+    proc, ready = _start(out, endpoint, "--live", "--live-port", "0", "--quiet")
+    port = ready["live_port"]
+    assert port > 0
+    pub = Publisher(TelemetryConfig(connect=(endpoint,)), PublishOptions("live", batch_cycles=8,
+                                                                          wait_s=10))
+    t: list[float] = []
+    cols: dict[str, list[Any]] = {"theta_l": [], "tau_applied_nm": []}
+    tap = ColumnTap(pub, "drive1", "state", "hilbench_msgs/msg/DriveState", t, cols)
+    stop = threading.Event()
+
+    def produce() -> None:
+        k = 0
+        while not stop.is_set() and k < 200_000:
+            for _ in range(8):
+                t.append(k * 250e-6)
+                cols["theta_l"].append(0.001 * k)
+                cols["tau_applied_nm"].append(-0.5 * k)
+                k += 1
+                tap.poll()
+            time.sleep(0.002)
+
+    producer = threading.Thread(target=produce, name="producer")
+    producer.start()
+    try:
+        channel, samples = asyncio.run(_first_messages(port, "hilbench/live/drive1/state", 20))
+    finally:
+        stop.set()
+        producer.join(10)
+        pub.close()
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+    assert channel["encoding"] == "cdr" and channel["schemaEncoding"] == "ros2msg"
+    # Consecutive samples of the stream, with the values that were published.
+    seqs = [s.seq for s in samples]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    for s in samples:
+        assert s.t == pytest.approx(s.seq * 250e-6)
+        assert s.theta_l == pytest.approx(0.001 * s.seq)
+        assert s.tau_applied_nm == pytest.approx(-0.5 * s.seq)
+    assert proc.returncode == 0
+
+
+def test_a_taken_live_port_is_one_line_and_no_recording(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = subprocess.run(
+            [sys.executable, "-m", "bench.commands.record", "--out", str(tmp_path / "x.mcap"),
+             "--listen", local_endpoint(f"taken{os.getpid()}"), "--live", "--live-port",
+             str(port), "--duration", "5"], cwd=ROOT, capture_output=True, text=True,
+            timeout=60)
+    assert proc.returncode != 0
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and str(port) in errors[0], proc.stderr
