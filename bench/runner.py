@@ -152,6 +152,8 @@ class RecordingPlan:
     batch_cycles, queue_batches : the publishers' batching and hand-off queue
     allow_loss : a recording with lost or refused samples is still a valid run
         (off: such a run's verdict is ``telemetry_incomplete``, exit code 3)
+    live : (host, port) where the recorder serves the run's channels to Foxglove
+        while it runs (``--live``; :mod:`bench.telemetry.live`), None: no live view
     """
 
     telemetry: bool = True
@@ -162,6 +164,7 @@ class RecordingPlan:
     batch_cycles: int = 64
     queue_batches: int = 256
     allow_loss: bool = False
+    live: tuple[str, int] | None = None
 
 
 def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
@@ -252,6 +255,8 @@ class _Recorder:
                 "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)})]
         if plan.net.zenoh_config is not None:
             args += ["--zenoh-config", str(plan.net.zenoh_config)]
+        if plan.live is not None:
+            args += ["--live", "--live-host", plan.live[0], "--live-port", str(plan.live[1])]
         self.proc = log.start(args, env)
         deadline = time.monotonic() + 30.0 * timing_slack()
         while not ready.exists() and self.proc.poll() is None and time.monotonic() < deadline:

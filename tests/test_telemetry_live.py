@@ -130,3 +130,12 @@ def test_a_taken_live_port_is_one_line_and_no_recording(tmp_path: Path) -> None:
     assert proc.returncode != 0
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and str(port) in errors[0], proc.stderr
+
+
+def test_run_live_needs_its_recorder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.cli import main
+
+    code = main(["run", "--live", "--no-recorder", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr()
+    assert code == 2
+    assert "--live" in (err.out + err.err) and not (tmp_path / "r").exists()

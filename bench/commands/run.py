@@ -18,6 +18,7 @@ from bench.commands._args import (
     writable_dir,
     writable_file,
 )
+from bench.commands.record import add_live_arguments, live_from_args
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
 from bench.metrics import MAX_LATE_FRACTION
@@ -71,6 +72,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "not valid, exit code 3; 100 keeps going whatever the lateness "
                    "(default: %(default)g)")
     add_recording_arguments(p)
+    add_live_arguments(p)
     p.set_defaults(func=_run)
 
 
@@ -124,6 +126,12 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(str(err)) from err
     bus = _bus(args)
     plan = recording_plan_from_args(args)
+    live = live_from_args(args)
+    if live is not None:
+        if not plan.telemetry or not plan.recorder:
+            raise ConfigError("--live serves what the run's recorder takes: it needs the "
+                              "recorder (drop --no-recorder / --no-telemetry)")
+        plan = replace(plan, live=live)
     if plan.net.zenoh_config is not None:
         existing_file(plan.net.zenoh_config, "Zenoh configuration")
     if args.controller is not None:
@@ -137,6 +145,9 @@ def _run(args: argparse.Namespace) -> int:
     writable_dir(out, "output directory")
     if plan.path is not None and inside:
         writable_file(plan.path, "recording")
+    if plan.live is not None and not args.json:
+        print(f"live view: ws://{plan.live[0]}:{plan.live[1]} (Foxglove: Open connection, "
+              "Foxglove WebSocket)", flush=True)
     try:
         result = run(scenario, bus, out, recording=plan,
                      max_late_fraction=args.max_late_pct / 100.0)
