@@ -17,6 +17,7 @@ from mcap_ros2.decoder import DecoderFactory
 from bench.config import BusConfig
 from bench.embedded_bus import BrokerConfig, BrokerProcess
 from bench.runner import RecordingPlan, Scenario, execute
+from tests.vcan_support import CANFD_MTU, interface_mtu, needs_socketcan
 
 TS_S = 250e-6
 
@@ -130,3 +131,24 @@ def test_readers_of_the_bus_do_not_mix_in_the_masters_view(
     # python-can through the .mcap plugin reads the bus channel only.
     msgs = list(can.LogReader(str(path)))
     assert [m.arbitration_id for m in msgs] == [m.arbitration_id for m in heard]
+
+
+@needs_socketcan("vcan0")
+def test_on_socketcan_the_tap_records_the_kernel_s_order_and_timestamps(tmp_path: Path) -> None:
+    bus = BusConfig(interface="socketcan", channel="vcan0",
+                    fd=interface_mtu("vcan0") >= CANFD_MTU)
+    listener = Listener(bus.open())
+    try:
+        outcome = execute(Scenario(duration_s=0.05, move_time_s=0.02), bus, tmp_path / "v",
+                          recording=RecordingPlan())
+    finally:
+        listener.close()
+    assert outcome.error is None, outcome.error
+    frames = _decoded(tmp_path / "v" / "recording.mcap")["bus/frames"]
+    assert [(f.id, bytes(f.data[:f.dlc])) for f in frames] == \
+        [(m.arbitration_id, bytes(m.data)) for m in listener.frames]
+    assert frames[0].id == 0x701  # the boot-up, before anything else
+    # Kernel receive timestamps: in bus order, and a frame's own, not its cycle's.
+    rx = [f.rx_time_s for f in frames]
+    assert all(b >= a for a, b in itertools.pairwise(rx))
+    assert len(set(rx)) > len(rx) // 2

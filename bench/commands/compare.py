@@ -102,7 +102,8 @@ def _streams(path: Path) -> dict[str, str]:
     out = {}
     for info in channels(path):
         parts = info.topic.split("/")
-        if len(parts) >= 4 and not info.schema_name.endswith("/CanFrame"):
+        # Frames (the bus's, and the master's own log of them) are compared as frames.
+        if len(parts) >= 4 and not info.schema_name.endswith(("/CanFrame", "/LoggedCanFrame")):
             out["/".join(parts[-2:])] = info.topic
     return out
 
