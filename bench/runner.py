@@ -410,7 +410,8 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     timeout = timeout_s if timeout_s is not None else 120.0 + 200.0 * s.duration_s
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
     # The tees close after the processes stopped, with their last lines read.
-    with _tees(logs) as tees, _processes() as procs, contextlib.ExitStack() as stack:
+    # Exit order: the processes are stopped first, then the tap takes the last frames.
+    with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
         recorder = None
         tap: RunTap | None = None
         telemetry: list[str] = []

@@ -27,6 +27,7 @@ bits and busy time of the cycle as the bus carried them.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -114,6 +115,7 @@ class BusTap:
         self._wire_cache: dict[tuple[int, int, int, bytes], tuple[int, float]] = {}
         self._stop = threading.Event()
         self._quiet_s = 0.2
+        self._drain_until = math.inf
         self._thread = threading.Thread(target=self._run, name="bus-tap", daemon=True)
         self.error: str | None = None
 
@@ -122,12 +124,15 @@ class BusTap:
         self._thread.start()
         return self
 
-    def stop(self, quiet_s: float = 0.2, timeout_s: float = 30.0) -> TapStats:
-        """Receive until the bus has been quiet for ``quiet_s``, then publish the rest.
+    def stop(self, quiet_s: float = 0.2, max_drain_s: float = 2.0,
+             timeout_s: float = 30.0) -> TapStats:
+        """Receive until the bus has been quiet for ``quiet_s`` (at most ``max_drain_s``:
+        a node still talking does not hold the tap), then publish the rest.
 
         The publisher is not closed: close it after (it ends the streams).
         """
         self._quiet_s = quiet_s
+        self._drain_until = time.monotonic() + max_drain_s
         self._stop.set()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
@@ -144,7 +149,8 @@ class BusTap:
                 if msg is not None:
                     self._on_frame(msg)
                     last = now
-                if self._stop.is_set() and now - last >= self._quiet_s:
+                if self._stop.is_set() and (now - last >= self._quiet_s
+                                            or now >= self._drain_until):
                     break
         except (can.CanError, OSError) as err:
             self.error = f"bus tap lost the bus: {err}"
