@@ -171,22 +171,19 @@ class BatchWriter:
         if cid is not None:
             return cid
         text = schema.text()
-        try:
-            sid = self._schemas.get((schema.name, text))
-            if sid is None:
-                sid = self._schemas[(schema.name, text)] = len(self._schemas) + 1
-                rec = _record(OP_SCHEMA, _U16.pack(sid) + _str(schema.name)
-                              + _str(SCHEMA_ENCODING) + _U32.pack(len(text.encode()))
-                              + text.encode())
-                self._schema_records.append(rec)
-                self._submit(partial(self._write, rec))
-            cid = self._channels[topic] = len(self._channels)
-            rec = _record(OP_CHANNEL, _U16.pack(cid) + _U16.pack(sid) + _str(topic)
-                          + _str(MESSAGE_ENCODING) + _map({}))
-            self._channel_records.append(rec)
+        sid = self._schemas.get((schema.name, text))
+        if sid is None:
+            sid = self._schemas[(schema.name, text)] = len(self._schemas) + 1
+            rec = _record(OP_SCHEMA, _U16.pack(sid) + _str(schema.name)
+                          + _str(SCHEMA_ENCODING) + _U32.pack(len(text.encode()))
+                          + text.encode())
+            self._schema_records.append(rec)
             self._submit(partial(self._write, rec))
-        except OSError as err:
-            raise self._guard(str(err)) from err
+        cid = self._channels[topic] = len(self._channels)
+        rec = _record(OP_CHANNEL, _U16.pack(cid) + _U16.pack(sid) + _str(topic)
+                      + _str(MESSAGE_ENCODING) + _map({}))
+        self._channel_records.append(rec)
+        self._submit(partial(self._write, rec))
         head = np.zeros(_MSG_HEAD + 4 + schema.record_size, dtype=np.uint8)
         head[:_MSG_HEAD] = np.frombuffer(_OPLEN.pack(OP_MESSAGE, _MSG_HEAD - 9 + 4
                                                      + schema.record_size)
