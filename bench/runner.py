@@ -42,6 +42,7 @@ from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
 from bench.records import Record, load_record, peak_rss_mib
 from bench.reference import Reference, SCurve, parse_reference
+from bench.telemetry.bustap import RunTap
 from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
@@ -179,6 +180,8 @@ class RecordingPlan:
         (off: such a run's verdict is ``telemetry_incomplete``, exit code 3)
     metadata : further metadata records (name, JSON object) for the recording, such as
         the scenario file the run came from
+    live : (host, port) where the recorder serves the run's channels to Foxglove
+        while it runs (``--live``; :mod:`bench.telemetry.live`), None: no live view
     """
 
     telemetry: bool = True
@@ -190,6 +193,7 @@ class RecordingPlan:
     queue_batches: int = 256
     allow_loss: bool = False
     metadata: tuple[tuple[str, str], ...] = ()
+    live: tuple[str, int] | None = None
 
 
 def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
@@ -283,6 +287,8 @@ class _Recorder:
                 *(w for name, value in plan.metadata for w in ("--metadata", f"{name}={value}"))]
         if plan.net.zenoh_config is not None:
             args += ["--zenoh-config", str(plan.net.zenoh_config)]
+        if plan.live is not None:
+            args += ["--live", "--live-host", plan.live[0], "--live-port", str(plan.live[1])]
         self.proc = log.start(args, env)
         deadline = time.monotonic() + 30.0 * timing_slack()
         while not ready.exists() and self.proc.poll() is None and time.monotonic() < deadline:
@@ -439,8 +445,10 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
                else (120.0 + 200.0 * s.duration_s) * timing_slack())
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
     # The tees close after the processes stopped, with their last lines read.
-    with _tees(logs) as tees, _processes() as procs:
+    # Exit order: the processes are stopped first, then the tap takes the last frames.
+    with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
         recorder = None
+        tap: RunTap | None = None
         telemetry: list[str] = []
         if plan.telemetry:
             connect = list(plan.net.connect)
@@ -458,14 +466,21 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
                                   plan.net.zenoh_config)
             telemetry = [*net.to_args(), *PublishOptions(
                 run_name, plan.batch_cycles, plan.queue_batches, wait_s).to_args()]
+            # The bus channel is the bus: a listening client, on before the drive boots.
+            tap = RunTap(bus, net, PublishOptions(run_name, plan.batch_cycles,
+                                                  plan.queue_batches, wait_s), s.ts_us * 1e-6)
+            stack.callback(tap.close)
         drive = tees["drive"].start(_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
                                     env)
         procs.append(drive)
+        ctrl_telemetry = [*telemetry, "--frames-as", "controller"] if tap else telemetry
         ctrl = tees["controller"].start(
-            _controller_args(s, bus, out_dir / CONTROLLER_RECORD, telemetry), env)
+            _controller_args(s, bus, out_dir / CONTROLLER_RECORD, ctrl_telemetry), env)
         procs.append(ctrl)
         try:
             _wait_for(drive, ctrl, tees, timeout)
+            if tap is not None:
+                tap.close()  # after the drive's last frame, before the recorder stops
         except RunError as err:
             # Say what became of the recording too: on a full disk it is the first to know.
             if recorder is None:

@@ -20,6 +20,7 @@ from bench.commands._args import (
     writable_dir,
     writable_file,
 )
+from bench.commands.record import add_live_arguments, live_from_args
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
 from bench.external import DEFAULT_STALL_S, DEFAULT_START_S, ExternalMaster, check_startable
@@ -120,6 +121,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     g.add_argument("--controller-timeout", type=number(gt=0, unit=" s"), default=None,
                    metavar="S", help="wall-clock limit of the whole run with an external "
                    "master (default: from --duration)")
+    add_live_arguments(p)
     p.set_defaults(func=_run)
 
 
@@ -199,6 +201,12 @@ def _run(args: argparse.Namespace) -> int:
     scenario = scenario_of(args)
     bus = _bus(args)
     plan = recording_plan_from_args(args)
+    live = live_from_args(args)
+    if live is not None:
+        if not plan.telemetry or not plan.recorder:
+            raise ConfigError("--live serves what the run's recorder takes: it needs the "
+                              "recorder (drop --no-recorder / --no-telemetry)")
+        plan = replace(plan, live=live)
     if plan.net.zenoh_config is not None:
         existing_file(plan.net.zenoh_config, "Zenoh configuration")
     if args.controller is not None:
@@ -215,6 +223,9 @@ def _run(args: argparse.Namespace) -> int:
     if scenario_file is not None:
         plan = replace(plan, metadata=(*plan.metadata,
                                        ("scenario_file", canonical(scenario_file))))
+    if plan.live is not None and not args.json:
+        print(f"live view: ws://{plan.live[0]}:{plan.live[1]} (Foxglove: Open connection, "
+              "Foxglove WebSocket)", flush=True)
     try:
         result = run(scenario, bus, out, recording=plan,
                      max_late_fraction=args.max_late_pct / 100.0, external=ext)
