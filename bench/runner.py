@@ -778,8 +778,9 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
     timeout = (ext.timeout_s if ext.timeout_s is not None
                else ext.start_timeout_s + 60.0 + 200.0 * s.duration_s)
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
-    with _tees(logs) as tees, _processes() as procs:
+    with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
         recorder = None
+        tap: RunTap | None = None
         telemetry: list[str] = []
         if plan.telemetry:
             connect = list(plan.net.connect)
@@ -790,9 +791,12 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
             expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
             net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
                                   plan.net.zenoh_config)
-            telemetry = [*net.to_args(), *PublishOptions(
-                run_name, plan.batch_cycles, plan.queue_batches,
-                10.0 if expected else 0.0).to_args()]
+            options = PublishOptions(run_name, plan.batch_cycles, plan.queue_batches,
+                                     10.0 if expected else 0.0)
+            telemetry = [*net.to_args(), *options.to_args()]
+            # The master is not the bench's: the tap is the only bus channel there is.
+            tap = RunTap(bus, net, options, s.ts_us * 1e-6)
+            stack.callback(tap.close)
         drive_args = [*_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
                       "--run-for", str(s.duration_s),
                       "--idle-timeout", str(ext.stall_timeout_s),
@@ -826,6 +830,8 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
         finally:
             if program is not None and program.poll() is None:
                 external.stop_group(program)
+        if tap is not None:
+            tap.close()  # after the drive's last frame, before the recorder stops
         return (recorder.stop() if recorder is not None else RecorderOutcome()), master
 
 
