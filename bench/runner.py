@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -39,6 +39,7 @@ from bench.config import BusConfig, timing_slack
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
+from bench.rtsched import DEFAULT_SPIN_S, MAX_PRIORITY
 from bench.telemetry.config import (
     PublishOptions,
     TelemetryConfig,
@@ -70,6 +71,11 @@ class Scenario:
     clock : lockstep or realtime
     node_id : drive node id
     seed : seed for anything random (fault injection, noise); recorded
+    rt_spin_us : real time: the master's busy-wait before each SYNC (us)
+    rt_priority : real time: SCHED_FIFO priority of the master's and the drive's
+        loop threads where permitted (0 = ordinary scheduling)
+    rt_master_cpu, rt_drive_cpu : real time: the CPU each loop thread is pinned
+        to (-1 = none)
     """
 
     load_kg: float = 15.0
@@ -87,6 +93,10 @@ class Scenario:
     clock: str = "lockstep"
     node_id: int = 1
     seed: int = 0
+    rt_spin_us: float = DEFAULT_SPIN_S * 1e6
+    rt_priority: int = 0
+    rt_master_cpu: int = -1
+    rt_drive_cpu: int = -1
 
     def __post_init__(self) -> None:
         for name in ("load_kg", "ff_load_kg", "duration_s", "amplitude_deg", "move_start_s",
@@ -117,6 +127,18 @@ class Scenario:
             raise ConfigError(f"clock {self.clock!r}: use lockstep or realtime")
         if not 1 <= self.node_id <= 127:
             raise ConfigError(f"node id {self.node_id} outside 1..127")
+        if not (math.isfinite(self.rt_spin_us) and self.rt_spin_us >= 0):
+            raise ConfigError(f"spin {self.rt_spin_us} us must be a number >= 0")
+        if not 0 <= self.rt_priority <= MAX_PRIORITY:
+            raise ConfigError(f"real-time priority {self.rt_priority} outside 0..{MAX_PRIORITY}")
+        if min(self.rt_master_cpu, self.rt_drive_cpu) < -1:
+            raise ConfigError("a CPU number is >= 0, or -1 for none")
+
+    def rt_args(self, cpu: int) -> list[str]:
+        """The real-time scheduling flags of a child (none in lockstep)."""
+        if self.clock != "realtime":
+            return []
+        return ["--rt-priority", str(self.rt_priority), "--rt-cpu", str(cpu)]
 
 
 @dataclass
@@ -207,15 +229,19 @@ class RecorderOutcome:
 
 
 def _child_env() -> dict[str, str]:
-    return child_env()  # this checkout; the children die with this process
+    # This checkout; the children die with this process; their embedded buses
+    # use the run's broker or none (a broker of their own would hide its death).
+    from bench.embedded_bus.framing import ENV_AUTOSTART
+
+    return {**child_env(), ENV_AUTOSTART: "0"}
 
 
 def _drive_args(s: Scenario, bus: BusConfig, record: Path, telemetry: list[str]) -> list[str]:
     return [sys.executable, "-m", "drive_emulator", *bus.to_args(), "--node", str(s.node_id),
             "--load", str(s.load_kg), "--dead-time-us", str(s.dead_time_us),
             "--substeps", str(s.substeps), "--coulomb-nm", str(s.coulomb_nm),
-            "--ts-us", str(s.ts_us), "--record", str(record), "--parent-pid", str(os.getpid()),
-            *telemetry]
+            "--ts-us", str(s.ts_us), "--clock", s.clock, "--record", str(record),
+            "--parent-pid", str(os.getpid()), *s.rt_args(s.rt_drive_cpu), *telemetry]
 
 
 def _controller_args(s: Scenario, bus: BusConfig, record: Path,
@@ -225,7 +251,8 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             *law, "--ff-load", str(s.ff_load_kg), "--duration", str(s.duration_s),
             "--amplitude-deg", str(s.amplitude_deg), "--move-start", str(s.move_start_s),
             "--move-time", str(s.move_time_s), "--clock", s.clock, "--ts-us", str(s.ts_us),
-            "--record", str(record), *telemetry]
+            "--record", str(record), "--rt-spin-us", str(s.rt_spin_us),
+            *s.rt_args(s.rt_master_cpu), *telemetry]
 
 
 class _Recorder:
@@ -384,18 +411,22 @@ def _write_output(path: Path, write: Any) -> None:
 
 
 def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
-            recording: RecordingPlan | None = None, run_name: str | None = None
-            ) -> RecorderOutcome:
+            recording: RecordingPlan | None = None, run_name: str | None = None,
+            bus_gone: Callable[[], str | None] | None = None) -> RecorderOutcome:
     """Start the recorder, the drive and the controller; wait for the controller; stop the
     drive, then the recorder.
 
     A recorder that fails (cannot write, killed, disk full) never fails the run: the run
     goes on and the outcome says what happened to the recording.
 
+    ``bus_gone`` says why the run's bus is gone (its broker exited), else None;
+    the wait for the children checks it, so a dead broker ends the run at once
+    with its own name, whatever the children make of it.
+
     Raises
     ------
     RunError
-        If the drive or the controller fails or the run times out.
+        If the drive or the controller fails, the bus goes, or the run times out.
     """
     plan = recording or RecordingPlan()
     run_name = safe_chunk(run_name or out_dir.name)
@@ -429,7 +460,7 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
             _controller_args(s, bus, out_dir / "controller.npz", telemetry), env)
         procs.append(ctrl)
         try:
-            _wait_for(drive, ctrl, tees, timeout)
+            _wait_for(drive, ctrl, tees, timeout, bus_gone)
         except RunError as err:
             # Say what became of the recording too: on a full disk it is the first to know.
             if recorder is None:
@@ -442,10 +473,15 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
 
 
 def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
-              tees: dict[str, _LogTee], timeout: float) -> None:
-    """Wait for the controller to end its run, then stop the drive; raise if either fails."""
+              tees: dict[str, _LogTee], timeout: float,
+              bus_gone: Callable[[], str | None] | None = None) -> None:
+    """Wait for the controller to end its run, then stop the drive; raise if either
+    fails or the bus goes (``bus_gone``, see :func:`execute`)."""
     deadline = time.monotonic() + timeout
     while ctrl.poll() is None:
+        gone = bus_gone() if bus_gone is not None else None
+        if gone is not None:
+            raise RunError(gone)
         if drive.poll() is not None:
             raise RunError(f"drive emulator exited early with code {drive.returncode}: "
                            f"{tees['drive'].reason()}")
@@ -562,7 +598,8 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         "max_late_fraction": max_late_fraction,
         "loop_wall_s": float(ctrl["loop_wall_s"]),
         "sim_per_wall": float(n * ts_s / float(ctrl["loop_wall_s"]) if ctrl["loop_wall_s"] else 0),
-        "loop_timing": meta.get("loop_timing", {}),
+        "loop_timing": {**meta.get("loop_timing", {}),
+                        "drive_scheduling": stats.get("scheduling") or None},
         "drive_cpu": _drive_cpu(drive),
         "missing_rpdo_cycles": missing,
         "sync_period": stats.get("sync_period", {}) if s.clock == "realtime" else {},
@@ -645,8 +682,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     refused) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
-    with _bus_service(bus):
-        outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
+    with _bus_service(bus) as bus_gone:
+        outcome = execute(s, bus, out_dir, timeout_s, recording, run_name, bus_gone)
     metrics = collect(s, bus, out_dir, run_name, outcome,
                       allow_loss=recording is not None and recording.allow_loss,
                       max_late_fraction=max_late_fraction)
@@ -659,28 +696,38 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
 
 
 @contextlib.contextmanager
-def _bus_service(bus: BusConfig) -> Iterator[None]:
+def _bus_service(bus: BusConfig) -> Iterator[Callable[[], str | None]]:
     """Own the embedded bus's broker for the run; other interfaces need nothing.
 
-    A process failure while the broker is gone is the broker's: the drive and the
+    Yields a check that says why the broker is gone (None while it runs). A
+    process failure while the broker is gone is the broker's: the drive and the
     controller only lost their bus, and the error says so.
     """
     if bus.interface != "hilbench":
-        yield
+        yield lambda: None
         return
     from bench.embedded_bus import BrokerConfig, BrokerProcess
 
     config = BrokerConfig(channel=bus.channel, bitrate=bus.bitrate,
                           data_bitrate=bus.data_bitrate if bus.fd else None)
     with BrokerProcess(config) as broker:
-        try:
-            yield
-        except RunError as err:
+        pid = broker.pid
+
+        def gone() -> str | None:
             code = broker.exit_code()
             if code is None:
+                return None
+            how = (f"was killed by {signal.Signals(-code).name}" if code < 0
+                   else f"exited with code {code}")
+            return (f"embedded bus broker (pid {pid}, channel {bus.channel!r}) {how} "
+                    "during the run, so the drive and the controller lost their bus")
+        try:
+            yield gone
+        except RunError as err:
+            why = gone()
+            if why is None or str(err) == why:
                 raise
-            raise RunError(f"embedded bus broker exited with code {code} (so the drive "
-                           f"and the controller lost their bus): {err}") from err
+            raise RunError(f"{why}: {err}") from err
 
 
 def summary(metrics: dict[str, Any]) -> str:

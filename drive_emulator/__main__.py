@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from bench import rtsched
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.telemetry.config import (
@@ -53,13 +54,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-ms", type=integer(ge=0, le=0xFFFF), default=100,
                    help="producer heartbeat time in ms (simulated with --clock lockstep), 0 = off")
     p.add_argument("--clock", choices=[c.value for c in NodeClock], default="lockstep",
-                   help="timers of heartbeat, SDO timeout, event timers: lockstep = simulated "
-                   "time, advanced by SYNC (deterministic, for runs); realtime = the wall clock, "
-                   "as CANopen tools expect (default: %(default)s)")
+                   help="lockstep = simulated time, one cycle per SYNC (deterministic); "
+                   "realtime = the wall clock: the plant advances by the time between SYNCs, "
+                   "heartbeat, SDO timeout and event timers run as CANopen tools expect "
+                   "(default: %(default)s)")
     p.add_argument("--eds", type=Path,
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
     p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
+    rtsched.add_arguments(p, "the drive's serve loop; with --clock realtime")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz) on exit")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -103,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry)
+    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
+                 scheduling=rtsched.from_args(args))
 
 
 if __name__ == "__main__":

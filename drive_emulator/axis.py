@@ -123,6 +123,35 @@ class Axis:
         self.cycles += 1
         self.time_s = self.cycles * self.config.ts_s
 
+    def advance(self, tau_cmd_nm: float, substeps: int) -> None:
+        """Integrate ``substeps`` sub-steps (of ``ts_s / substeps`` s each) with
+        ``tau_cmd_nm`` (Nm) commanded throughout: a cycle of any length.
+
+        This is the wall-clock path (real time): the cycle lasts what the time
+        between two SYNCs lasted, counted in the drive's own sub-steps, and
+        the dead time runs in sub-steps too. :attr:`time_s` grows by the
+        sub-steps integrated. An axis is stepped either by :meth:`cycle` or by
+        this method, not both (their torque paths are kept apart).
+        """
+        if substeps < 0:
+            raise ValueError(f"{substeps} sub-steps: must not be negative")
+        tau = limit(tau_cmd_nm, self.max_torque_nm)
+        self.limited = tau != tau_cmd_nm
+        arm, delay = self.arm, self._delay
+        # After the delay line has filled with this torque it is constant:
+        # without friction the rest of a long cycle is one exact ZOH step.
+        settle = delay.whole + 2
+        loop = substeps if self.params.coulomb_nm != 0.0 else min(substeps, settle)
+        rest = self.tau_applied_nm
+        for _ in range(loop):
+            first, rest = delay.push(tau)
+            arm.step(rest, first)
+        if loop < substeps:
+            arm.x = arm.held(substeps - loop) @ np.append(arm.x, tau)
+        self.tau_applied_nm = rest
+        self.cycles += 1
+        self.time_s += substeps * self.config.ts_s / self.config.substeps
+
     @property
     def motor_counts(self) -> int:
         """Motor encoder (0x6064), counts at the motor shaft."""

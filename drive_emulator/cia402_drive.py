@@ -200,6 +200,17 @@ class Cia402Drive:
         """True while the drive may produce torque (OPERATION ENABLED, braking)."""
         return self.sm.power_stage_on
 
+    @property
+    def torque_is_constant(self) -> bool:
+        """True when :meth:`torque` gives the same value cycle after cycle until a new
+        target or controlword comes: no torque (power stage off), or CST without a
+        halt or a stop ramp. No loop or ramp then needs the drive's own cycles."""
+        if not self.sm.power_stage_on:
+            return True
+        return (self.sm.state is State.OPERATION_ENABLED
+                and self.mode is Mode.CYCLIC_SYNC_TORQUE and self.held is None
+                and not self.last_controlword & cia402.CW_HALT)
+
     def controlword(self, controlword: int, standstill: bool) -> tuple[Transition | None, bool]:
         """Apply a controlword (0x6040).
 

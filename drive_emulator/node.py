@@ -30,8 +30,19 @@ run on one of two clocks (:class:`NodeClock`):
   ``now_s`` to :meth:`DriveNode.on_frame` and :meth:`DriveNode.poll` (the
   node itself never reads a clock). This is what a CANopen tool expects of a
   drive (heartbeats while nobody sends SYNC, SDO timeouts in seconds); the
-  conformance suite and the canopen tests run the emulator so. The plant is
-  still stepped by SYNC.
+  conformance suite and the canopen tests run the emulator so. The plant
+  still moves only on SYNC, but by the wall time since the previous SYNC
+  in the drive's own sub-steps (``ts_s / substeps``; the remainder carries
+  to the next SYNC, so the plant's time keeps pace with the wall clock),
+  not by one ``ts_s``: a master's SYNC jitter reaches the physics as on
+  hardware, where the arm moves whether or not the next SYNC is on time.
+  The drive function keeps its own cycle of ``ts_s`` locked to SYNC: after
+  a late SYNC it has run its own cycles in between (encoders, CSP / CSV
+  loops, reactions), and the velocity estimate differentiates over the
+  cycle's real length.
+  The first SYNC (and one without a wall time) advances one ``ts_s``; a
+  gap above :data:`MAX_SYNC_GAP_S` advances that much and is counted
+  (``sync_gap_capped``).
 
 There is no automatic switch (e.g. "wall clock when no SYNC came for a
 while"): wall-clock events before the first SYNC or after the last one would
@@ -130,6 +141,12 @@ __all__ = ["STANDSTILL_RAD_S", "CycleRecord", "DriveNode", "Frame", "NodeClock"]
 log = logging.getLogger(__name__)
 
 Frame = tuple[int, bytes]
+
+
+#: Longest wall time (s) one SYNC advances the plant in realtime mode: far
+#: beyond any cyclic run, short enough that a SYNC after a long pause (a
+#: conformance session, a master stopped in a debugger) costs milliseconds.
+MAX_SYNC_GAP_S = 1.0
 
 
 class NodeClock(StrEnum):
@@ -248,6 +265,12 @@ class DriveNode:
         self._sdo_rx = self.sdo.rx_cob_id
         self._out: list[Frame] = []
         self._wall_s = 0.0
+        self._wall_given = False
+        # Realtime plant: the wall time (s) at which the plant's sub-step count
+        # was zero, and the sub-steps integrated since (None: no SYNC yet).
+        self._plant_anchor_s: float | None = None
+        self._plant_substeps = 0
+        self._since_sample = 0
         self._sdo_last_s = 0.0
         self._tau_cmd_nm = 0.0
         self._missed_streak = 0
@@ -396,8 +419,29 @@ class DriveNode:
         return out
 
     def _tick(self, now_s: float | None) -> None:
+        self._wall_given = now_s is not None
         if self._realtime and now_s is not None:
             self._wall_s = now_s
+
+    def _wall_substeps(self) -> int:
+        """Sub-steps of the plant from the previous SYNC to this one (realtime)."""
+        config = self.axis.config
+        per_cycle = config.substeps
+        dt = config.ts_s / per_cycle
+        now, anchor = self._wall_s, self._plant_anchor_s
+        if not self._wall_given or anchor is None:
+            # No previous SYNC on the wall clock: one nominal cycle, ending now.
+            self._plant_anchor_s = now - dt * per_cycle if self._wall_given else None
+            self._plant_substeps = per_cycle
+            return per_cycle
+        steps = max(0, round((now - anchor) / dt) - self._plant_substeps)
+        cap = math.ceil(MAX_SYNC_GAP_S / dt)
+        if steps > cap:
+            self.stats["sync_gap_capped"] += 1
+            self._plant_anchor_s = anchor + (steps - cap) * dt
+            steps = cap
+        self._plant_substeps += steps
+        return steps
 
     # -- NMT ---------------------------------------------------------------
 
@@ -470,7 +514,10 @@ class DriveNode:
 
     def _on_sync(self, data: bytes) -> None:
         axis = self.axis
-        axis.cycle(self._tau_cmd_nm)
+        if self._realtime:
+            self._advance_wall()
+        else:
+            axis.cycle(self._tau_cmd_nm)
         out = self._out
         operational = self.nmt_state == NmtState.OPERATIONAL
         if operational:
@@ -490,13 +537,7 @@ class DriveNode:
                 self._missed_streak += 1
                 if self._missed_streak == self.rpdo_miss_limit:
                     self._emergency(emcy.RPDO_TIMEOUT)
-        drive = self.drive
-        drive.end_reactions(abs(axis.motor_velocity_rad_s) < _STANDSTILL)
-        self._sample()
-        self._tau_cmd_nm = drive.torque(
-            self._target_torque, self._target_position, self._target_velocity,
-            self._motor_counts, self._w_meas, axis.max_torque_nm,
-        )
+        self._drive_cycle(self._since_sample if self._realtime else None)
         # TPDOs and the record carry the statusword sampled at this SYNC.
         self._sampled_status = None
         self._sampled_status = self.statusword
@@ -514,7 +555,41 @@ class DriveNode:
         if not self._realtime:
             self._timers(axis.time_s)
 
-    def _sample(self) -> None:
+    def _drive_cycle(self, substeps: int | None = None) -> None:
+        """The drive function's cycle: reactions, encoders, the torque for the next
+        cycle; ``substeps`` since the last one (None: one whole cycle)."""
+        axis, drive = self.axis, self.drive
+        drive.end_reactions(abs(axis.motor_velocity_rad_s) < _STANDSTILL)
+        self._sample(substeps)
+        self._tau_cmd_nm = drive.torque(
+            self._target_torque, self._target_position, self._target_velocity,
+            self._motor_counts, self._w_meas, axis.max_torque_nm,
+        )
+
+    def _advance_wall(self) -> None:
+        """Realtime: the plant from the previous SYNC to this one, on the wall clock.
+
+        The drive function keeps its own cycle of ``ts_s``, locked to SYNC (as a
+        CiA 402 drive locks its loops to SYNC): a SYNC that comes late finds
+        the drive having run its own cycles in between (sampling, CSP / CSV
+        loops, reactions) with the targets of the last SYNC; an early one
+        shortens the cycle it ends. While the torque is constant (power stage
+        off, or CST) those cycles change nothing but the encoder sampling, and
+        the plant goes over the whole gap in one step.
+        """
+        axis = self.axis
+        per_cycle = axis.config.substeps
+        steps = self._wall_substeps()
+        # Nothing to run in between (no torque, or CST's target torque held):
+        # one step over the whole gap, however long, is the same motion.
+        while steps > per_cycle and not self.drive.torque_is_constant:
+            axis.advance(self._tau_cmd_nm, per_cycle)
+            steps -= per_cycle
+            self._drive_cycle()
+        axis.advance(self._tau_cmd_nm, steps)
+        self._since_sample = steps
+
+    def _sample(self, substeps: int | None = None) -> None:
         axis = self.axis
         motor = axis.motor_counts
         delta = motor - self._motor_counts
@@ -522,10 +597,19 @@ class DriveNode:
             delta = wrap_int32(delta)
         self._motor_counts = motor
         self._arm_counts = axis.arm_counts
+        per_cycle = axis.config.substeps
+        if substeps is None or substeps == per_cycle:
+            per_ts, rad_per_count_ts = self._per_ts, self._rad_per_count_ts
+        elif substeps:
+            # A cycle of another length (realtime): differentiate over it.
+            per_ts = self._per_ts * per_cycle / substeps
+            rad_per_count_ts = self._rad_per_count_ts * per_cycle / substeps
+        else:
+            return  # no time passed: the last estimate stands
         # Saturate counts/s to INTEGER32 (0x606C) as a 32-bit register would.
-        velocity = round(delta * self._per_ts)
+        velocity = round(delta * per_ts)
         self._velocity_counts_s = max(-(2**31), min(2**31 - 1, velocity))
-        self._w_meas = delta * self._rad_per_count_ts
+        self._w_meas = delta * rad_per_count_ts
 
     def _resample(self) -> None:
         # After a change of the encoders: no velocity spike from the new scale.
@@ -536,6 +620,8 @@ class DriveNode:
         self._arm_counts = axis.arm_counts
         self._velocity_counts_s = 0
         self._w_meas = 0.0
+        # The sub-step may have changed: the wall-clock plant starts afresh.
+        self._plant_anchor_s = None
 
     def _record(self) -> None:
         r, axis = self.record, self.axis

@@ -186,6 +186,14 @@ class ThreeMassArm:
                 x[1] = 0.0  # stiction holds the motor
         self.x = x
 
+    def held(self, steps: int) -> np.ndarray:
+        """The 6x7 map from ``[x, tau]`` to the state after ``steps`` sub-steps
+        with the torque ``tau`` held throughout and no friction (exact ZOH)."""
+        m = np.eye(7)
+        m[:6, :6] = self._ad
+        m[:6, 6] = self._b_tau + self._b_tau_first
+        return np.linalg.matrix_power(m, steps)[:6]
+
     def _friction(self, w_free: float, fc: float) -> float:
         """Friction torque for this sub-step (Nm, positive opposes positive w).
 

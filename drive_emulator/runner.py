@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -16,7 +17,9 @@ from typing import TYPE_CHECKING
 import can
 import numpy as np
 
+from bench import rtsched
 from bench.atomic import write_whole
+from bench.rtsched import Scheduling
 from drive_emulator.node import DriveNode, NodeClock
 from protocols import cob
 from protocols.cia402 import State
@@ -44,6 +47,7 @@ def serve(
     stop: threading.Event | None = None,
     fd: bool = False,
     telemetry: Publisher | None = None,
+    scheduling: Scheduling | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
@@ -58,8 +62,13 @@ def serve(
     ``record_path`` the record is drained as it is published.
 
     With a realtime node the loop also gives the node the wall clock
-    (``time.monotonic``) and polls its timers (heartbeat, SDO timeout, event
-    timers) in time; a lockstep node never sees the wall clock.
+    (``time.monotonic``, read once per frame as it is taken off the bus; for
+    a SYNC, the frame's time stamp: when it was on the bus), so its plant
+    advances by the wall time between SYNCs, and polls its timers
+    (heartbeat, SDO timeout, event timers) in time; a lockstep node never sees
+    the wall clock. Its loop thread then also asks for ``scheduling``
+    (SCHED_FIFO, CPU affinity; :mod:`bench.rtsched`); what it got goes into
+    the record's counters as ``scheduling``.
     """
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
@@ -80,7 +89,16 @@ def serve(
 
         tap = drive_tap(telemetry, node, drain=record_path is None)
     realtime = node.clock is NodeClock.REALTIME
+    granted: dict[str, object] = {}
+    if realtime and scheduling is not None:
+        got = rtsched.apply(scheduling)
+        for why in got.refused:
+            log.warning("real-time scheduling refused, running without: %s", why)
+        granted = got.to_dict()
     clock = time.monotonic
+    # Frame time stamps are time.time() (python-can); the node runs on monotonic.
+    epoch_offset = time.time() - clock()
+    last_sync = -math.inf
     now: float | None = clock() if realtime else None
     # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
     # run really got, seen from the drive, whatever paced it.
@@ -111,10 +129,17 @@ def serve(
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 node.stats["ignored_frames"] += 1
                 continue
-            if msg.arbitration_id == cob.SYNC_ID and node.drive.state == State.OPERATION_ENABLED:
-                sync_arrivals.append(clock())
+            arrived = clock()
+            if msg.arbitration_id == cob.SYNC_ID:
+                # A SYNC counts from when it was on the bus, as a drive's CAN
+                # controller stamps it, not from when this process got to it.
+                arrived = last_sync = _bus_time(msg.timestamp, epoch_offset, arrived,
+                                                last_sync)
+                if node.drive.state == State.OPERATION_ENABLED:
+                    sync_arrivals.append(arrived)
+            # One reading for both: the plant advances by the period the drive timed.
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
-                                   clock() if realtime else None)
+                                   arrived if realtime else None)
             if len(frames) > 1 and send_batch is not None:
                 # One system call for the TPDOs of a SYNC (the embedded bus has it).
                 send_batch([make(arbitration_id=c, data=d, is_extended_id=False)
@@ -138,7 +163,7 @@ def serve(
         if record_path is not None and node.record is not None:
             try:
                 save_record(record_path, node, cpu,
-                            sync_period(sync_arrivals, node.axis.config.ts_s))
+                            sync_period(sync_arrivals, node.axis.config.ts_s), granted)
             except OSError as err:
                 log.error("cannot write the drive's record %s: %s", record_path,
                           err.strerror or err)
@@ -153,6 +178,16 @@ def serve(
 #: kernel-tick granular), so a timer closer than this is waited for in naps.
 _COARSE_S = 0.01
 _NAP_S = 0.0005
+
+
+def _bus_time(stamp_s: float, epoch_offset_s: float, arrived_s: float,
+              previous_s: float) -> float:
+    """When a frame was on the bus, on the monotonic clock: its time stamp (s
+    since the epoch; 0 = none) moved by ``epoch_offset_s``, no later than it
+    arrived and no earlier than the previous SYNC's (monotonic s)."""
+    if not stamp_s:
+        return arrived_s
+    return max(previous_s, min(arrived_s, stamp_s - epoch_offset_s))
 
 
 def _wait(deadline: float | None, now: float) -> tuple[float, float]:
@@ -181,14 +216,16 @@ def sync_period(arrivals_s: list[float], ts_s: float) -> dict[str, float | int]:
 
 
 def save_record(path: Path, node: DriveNode, cpu: dict[str, float] | None = None,
-                sync: dict[str, float | int] | None = None) -> None:
-    """Write the node's cycle record, counters, the serve loop's CPU time (s)
-    and the SYNC period deviation (:func:`sync_period`) (numpy .npz, written
-    atomically)."""
+                sync: dict[str, float | int] | None = None,
+                scheduling: dict[str, object] | None = None) -> None:
+    """Write the node's cycle record, counters, the serve loop's CPU time (s),
+    the SYNC period deviation (:func:`sync_period`) and the loop's scheduling
+    (:meth:`bench.rtsched.Granted.to_dict`) (numpy .npz, written atomically)."""
     assert node.record is not None
     arrays = {k: np.asarray(v) for k, v in asdict(node.record).items()}
     # The CPU times and SYNC timing go with the counters: all differ from run to run.
     arrays["stats_json"] = np.asarray(json.dumps(
-        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {}}))
+        {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {},
+         "scheduling": scheduling or {}}))
     # A full disk must not leave a 0-byte temporary file that looks like a record.
     write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]

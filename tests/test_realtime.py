@@ -19,7 +19,96 @@ from bench.commands._args import EXIT_INVALID, EXIT_OK
 from bench.config import BusConfig, timing_slack
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.runner import Scenario, run
-from drive_emulator.runner import sync_period
+from drive_emulator.axis import Axis
+from drive_emulator.node import MAX_SYNC_GAP_S, DriveNode, NodeClock
+from drive_emulator.plant import arm_params
+from drive_emulator.runner import _bus_time, sync_period
+from tests.test_node_services import SYNC, enable, start, write_ok
+
+TS = 250e-6
+
+
+def _torque_node(clock: NodeClock) -> DriveNode:
+    """An enabled CST drive with 0x6071 = 500 per mille (0.635 Nm), set by SDO."""
+    node = DriveNode(1, Axis(arm_params()), record=True, clock=clock)
+    node.boot(0.0)
+    write_ok(node, 0x6060, 0, 10, 1, signed=True)
+    start(node)
+    enable(node)
+    write_ok(node, 0x6071, 0, 500, 2, signed=True)
+    return node
+
+
+def test_the_realtime_plant_advances_by_the_wall_time_between_syncs() -> None:
+    rt = _torque_node(NodeClock.REALTIME)
+    lock = _torque_node(NodeClock.LOCKSTEP)
+    # SYNCs late and early around a 250 us grid: 1, 3, 0.5 (rounded to the
+    # sub-step of 62.5 us: 2 sub-steps), 1.5, 2 cycles.
+    gaps = [1.0, 3.0, 0.5, 1.5, 2.0]
+    t = 10.0
+    for gap in gaps:
+        t += gap * TS
+        rt.on_frame(SYNC, b"", t)
+    for _ in range(int(sum(gaps))):
+        lock.on_frame(SYNC, b"")
+    # The first SYNC is one cycle, then the wall time between SYNCs.
+    assert rt.axis.time_s == pytest.approx(sum(gaps) * TS, abs=1e-12)
+    assert lock.axis.time_s == pytest.approx(sum(gaps) * TS, abs=1e-12)
+    # Same torque held throughout: the same motion as the lockstep plant over
+    # the same simulated time, although the cycles had other lengths.
+    assert rt.axis.arm.x[1] > 1.0  # the motor did accelerate
+    np.testing.assert_allclose(rt.axis.arm.x, lock.axis.arm.x, rtol=1e-9, atol=1e-12)
+    assert rt.record is not None
+    assert np.diff(rt.record.time_s) == pytest.approx(np.array(gaps[1:]) * TS, abs=1e-12)
+
+
+def test_a_late_sync_finds_the_drive_having_run_its_own_cycles_in_csv() -> None:
+    def csv_node(clock: NodeClock) -> DriveNode:
+        node = DriveNode(1, Axis(arm_params()), record=True, clock=clock)
+        node.boot(0.0)
+        write_ok(node, 0x6060, 0, 9, 1, signed=True)  # CSV: the drive's velocity loop
+        start(node)
+        enable(node)
+        write_ok(node, 0x60FF, 0, 200_000, 4, signed=True)  # motor counts/s
+        return node
+
+    rt, lock = csv_node(NodeClock.REALTIME), csv_node(NodeClock.LOCKSTEP)
+    t = 5.0
+    for _ in range(40):  # after the first (one cycle), every SYNC two cycles late
+        t += 3 * TS
+        rt.on_frame(SYNC, b"", t)
+    for _ in range(1 + 3 * 39):
+        lock.on_frame(SYNC, b"")
+    # Between the SYNCs the velocity loop ran at its own Ts: the same motion as
+    # with a SYNC every cycle (held to a loop that saw only every third sample,
+    # the motor would not follow the same path).
+    assert lock.axis.arm.x[1] > 0.1
+    np.testing.assert_allclose(rt.axis.arm.x, lock.axis.arm.x, rtol=1e-6, atol=1e-9)
+    assert rt.axis.time_s == pytest.approx(lock.axis.time_s, abs=1e-9)
+
+
+def test_the_realtime_plant_keeps_pace_with_the_wall_clock_over_many_jittered_syncs() -> None:
+    node = _torque_node(NodeClock.REALTIME)
+    rng = np.random.default_rng(7)
+    t0 = t = 50.0
+    node.on_frame(SYNC, b"", t)
+    for _ in range(2000):
+        t += TS + rng.uniform(-100e-6, 100e-6)  # never a whole number of sub-steps
+        node.on_frame(SYNC, b"", t)
+    # The rounding of each period carries over: no drift, at most half a sub-step off.
+    assert node.axis.time_s == pytest.approx(TS + (t - t0), abs=TS / 4 / 2 + 1e-9)
+
+
+def test_a_long_pause_between_syncs_advances_the_plant_at_most_the_cap() -> None:
+    node = _torque_node(NodeClock.REALTIME)
+    node.on_frame(SYNC, b"", 1.0)
+    node.on_frame(SYNC, b"", 1.0 + 5.0)
+    assert node.stats["sync_gap_capped"] == 1
+    assert node.axis.time_s == pytest.approx(TS + MAX_SYNC_GAP_S, abs=1e-9)
+    # After the pause the plant is on the wall clock again from where it stands.
+    node.on_frame(SYNC, b"", 6.0 + 2 * TS)
+    assert node.axis.time_s == pytest.approx(3 * TS + MAX_SYNC_GAP_S, abs=1e-9)
+    assert np.isfinite(node.axis.arm.x).all()
 
 
 def test_sync_period_is_the_deviation_from_ts_after_the_enable_sequence() -> None:
@@ -32,6 +121,17 @@ def test_sync_period_is_the_deviation_from_ts_after_the_enable_sequence() -> Non
     assert got["max_us"] == pytest.approx(400.0, rel=1e-6)
     assert got["p50_us"] <= got["p99_us"] <= got["max_us"]
     assert sync_period([0.0], ts)["count"] == 0
+
+
+def test_a_sync_is_timed_by_its_bus_stamp_within_arrival_and_order() -> None:
+    offset = 1.7e9  # time.time() - time.monotonic()
+    # Stamped 3 ms before a late read: the stamp counts.
+    assert _bus_time(offset + 10.0, offset, 10.003, 9.0) == pytest.approx(10.0)
+    # A stamp from the future (another host's clock) is cut to the arrival,
+    # one before the previous SYNC to that one, and no stamp is the arrival.
+    assert _bus_time(offset + 11.0, offset, 10.003, 9.0) == pytest.approx(10.003)
+    assert _bus_time(offset + 8.0, offset, 10.003, 9.0) == pytest.approx(9.0)
+    assert _bus_time(0.0, offset, 10.003, 9.0) == 10.003
 
 
 def _still_metrics():
@@ -76,10 +176,48 @@ def test_a_realtime_run_counts_its_lateness_and_keeps_the_arm_near_its_target(
     else:
         assert "late_cycles" not in m["verdict"]["reasons"]
         assert result.exit_code in (EXIT_OK, EXIT_INVALID)
+    # The drive's plant ran on the wall clock: from enable to the last SYNC of
+    # the loop it advanced about as long as the loop took (the SYNC's delivery
+    # to a descheduled drive shifts it), and a SYNC period that strayed by
+    # more than a sub-step (62.5 us) gave a cycle of another length.
+    drive = np.load(tmp_path / "rt" / "drive.npz")
+    first = m["enable_cycle"] - 1
+    cycle_s = np.diff(drive["time_s"][first:first + n + 1])
+    assert m["loop_wall_s"] - 2 * TS - 0.05 <= cycle_s.sum() <= m["loop_wall_s"] + 0.5
+    if sync["max_us"] > 2 * TS / 4:
+        assert cycle_s.max() - cycle_s.min() >= TS / 4 - 1e-9
     # Late cycles cost accuracy but must not cost the loop: acting on samples
     # that grew older with every late cycle, the arm once ended 904 deg off a
-    # 2 deg move. Held commands on a loaded 2-core machine (most cycles late)
-    # still swing it by up to ~25 deg, so the bounds are loose, far from that.
-    assert m["reached_band"]
+    # 2 deg move. With the jitter in the physics, held commands and bunched
+    # SYNCs on a loaded 2-core machine (most cycles late) swing it by up to
+    # ~25 deg, so the bounds are loose, far from that; a valid run is in band.
+    if late <= MAX_LATE_FRACTION:
+        assert m["reached_band"]
     assert abs(m["final_error_deg"]) < 45.0 * timing_slack()
     assert m["max_error_after_move_deg"] < 90.0 * timing_slack()
+
+
+def test_a_broker_killed_before_its_clients_connect_fails_the_run_at_once(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import signal
+    import time
+
+    from bench.embedded_bus import control
+    from bench.runner import RunError
+
+    start = control.BrokerProcess.start
+
+    def start_and_kill(self: control.BrokerProcess) -> control.BrokerProcess:
+        started = start(self)
+        os.kill(self.pid, signal.SIGKILL)  # ready, then gone before the drive connects
+        return started
+
+    monkeypatch.setattr(control.BrokerProcess, "start", start_and_kill)
+    t0 = time.monotonic()
+    with pytest.raises(RunError, match=r"embedded bus broker \(pid \d+, channel 'rtk\d+'\) "
+                       r"was killed by SIGKILL"):
+        run(Scenario(duration_s=0.2), BusConfig(channel=f"rtk{os.getpid() % 100000}"),
+            tmp_path / "k")
+    # Neither a hang on the dead socket nor a run on a broker a client started.
+    assert time.monotonic() - t0 < 15.0 * timing_slack()

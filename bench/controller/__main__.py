@@ -18,6 +18,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from bench import rtsched
 from bench.atomic import write_whole
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
@@ -32,6 +33,7 @@ from bench.controller.master import (
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
 from bench.reference import SCurve
+from bench.rtsched import DEFAULT_SPIN_S
 from bench.telemetry.config import (
     add_publish_arguments,
     publish_options_from_args,
@@ -67,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
     p.add_argument("--boot-timeout", type=number(gt=0, unit=" s"), default=20.0,
                    help="seconds to wait for the drive's boot-up (default: %(default)s)")
+    p.add_argument("--rt-spin-us", type=number(ge=0, le=1e5, unit=" us"),
+                   default=DEFAULT_SPIN_S * 1e6,
+                   help="real time: busy-wait this long before each SYNC instead of "
+                   "sleeping (default: %(default)s)")
+    rtsched.add_arguments(p, "the master's loop")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -147,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         bus_config = bus_config_from_args(args)
         cfg = MasterConfig(node_id=args.node, ts_s=ts_s, clock=Clock(args.clock),
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
-                           eds_path=str(args.eds) if args.eds else None)
+                           eds_path=str(args.eds) if args.eds else None,
+                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args))
         law: Law
         if args.controller:
             spec = ControllerSpec.load(args.controller)
@@ -220,7 +228,10 @@ def main(argv: list[str] | None = None) -> int:
                     "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
                     "reference": {"kind": "quintic S-curve", "amplitude_deg": ref.amplitude_deg,
                                   "start_s": ref.start_s, "duration_s": ref.duration_s},
-                    "exit_code": code, "loop_timing": timer.summary(),
+                    "exit_code": code, "loop_timing": {
+                        **timer.summary(), "spin_us": args.rt_spin_us,
+                        "scheduling": master.scheduling.to_dict() if master.scheduling
+                        else None},
                     "telemetry": telemetry_stats}
             try:
                 save_record(args.record, master.record, meta)

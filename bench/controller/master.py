@@ -49,7 +49,9 @@ import can
 import numpy as np
 import scipy.signal
 
+from bench import rtsched
 from bench.controller.laws import Law
+from bench.rtsched import DEFAULT_SPIN_S, Scheduling
 from drive_emulator.axis import nm_to_per_mille, per_mille_to_nm
 from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, wrap_int32
 from protocols import cia402, cob, emcy, nmt, od, pdo
@@ -92,6 +94,10 @@ class MasterConfig:
     fd : send CAN FD frames with bit rate switch
     eds_path : the drive's EDS, from which the process data layout is taken
         (default: the emulated drive's, ``protocols/hilbench_drive.eds``)
+    spin_s : real time: the master sleeps until this long before a SYNC is due,
+        then busy-waits for it (s; 0 = sleep only)
+    scheduling : real time: SCHED_FIFO priority and CPU of the loop thread,
+        applied as far as permitted when the paced loop starts
     """
 
     node_id: int = 1
@@ -106,6 +112,8 @@ class MasterConfig:
     enable_timeout_cycles: int = 100
     fd: bool = False
     eds_path: str | None = None
+    spin_s: float = DEFAULT_SPIN_S
+    scheduling: Scheduling = field(default_factory=Scheduling)
 
 
 @dataclass
@@ -257,6 +265,8 @@ class Master:
         self.stale_frames = 0
         #: Cycles without encoder counts, in which the command was held (real time).
         self.held_cycles = 0
+        #: What the real-time loop thread got (:func:`bench.rtsched.apply`).
+        self.scheduling: rtsched.Granted | None = None
         self.statusword = 0
         self._motor = self._arm = 0
         self._torque_actual = 0
@@ -380,9 +390,12 @@ class Master:
         if torque_per_mille is not None:
             rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
             self._send((self._rpdo1, rpdo, self._cycle))
+        spin = self.cfg.spin_s
         while (now := time.perf_counter()) < sync_at:
-            # Sleep in short naps, spin the last 0.6 ms: sleep overshoots by ~0.1 ms.
-            time.sleep(min(sync_at - now, 0.0005) if sync_at - now > 0.0006 else 0)
+            # Sleep up to the spin window, then busy-wait: a sleep ends late by
+            # the timer slack and the wake-up, a spin within a microsecond.
+            if sync_at - now > spin:
+                time.sleep(sync_at - now - spin)
         self._drop_stale()
         self._send((cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
@@ -446,6 +459,10 @@ class Master:
         torque = 0
         law, ref = self.law, self.reference
         controlword = cia402.CONTROLWORD_ENABLE_OPERATION
+        if realtime:
+            self.scheduling = rtsched.apply(cfg.scheduling)
+            for why in self.scheduling.refused:
+                log.warning("real-time scheduling refused, running without: %s", why)
         loop_start = t0 = time.perf_counter()
         for k in range(cycles):
             t = k * cfg.ts_s

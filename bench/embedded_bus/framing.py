@@ -70,6 +70,10 @@ SOURCE_BROKER = 0
 PROTOCOL_VERSION = 1
 
 ENV_DIR = "HILBENCH_BUS_DIR"
+#: Set to ``0`` in a child's environment: its buses never start a broker of
+#: their own (the parent owns the broker; if that one is gone, the child fails
+#: at once instead of running on a broker nobody watches).
+ENV_AUTOSTART = "HILBENCH_BUS_AUTOSTART"
 """Environment variable naming the directory of the broker sockets."""
 
 _CHANNEL_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")

@@ -127,8 +127,9 @@ class EmbeddedBus(can.BusABC):
     runtime_dir : str or path, optional
         Directory of the broker sockets (default: ``$HILBENCH_BUS_DIR``,
         ``$XDG_RUNTIME_DIR/hilbench``, ``/tmp/hilbench-<uid>``).
-    autostart : bool
-        Start a broker if none serves the channel.
+    autostart : bool, optional
+        Start a broker if none serves the channel (default: yes, unless
+        ``$HILBENCH_BUS_AUTOSTART`` is ``0``).
     broker_idle_s : float
         Idle timeout of a broker this bus starts (s).
     node_name : str, optional
@@ -159,7 +160,7 @@ class EmbeddedBus(can.BusABC):
         bitrate: int | None = None,
         data_bitrate: int | None = None,
         runtime_dir: str | os.PathLike[str] | None = None,
-        autostart: bool = True,
+        autostart: bool | None = None,
         broker_idle_s: float = 2.0,
         node_name: str | None = None,
         receive_error_frames: bool = False,
@@ -183,6 +184,8 @@ class EmbeddedBus(can.BusABC):
         self._rx_pos = 0
         self._rx_end = 0
         self._rcvtimeo: float | None = None
+        if autostart is None:
+            autostart = os.environ.get(fr.ENV_AUTOSTART, "1") != "0"
         hello = {
             "op": "hello",
             "version": fr.PROTOCOL_VERSION,
@@ -263,7 +266,8 @@ class EmbeddedBus(can.BusABC):
             if not autostart:
                 raise EmbeddedBusInitError(
                     f"no embedded bus broker for channel {self.channel!r} at {self._path}"
-                    " and autostart=False"
+                    f" ({last_err}) and autostart is off: the broker this process was "
+                    "started for is gone"
                 ) from last_err
             if not spawned or isinstance(last_err, (FileNotFoundError, ConnectionRefusedError)):
                 try:
