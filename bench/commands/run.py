@@ -21,6 +21,7 @@ from bench.commands._args import (
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
 from bench.metrics import MAX_LATE_FRACTION
+from bench.rtsched import DEFAULT_SPIN_S, MAX_PRIORITY
 from bench.runner import (
     RunError,
     Scenario,
@@ -70,6 +71,20 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "or no command at the drive before its SYNC) above which the run is "
                    "not valid, exit code 3; 100 keeps going whatever the lateness "
                    "(default: %(default)g)")
+    rt = p.add_argument_group("real-time loop (--clock realtime; benchmarks/README.md has "
+                              "what each buys)")
+    rt.add_argument("--rt-spin-us", type=number(ge=0, le=1e5, unit=" us"),
+                    default=DEFAULT_SPIN_S * 1e6,
+                    help="the master busy-waits this long before each SYNC instead of "
+                    "sleeping (default: %(default)g)")
+    rt.add_argument("--rt-priority", type=integer(ge=0, le=MAX_PRIORITY), default=0,
+                    help="SCHED_FIFO priority of the master's and the drive's loop threads "
+                    "where permitted, else ordinary scheduling, said in metrics.json "
+                    "loop_timing (0 = ordinary, default)")
+    rt.add_argument("--rt-master-cpu", type=integer(ge=-1), default=-1,
+                    help="pin the master's loop thread to this CPU (-1 = no pinning, default)")
+    rt.add_argument("--rt-drive-cpu", type=integer(ge=-1), default=-1,
+                    help="pin the drive's loop thread to this CPU (-1 = no pinning, default)")
     add_recording_arguments(p)
     p.set_defaults(func=_run)
 
@@ -119,6 +134,8 @@ def _run(args: argparse.Namespace) -> int:
             move_start_s=args.move_start, move_time_s=args.move_time,
             dead_time_us=args.dead_time_us,
             coulomb_nm=args.coulomb_nm, clock=args.clock, seed=args.seed,
+            rt_spin_us=args.rt_spin_us, rt_priority=args.rt_priority,
+            rt_master_cpu=args.rt_master_cpu, rt_drive_cpu=args.rt_drive_cpu,
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err
