@@ -140,6 +140,10 @@ class Scenario:
             return []
         return ["--rt-priority", str(self.rt_priority), "--rt-cpu", str(cpu)]
 
+    def plant_args(self) -> list[str]:
+        """The drive's plant time: the wall clock's in real time."""
+        return ["--plant-time", "wall"] if self.clock == "realtime" else []
+
 
 @dataclass
 class RunResult:
@@ -241,7 +245,8 @@ def _drive_args(s: Scenario, bus: BusConfig, record: Path, telemetry: list[str])
             "--load", str(s.load_kg), "--dead-time-us", str(s.dead_time_us),
             "--substeps", str(s.substeps), "--coulomb-nm", str(s.coulomb_nm),
             "--ts-us", str(s.ts_us), "--clock", s.clock, "--record", str(record),
-            "--parent-pid", str(os.getpid()), *s.rt_args(s.rt_drive_cpu), *telemetry]
+            "--parent-pid", str(os.getpid()), *s.plant_args(), *s.rt_args(s.rt_drive_cpu),
+            *telemetry]
 
 
 def _controller_args(s: Scenario, bus: BusConfig, record: Path,

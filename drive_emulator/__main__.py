@@ -19,7 +19,7 @@ from bench.telemetry.publisher import Publisher
 from bench.telemetry.sources import drive_config
 from drive_emulator.actuator import DEFAULT_DEAD_TIME_S
 from drive_emulator.axis import PEAK_TORQUE_NM, Axis, AxisConfig
-from drive_emulator.node import DriveNode, NodeClock
+from drive_emulator.node import DriveNode, NodeClock, PlantTime
 from drive_emulator.plant import Load, arm_params
 from drive_emulator.runner import serve
 from protocols import od as od_module
@@ -58,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "realtime = the wall clock: the plant advances by the time between SYNCs, "
                    "heartbeat, SDO timeout and event timers run as CANopen tools expect "
                    "(default: %(default)s)")
+    p.add_argument("--plant-time", choices=[t.value for t in PlantTime], default="sync",
+                   help="how far a SYNC advances the plant: sync = one cycle (default); "
+                   "wall = the wall time since the previous SYNC, as a real-time run "
+                   "(hilbench run --clock realtime) has it; needs --clock realtime")
     p.add_argument("--eds", type=Path,
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
     p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
@@ -85,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         publish = publish_options_from_args(args)
         node = DriveNode(args.node, axis, heartbeat_ms=args.heartbeat_ms,
                          record=args.record is not None or publish is not None, od=od,
-                         clock=args.clock, sdo_timeout_s=args.sdo_timeout)
+                         clock=args.clock, sdo_timeout_s=args.sdo_timeout,
+                         plant_time=args.plant_time)
         bus_config = bus_config_from_args(args)
         telemetry = None
         if publish is not None:

@@ -30,8 +30,12 @@ run on one of two clocks (:class:`NodeClock`):
   ``now_s`` to :meth:`DriveNode.on_frame` and :meth:`DriveNode.poll` (the
   node itself never reads a clock). This is what a CANopen tool expects of a
   drive (heartbeats while nobody sends SYNC, SDO timeouts in seconds); the
-  conformance suite and the canopen tests run the emulator so. The plant
-  still moves only on SYNC, but by the wall time since the previous SYNC
+  conformance suite and the canopen tests run the emulator so, with the
+  plant stepped one ``ts_s`` per SYNC at whatever pace they send them (so
+  their checks of the drive's loops do not depend on the host keeping pace
+  with a 4 kHz drive function on the wall clock).
+  With ``plant_time=wall`` (what a real-time run uses) the plant still
+  moves only on SYNC, but by the wall time since the previous SYNC
   in the drive's own sub-steps (``ts_s / substeps``; the remainder carries
   to the next SYNC, so the plant's time keeps pace with the wall clock),
   not by one ``ts_s``: a master's SYNC jitter reaches the physics as on
@@ -149,6 +153,15 @@ Frame = tuple[int, bytes]
 MAX_SYNC_GAP_S = 1.0
 
 
+class PlantTime(StrEnum):
+    """How far a SYNC advances the plant."""
+
+    #: One cycle ``ts_s`` per SYNC, whenever it comes.
+    SYNC = "sync"
+    #: The wall time since the previous SYNC (realtime clock only).
+    WALL = "wall"
+
+
 class NodeClock(StrEnum):
     """The clock of the services that run without SYNC (see the module docstring)."""
 
@@ -219,6 +232,9 @@ class DriveNode:
     sdo_timeout_s : float
         A segmented / block SDO transfer whose client is silent for longer
         (s, on ``clock``) is aborted with 0x05040000.
+    plant_time : PlantTime
+        One ``ts_s`` per SYNC (default), or the wall time between SYNCs
+        (realtime clock only).
 
     Raises
     ------
@@ -237,11 +253,16 @@ class DriveNode:
         od: ObjectDictionary | None = None,
         clock: NodeClock | str = NodeClock.LOCKSTEP,
         sdo_timeout_s: float = DEFAULT_TIMEOUT_S,
+        plant_time: PlantTime | str = PlantTime.SYNC,
     ) -> None:
         self.node_id = cob.check_node_id(node_id)
         self.axis = axis
         self.clock = NodeClock(clock)
         self._realtime = self.clock is NodeClock.REALTIME
+        self.plant_time = PlantTime(plant_time)
+        if self.plant_time is PlantTime.WALL and not self._realtime:
+            raise ValueError("a plant on wall time needs the realtime clock")
+        self._wall_plant = self.plant_time is PlantTime.WALL
         self.od = od if od is not None else load_default(node_id)
         if self.od.node_id != node_id:
             raise ConfigError(f"object dictionary for node {self.od.node_id}, not {node_id}")
@@ -514,7 +535,7 @@ class DriveNode:
 
     def _on_sync(self, data: bytes) -> None:
         axis = self.axis
-        if self._realtime:
+        if self._wall_plant:
             self._advance_wall()
         else:
             axis.cycle(self._tau_cmd_nm)
@@ -537,7 +558,7 @@ class DriveNode:
                 self._missed_streak += 1
                 if self._missed_streak == self.rpdo_miss_limit:
                     self._emergency(emcy.RPDO_TIMEOUT)
-        self._drive_cycle(self._since_sample if self._realtime else None)
+        self._drive_cycle(self._since_sample if self._wall_plant else None)
         # TPDOs and the record carry the statusword sampled at this SYNC.
         self._sampled_status = None
         self._sampled_status = self.statusword

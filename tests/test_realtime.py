@@ -10,6 +10,7 @@ samples. The master's handling of stale samples is tested cycle by cycle in
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +31,8 @@ TS = 250e-6
 
 def _torque_node(clock: NodeClock) -> DriveNode:
     """An enabled CST drive with 0x6071 = 500 per mille (0.635 Nm), set by SDO."""
-    node = DriveNode(1, Axis(arm_params()), record=True, clock=clock)
+    node = DriveNode(1, Axis(arm_params()), record=True, clock=clock,
+                      plant_time="wall" if clock is NodeClock.REALTIME else "sync")
     node.boot(0.0)
     write_ok(node, 0x6060, 0, 10, 1, signed=True)
     start(node)
@@ -62,9 +64,22 @@ def test_the_realtime_plant_advances_by_the_wall_time_between_syncs() -> None:
     assert np.diff(rt.record.time_s) == pytest.approx(np.array(gaps[1:]) * TS, abs=1e-12)
 
 
+def test_a_realtime_node_for_tools_keeps_one_cycle_per_sync() -> None:
+    # Wall-clock timers, SYNC-stepped plant (what the conformance suite and
+    # CANopen tools get): gaps of seconds between SYNCs are still one Ts each.
+    node = DriveNode(1, Axis(arm_params()), record=False, clock=NodeClock.REALTIME)
+    node.boot(0.0)
+    for k in range(3):
+        node.on_frame(SYNC, b"", 2.0 * k)
+    assert node.axis.time_s == pytest.approx(3 * TS)
+    with pytest.raises(ValueError, match="needs the realtime clock"):
+        DriveNode(1, Axis(arm_params()), plant_time="wall")
+
+
 def test_a_late_sync_finds_the_drive_having_run_its_own_cycles_in_csv() -> None:
     def csv_node(clock: NodeClock) -> DriveNode:
-        node = DriveNode(1, Axis(arm_params()), record=True, clock=clock)
+        node = DriveNode(1, Axis(arm_params()), record=True, clock=clock,
+                      plant_time="wall" if clock is NodeClock.REALTIME else "sync")
         node.boot(0.0)
         write_ok(node, 0x6060, 0, 9, 1, signed=True)  # CSV: the drive's velocity loop
         start(node)
@@ -183,7 +198,11 @@ def test_a_realtime_run_counts_its_lateness_and_keeps_the_arm_near_its_target(
     drive = np.load(tmp_path / "rt" / "drive.npz")
     first = m["enable_cycle"] - 1
     cycle_s = np.diff(drive["time_s"][first:first + n + 1])
-    assert m["loop_wall_s"] - 2 * TS - 0.05 <= cycle_s.sum() <= m["loop_wall_s"] + 0.5
+    assert cycle_s.sum() <= m["loop_wall_s"] + 0.5
+    # A master stalled for more than MAX_SYNC_GAP_S (seen on a machine with
+    # 15 runnable processes per core) advances the plant by that much only.
+    if not json.loads(str(drive["stats_json"])).get("sync_gap_capped"):
+        assert cycle_s.sum() >= m["loop_wall_s"] - 2 * TS - 0.05
     if sync["max_us"] > 2 * TS / 4:
         assert cycle_s.max() - cycle_s.min() >= TS / 4 - 1e-9
     # Late cycles cost accuracy but must not cost the loop: acting on samples
