@@ -225,6 +225,26 @@ class ClosedLoop:
     embedded: Run
     #: What candump saw on vcan0 during the vcan run; None without can-utils.
     transcript: list[Frame] | None
+    #: The log file ``candump -l`` wrote of the vcan run; None without can-utils.
+    candump_log: Path | None = None
+
+
+@contextlib.contextmanager
+def candump_log_file(where: Path) -> Iterator[list[Path]]:
+    """``candump -l vcan0`` in ``where`` (it names its own file there); yields, once
+    candump has stopped and written it out, the one log file it made."""
+    where.mkdir()
+    proc = subprocess.Popen([need_tool("candump"), "-l", CHANNEL], cwd=where,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            stdin=subprocess.DEVNULL)
+    made: list[Path] = []
+    try:
+        yield made
+    finally:
+        stop_process(proc)  # SIGTERM: candump flushes and closes its log
+        if proc.stderr is not None:
+            proc.stderr.close()
+        made += sorted(where.glob("candump-*.log"))
 
 
 @pytest.fixture(scope="module")
@@ -233,18 +253,24 @@ def closed_loop(tmp_path_factory: pytest.TempPathFactory) -> ClosedLoop:
     base = tmp_path_factory.mktemp("closed-loop")
     vcan_args = ("--interface", "socketcan", "--channel", CHANNEL)
     transcript = None
+    candump_log = None
     if shutil.which("candump") and shutil.which("cansend"):
-        with candump_on_vcan0(base / "candump.log") as dump:
+        # candump -l starts first: bound before the -L witness is ready, so
+        # its log holds the whole session from the drive's boot-up on.
+        with candump_log_file(base / "candump-l") as logs, \
+                candump_on_vcan0(base / "candump.log") as dump:
             vcan = hilbench_run(base / "vcan", *vcan_args)
             dump.barrier()
             transcript = [f for f in dump.frames() if f[0] != MARKER]
+        assert len(logs) == 1, logs
+        candump_log = logs[0]
     else:
         vcan = hilbench_run(base / "vcan", *vcan_args)
     # The embedded bus by default: `hilbench run` starts its broker for the run.
     # This run is only the reference for the loop's data, which telemetry does not
     # touch; without the Zenoh recorder it costs half as much under emulation.
     embedded = hilbench_run(base / "embedded", "--no-telemetry")
-    return ClosedLoop(vcan, embedded, transcript)
+    return ClosedLoop(vcan, embedded, transcript, candump_log)
 
 
 LOOP_METRICS = ("scenario", "cycles", "enable_cycle", "late_cycles", "missing_rpdo_cycles",
@@ -303,6 +329,25 @@ def test_closed_loop_frames_crossed_vcan0_as_the_master_logged_them(
     logged = [f for f in frames_of(closed_loop.vcan.ctrl) if f[0] in PROCESS_DATA]
     assert len(on_wire) == len(logged) > 3.25 * closed_loop.vcan.metrics["cycles"]
     assert on_wire == logged
+
+
+@needs_socketcan()
+@pytest.mark.slow
+@pytest.mark.timeout(TEST_TIMEOUT_S)
+def test_a_candump_log_of_the_run_replays_identically_on_the_drive(
+        closed_loop: ClosedLoop) -> None:
+    if closed_loop.candump_log is None:
+        pytest.skip("candump / cansend not installed (Debian package can-utils)")
+    # A trace the bench did not write: can-utils' own log of the vcan run, with
+    # the witness's marker frames in it. Today's drive, fed the master's
+    # frames from it, answers with every frame candump saw the drive send.
+    log = closed_loop.candump_log
+    proc = hilbench("replay", "drive", str(log))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "(log trace)" in proc.stdout and "identical:" in proc.stdout, proc.stdout
+    compared = int(proc.stdout.split("identical:")[1].split()[0])
+    # TPDO1 at every SYNC and TPDO2 at every 4th, for every cycle of the run.
+    assert compared >= 1.25 * closed_loop.vcan.metrics["cycles"], proc.stdout
 
 
 @needs_socketcan()
@@ -481,3 +526,28 @@ def test_conformance_suite_passes_against_the_emulator_on_vcan0(tmp_path: Path) 
              for k in ("tests", "failures", "errors", "skipped")}
     assert count["failures"] == count["errors"] == 0, count
     assert count["tests"] - count["skipped"] > 0, count
+
+
+# --------------------------------------------------------------------------
+# 3. a recording converted by python-can itself (no SocketCAN needed)
+
+
+def test_a_recording_converted_to_asc_and_blf_by_python_can_replays_identically(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import can
+
+    # python-can's own reader (the bench's MCAP plugin) and writers (Vector ASC
+    # and BLF): the files are python-can's, written without any code of the bench.
+    golden = ROOT / "recordings" / "2dof-ppi-15kg.mcap"
+    for suffix in (".asc", ".blf"):
+        out = tmp_path / f"converted{suffix}"
+        count = 0
+        with can.LogReader(golden) as reader, can.Logger(out) as writer:
+            for msg in reader:
+                writer.on_message_received(msg)
+                count += 1
+        assert count > 1000
+        assert cli.main(["replay", "drive", str(out)]) == 0
+        stdout = capsys.readouterr().out
+        assert f"({suffix[1:]} trace)" in stdout and "identical:" in stdout, stdout
+        assert " 0 differing, 0 missing, 0 extra" in stdout, stdout
