@@ -687,7 +687,7 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     refused) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
-    with _bus_service(bus) as bus_gone:
+    with _bus_service(bus, s.rt_priority if s.clock == "realtime" else 0) as bus_gone:
         outcome = execute(s, bus, out_dir, timeout_s, recording, run_name, bus_gone)
     metrics = collect(s, bus, out_dir, run_name, outcome,
                       allow_loss=recording is not None and recording.allow_loss,
@@ -701,8 +701,12 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
 
 
 @contextlib.contextmanager
-def _bus_service(bus: BusConfig) -> Iterator[Callable[[], str | None]]:
+def _bus_service(bus: BusConfig, rt_priority: int = 0) -> Iterator[Callable[[], str | None]]:
     """Own the embedded bus's broker for the run; other interfaces need nothing.
+
+    With ``rt_priority`` the broker's thread runs SCHED_FIFO at it where
+    permitted: every frame of a real-time loop passes through the broker, so a
+    broker left to ordinary scheduling delays a FIFO master and drive alike.
 
     Yields a check that says why the broker is gone (None while it runs). A
     process failure while the broker is gone is the broker's: the drive and the
@@ -717,6 +721,12 @@ def _bus_service(bus: BusConfig) -> Iterator[Callable[[], str | None]]:
                           data_bitrate=bus.data_bitrate if bus.fd else None)
     with BrokerProcess(config) as broker:
         pid = broker.pid
+        if rt_priority:
+            try:
+                os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(rt_priority))
+            except OSError as err:
+                print(f"warning: real-time scheduling of the bus broker refused, running "
+                      f"without: {err.strerror or err}", file=sys.stderr)
 
         def gone() -> str | None:
             code = broker.exit_code()
