@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -42,6 +42,7 @@ from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.plots import plot_run
 from bench.records import Record, load_record, peak_rss_mib
 from bench.reference import Reference, SCurve, parse_reference
+from bench.rtsched import DEFAULT_SPIN_S, MAX_PRIORITY
 from bench.telemetry.bustap import RunTap
 from bench.telemetry.config import (
     PublishOptions,
@@ -80,6 +81,11 @@ class Scenario:
     seed : seed for anything random (fault injection, noise); recorded
     reference : a ``--reference`` spec (:func:`bench.reference.parse_reference`) in place
         of the S-curve of ``amplitude_deg``, ``move_start_s``, ``move_time_s``
+    rt_spin_us : real time: the master's busy-wait before each SYNC (us)
+    rt_priority : real time: SCHED_FIFO priority of the master's and the drive's
+        loop threads where permitted (0 = ordinary scheduling)
+    rt_master_cpu, rt_drive_cpu : real time: the CPU each loop thread is pinned
+        to (-1 = none)
     """
 
     load_kg: float = 15.0
@@ -98,6 +104,10 @@ class Scenario:
     node_id: int = 1
     seed: int = 0
     reference: str | None = None
+    rt_spin_us: float = DEFAULT_SPIN_S * 1e6
+    rt_priority: int = 0
+    rt_master_cpu: int = -1
+    rt_drive_cpu: int = -1
 
     def profile(self) -> Reference:
         """The reference the controller follows and the run is scored against."""
@@ -144,6 +154,22 @@ class Scenario:
             raise ConfigError(f"clock {self.clock!r}: use lockstep or realtime")
         if not 1 <= self.node_id <= 127:
             raise ConfigError(f"node id {self.node_id} outside 1..127")
+        if not (math.isfinite(self.rt_spin_us) and self.rt_spin_us >= 0):
+            raise ConfigError(f"spin {self.rt_spin_us} us must be a number >= 0")
+        if not 0 <= self.rt_priority <= MAX_PRIORITY:
+            raise ConfigError(f"real-time priority {self.rt_priority} outside 0..{MAX_PRIORITY}")
+        if min(self.rt_master_cpu, self.rt_drive_cpu) < -1:
+            raise ConfigError("a CPU number is >= 0, or -1 for none")
+
+    def rt_args(self, cpu: int) -> list[str]:
+        """The real-time scheduling flags of a child (none in lockstep)."""
+        if self.clock != "realtime":
+            return []
+        return ["--rt-priority", str(self.rt_priority), "--rt-cpu", str(cpu)]
+
+    def plant_args(self) -> list[str]:
+        """The drive's plant time: the wall clock's in real time."""
+        return ["--plant-time", "wall"] if self.clock == "realtime" else []
 
 
 @dataclass
@@ -240,14 +266,19 @@ class RecorderOutcome:
 
 
 def _child_env() -> dict[str, str]:
-    return child_env()  # this checkout; the children die with this process
+    # This checkout; the children die with this process; their embedded buses
+    # use the run's broker or none (a broker of their own would hide its death).
+    from bench.embedded_bus.framing import ENV_AUTOSTART
+
+    return {**child_env(), ENV_AUTOSTART: "0"}
 
 
 def _drive_args(s: Scenario, bus: BusConfig, record: Path, telemetry: list[str]) -> list[str]:
     return [sys.executable, "-m", "drive_emulator", *bus.to_args(), "--node", str(s.node_id),
             "--load", str(s.load_kg), "--dead-time-us", str(s.dead_time_us),
             "--substeps", str(s.substeps), "--coulomb-nm", str(s.coulomb_nm),
-            "--ts-us", str(s.ts_us), "--record", str(record), "--parent-pid", str(os.getpid()),
+            "--ts-us", str(s.ts_us), "--clock", s.clock, "--record", str(record),
+            "--parent-pid", str(os.getpid()), *s.plant_args(), *s.rt_args(s.rt_drive_cpu),
             *telemetry]
 
 
@@ -260,7 +291,8 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             "--move-time", str(s.move_time_s),
             *(["--reference", s.reference] if s.reference else []), "--clock", s.clock,
             "--ts-us", str(s.ts_us),
-            "--record", str(record), *telemetry]
+            "--record", str(record), "--rt-spin-us", str(s.rt_spin_us),
+            *s.rt_args(s.rt_master_cpu), *telemetry]
 
 
 class _Recorder:
@@ -424,18 +456,22 @@ def _write_output(path: Path, write: Any) -> None:
 
 
 def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
-            recording: RecordingPlan | None = None, run_name: str | None = None
-            ) -> RecorderOutcome:
+            recording: RecordingPlan | None = None, run_name: str | None = None,
+            bus_gone: Callable[[], str | None] | None = None) -> RecorderOutcome:
     """Start the recorder, the drive and the controller; wait for the controller; stop the
     drive, then the recorder.
 
     A recorder that fails (cannot write, killed, disk full) never fails the run: the run
     goes on and the outcome says what happened to the recording.
 
+    ``bus_gone`` says why the run's bus is gone (its broker exited), else None;
+    the wait for the children checks it, so a dead broker ends the run at once
+    with its own name, whatever the children make of it.
+
     Raises
     ------
     RunError
-        If the drive or the controller fails or the run times out.
+        If the drive or the controller fails, the bus goes, or the run times out.
     """
     plan = recording or RecordingPlan()
     run_name = safe_chunk(run_name or out_dir.name)
@@ -478,7 +514,7 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
             _controller_args(s, bus, out_dir / CONTROLLER_RECORD, ctrl_telemetry), env)
         procs.append(ctrl)
         try:
-            _wait_for(drive, ctrl, tees, timeout)
+            _wait_for(drive, ctrl, tees, timeout, bus_gone)
             if tap is not None:
                 tap.close()  # after the drive's last frame, before the recorder stops
         except RunError as err:
@@ -493,10 +529,15 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
 
 
 def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
-              tees: dict[str, _LogTee], timeout: float) -> None:
-    """Wait for the controller to end its run, then stop the drive; raise if either fails."""
+              tees: dict[str, _LogTee], timeout: float,
+              bus_gone: Callable[[], str | None] | None = None) -> None:
+    """Wait for the controller to end its run, then stop the drive; raise if either
+    fails or the bus goes (``bus_gone``, see :func:`execute`)."""
     deadline = time.monotonic() + timeout
     while ctrl.poll() is None:
+        gone = bus_gone() if bus_gone is not None else None
+        if gone is not None:
+            raise RunError(gone)
         if drive.poll() is not None:
             raise RunError(f"drive emulator exited early with code {drive.returncode}: "
                            f"{tees['drive'].reason()}")
@@ -648,7 +689,8 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         "max_late_fraction": max_late_fraction,
         "loop_wall_s": float(ctrl["loop_wall_s"]),
         "sim_per_wall": float(n * ts_s / float(ctrl["loop_wall_s"]) if ctrl["loop_wall_s"] else 0),
-        "loop_timing": meta.get("loop_timing", {}),
+        "loop_timing": {**meta.get("loop_timing", {}),
+                        "drive_scheduling": stats.get("scheduling") or None},
         "drive_cpu": _drive_cpu(drive),
         "missing_rpdo_cycles": missing,
         "sync_period": stats.get("sync_period", {}) if s.clock == "realtime" else {},
@@ -963,8 +1005,8 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
         metrics = collect_external(s, bus, out_dir, external, master, outcome, allow_loss,
                                    max_late_fraction)
     else:
-        with _bus_service(bus):
-            outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
+        with _bus_service(bus, s.rt_priority if s.clock == "realtime" else 0) as bus_gone:
+            outcome = execute(s, bus, out_dir, timeout_s, recording, run_name, bus_gone)
         metrics = collect(s, bus, out_dir, run_name, outcome, allow_loss=allow_loss,
                           max_late_fraction=max_late_fraction)
     files = {k: str(out_dir / k) for k in ("metrics.json", "run.png") if (out_dir / k).exists()}
@@ -977,28 +1019,48 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
 
 
 @contextlib.contextmanager
-def _bus_service(bus: BusConfig) -> Iterator[None]:
+def _bus_service(bus: BusConfig, rt_priority: int = 0) -> Iterator[Callable[[], str | None]]:
     """Own the embedded bus's broker for the run; other interfaces need nothing.
 
-    A process failure while the broker is gone is the broker's: the drive and the
+    With ``rt_priority`` the broker's thread runs SCHED_FIFO at it where
+    permitted: every frame of a real-time loop passes through the broker, so a
+    broker left to ordinary scheduling delays a FIFO master and drive alike.
+
+    Yields a check that says why the broker is gone (None while it runs). A
+    process failure while the broker is gone is the broker's: the drive and the
     controller only lost their bus, and the error says so.
     """
     if bus.interface != "hilbench":
-        yield
+        yield lambda: None
         return
     from bench.embedded_bus import BrokerConfig, BrokerProcess
 
     config = BrokerConfig(channel=bus.channel, bitrate=bus.bitrate,
                           data_bitrate=bus.data_bitrate if bus.fd else None)
     with BrokerProcess(config) as broker:
-        try:
-            yield
-        except RunError as err:
+        pid = broker.pid
+        if rt_priority:
+            try:
+                os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(rt_priority))
+            except OSError as err:
+                print(f"warning: real-time scheduling of the bus broker refused, running "
+                      f"without: {err.strerror or err}", file=sys.stderr)
+
+        def gone() -> str | None:
             code = broker.exit_code()
             if code is None:
+                return None
+            how = (f"was killed by {signal.Signals(-code).name}" if code < 0
+                   else f"exited with code {code}")
+            return (f"embedded bus broker (pid {pid}, channel {bus.channel!r}) {how} "
+                    "during the run, so the drive and the controller lost their bus")
+        try:
+            yield gone
+        except RunError as err:
+            why = gone()
+            if why is None or str(err) == why:
                 raise
-            raise RunError(f"embedded bus broker exited with code {code} (so the drive "
-                           f"and the controller lost their bus): {err}") from err
+            raise RunError(f"{why}: {err}") from err
 
 
 def summary(metrics: dict[str, Any]) -> str:

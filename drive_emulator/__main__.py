@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from bench import rtsched
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.telemetry.config import (
@@ -18,7 +19,7 @@ from bench.telemetry.publisher import Publisher
 from bench.telemetry.sources import drive_config
 from drive_emulator.actuator import DEFAULT_DEAD_TIME_S
 from drive_emulator.axis import PEAK_TORQUE_NM, Axis, AxisConfig
-from drive_emulator.node import DriveNode, NodeClock
+from drive_emulator.node import DriveNode, NodeClock, PlantTime
 from drive_emulator.plant import Load, arm_params
 from drive_emulator.runner import serve
 from protocols import od as od_module
@@ -62,13 +63,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--heartbeat-ms", type=integer(ge=0, le=0xFFFF), default=100,
                    help="producer heartbeat time in ms (simulated with --clock lockstep), 0 = off")
     p.add_argument("--clock", choices=[c.value for c in NodeClock], default="lockstep",
-                   help="timers of heartbeat, SDO timeout, event timers: lockstep = simulated "
-                   "time, advanced by SYNC (deterministic, for runs); realtime = the wall clock, "
-                   "as CANopen tools expect (default: %(default)s)")
+                   help="lockstep = simulated time, one cycle per SYNC (deterministic); "
+                   "realtime = the wall clock: the plant advances by the time between SYNCs, "
+                   "heartbeat, SDO timeout and event timers run as CANopen tools expect "
+                   "(default: %(default)s)")
+    p.add_argument("--plant-time", choices=[t.value for t in PlantTime], default="sync",
+                   help="how far a SYNC advances the plant: sync = one cycle (default); "
+                   "wall = the wall time since the previous SYNC, as a real-time run "
+                   "(hilbench run --clock realtime) has it; needs --clock realtime")
     p.add_argument("--eds", type=Path,
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
     p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
+    rtsched.add_arguments(p, "the drive's serve loop; with --clock realtime")
     p.add_argument("--record", type=Path,
                    help="write the per-cycle record into this directory as the run goes "
                    "(see bench.records)")
@@ -106,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         publish = publish_options_from_args(args)
         node = DriveNode(args.node, axis, heartbeat_ms=args.heartbeat_ms,
                          record=args.record is not None or publish is not None, od=od,
-                         clock=args.clock, sdo_timeout_s=args.sdo_timeout)
+                         clock=args.clock, sdo_timeout_s=args.sdo_timeout,
+                         plant_time=args.plant_time)
         bus_config = bus_config_from_args(args)
         telemetry = None
         if publish is not None:
@@ -129,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
                  run_for_s=args.run_for, idle_timeout_s=args.idle_timeout,
-                 start_timeout_s=args.start_timeout, ready_file=args.ready_file)
+                 start_timeout_s=args.start_timeout, ready_file=args.ready_file,
+                 scheduling=rtsched.from_args(args))
 
 
 def _two_link(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -17,7 +18,9 @@ from typing import TYPE_CHECKING, Any
 import can
 import numpy as np
 
+from bench import rtsched
 from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
+from bench.rtsched import Scheduling
 from drive_emulator.node import CycleRecord, DriveNode, NodeClock
 from protocols import cob
 from protocols.cia402 import State
@@ -49,6 +52,7 @@ def serve(
     idle_timeout_s: float | None = None,
     start_timeout_s: float | None = None,
     ready_file: Path | None = None,
+    scheduling: Scheduling | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
@@ -79,8 +83,13 @@ def serve(
     ``record_path`` the record is drained as it is published.
 
     With a realtime node the loop also gives the node the wall clock
-    (``time.monotonic``) and polls its timers (heartbeat, SDO timeout, event
-    timers) in time; a lockstep node never sees the wall clock.
+    (``time.monotonic``, read once per frame as it is taken off the bus; for
+    a SYNC, the frame's time stamp: when it was on the bus), so its plant
+    advances by the wall time between SYNCs, and polls its timers
+    (heartbeat, SDO timeout, event timers) in time; a lockstep node never sees
+    the wall clock. Its loop thread then also asks for ``scheduling``
+    (SCHED_FIFO, CPU affinity; :mod:`bench.rtsched`); what it got goes into
+    the record's counters as ``scheduling``.
     """
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
@@ -101,7 +110,16 @@ def serve(
 
         tap = drive_tap(telemetry, node, drain=record_path is None)
     realtime = node.clock is NodeClock.REALTIME
+    granted: dict[str, object] = {}
+    if realtime and scheduling is not None:
+        got = rtsched.apply(scheduling)
+        for why in got.refused:
+            log.warning("real-time scheduling refused, running without: %s", why)
+        granted = got.to_dict()
     clock = time.monotonic
+    # Frame time stamps are time.time() (python-can); the node runs on monotonic.
+    epoch_offset = time.time() - clock()
+    last_sync_bus = -math.inf
     now: float | None = clock() if realtime else None
     # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
     # run really got, seen from the drive, whatever paced it.
@@ -171,10 +189,16 @@ def serve(
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 node.stats["ignored_frames"] += 1
                 continue
-            if msg.arbitration_id == cob.SYNC_ID and node.drive.state == State.OPERATION_ENABLED:
-                sync.arrival(clock())
+            if msg.arbitration_id == cob.SYNC_ID:
+                # A SYNC counts from when it was on the bus, as a drive's CAN
+                # controller stamps it, not from when this process got to it.
+                arrived = last_sync_bus = _bus_time(msg.timestamp, epoch_offset, arrived,
+                                                    last_sync_bus)
+                if node.drive.state == State.OPERATION_ENABLED:
+                    sync.arrival(arrived)
+            # One reading for both: the plant advances by the period the drive timed.
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
-                                   clock() if realtime else None)
+                                   arrived if realtime else None)
             if len(frames) > 1 and send_batch is not None:
                 # One system call for the TPDOs of a SYNC (the embedded bus has it).
                 send_batch([make(arbitration_id=c, data=d, is_extended_id=False)
@@ -216,7 +240,7 @@ def serve(
             telemetry.close(timeout_s=5.0)
         if writer is not None:
             try:
-                save_record(writer, node, cpu, sync.summary(), wire)
+                save_record(writer, node, cpu, sync.summary(), wire, granted)
             except RecordError as err:
                 log.error("cannot write the drive's record: %s", err)
                 code = code or 5
@@ -230,6 +254,16 @@ def serve(
 #: kernel-tick granular), so a timer closer than this is waited for in naps.
 _COARSE_S = 0.01
 _NAP_S = 0.0005
+
+
+def _bus_time(stamp_s: float, epoch_offset_s: float, arrived_s: float,
+              previous_s: float) -> float:
+    """When a frame was on the bus, on the monotonic clock: its time stamp (s
+    since the epoch; 0 = none) moved by ``epoch_offset_s``, no later than it
+    arrived and no earlier than the previous SYNC's (monotonic s)."""
+    if not stamp_s:
+        return arrived_s
+    return max(previous_s, min(arrived_s, stamp_s - epoch_offset_s))
 
 
 def _wait(deadline: float | None, now: float) -> tuple[float, float]:
@@ -383,10 +417,12 @@ class WireLog:
 
 def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | None = None,
                 sync: dict[str, float | int] | None = None,
-                wire: WireLog | None = None) -> None:
+                wire: WireLog | None = None,
+                scheduling: dict[str, object] | None = None) -> None:
     """Write the rest of the node's cycle record, its counters, the serve loop's CPU
-    time (s), the SYNC period deviation (:func:`sync_period`) and the
-    :class:`WireLog`'s summary, and close the record (a directory of
+    time (s), the SYNC period deviation (:func:`sync_period`), the
+    :class:`WireLog`'s summary and the loop's scheduling
+    (:meth:`bench.rtsched.Granted.to_dict`), and close the record (a directory of
     :mod:`bench.records`)."""
     assert node.record is not None
     t0 = time.perf_counter()
@@ -397,4 +433,5 @@ def save_record(writer: RecordWriter, node: DriveNode, cpu: dict[str, float] | N
     writer.close({"stats_json": json.dumps(
         {**node.stats, "serve_cpu": cpu or {}, "sync_period": sync or {},
          "wire": wire.summary() if wire is not None else {},
+         "scheduling": scheduling or {},
          "peak_rss_mib": peak_rss_mib(), "save_s": time.perf_counter() - t0})}, empty)

@@ -18,6 +18,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from bench import rtsched
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.laws import CascadeLaw, ChirpExcitation, ControllerSpec, Law
@@ -32,6 +33,7 @@ from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
 from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
 from bench.reference import Reference, SCurve, describe, parse_reference
+from bench.rtsched import DEFAULT_SPIN_S
 from bench.telemetry.config import (
     add_publish_arguments,
     publish_options_from_args,
@@ -72,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "as controller/frames when a bus tap records the bus (default: %(default)s)")
     p.add_argument("--boot-timeout", type=number(gt=0, unit=" s"), default=20.0,
                    help="seconds to wait for the drive's boot-up (default: %(default)s)")
+    p.add_argument("--rt-spin-us", type=number(ge=0, le=1e5, unit=" us"),
+                   default=DEFAULT_SPIN_S * 1e6,
+                   help="real time: busy-wait this long before each SYNC instead of "
+                   "sleeping (default: %(default)s)")
+    rtsched.add_arguments(p, "the master's loop")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -224,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         bus_config = bus_config_from_args(args)
         cfg = MasterConfig(node_id=args.node, ts_s=ts_s, clock=Clock(args.clock),
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
-                           eds_path=str(args.eds) if args.eds else None)
+                           eds_path=str(args.eds) if args.eds else None,
+                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args))
         process_data = load_process_data(cfg.node_id, cfg.eds_path)
         max_torque_nm = process_data.units.override(cfg).max_torque_nm
         law: Law
@@ -313,7 +321,10 @@ def main(argv: list[str] | None = None) -> int:
                     else str(args.controller), "late_cycles": master.late_cycles,
                     "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
                     "reference": describe(ref),
-                    "exit_code": code, "loop_timing": timer.summary(),
+                    "exit_code": code, "loop_timing": {
+                        **timer.summary(), "spin_us": args.rt_spin_us,
+                        "scheduling": master.scheduling.to_dict() if master.scheduling
+                        else None},
                     "peak_rss_mib": peak_rss_mib(),
                     "telemetry": telemetry_stats}
             try:
