@@ -70,6 +70,7 @@ class Scenario:
     clock : lockstep or realtime
     node_id : drive node id
     seed : seed for anything random (fault injection, noise); recorded
+    faults : fault specs (``--fault``, :mod:`bench.faults.spec`)
     """
 
     load_kg: float = 15.0
@@ -87,8 +88,12 @@ class Scenario:
     clock: str = "lockstep"
     node_id: int = 1
     seed: int = 0
+    faults: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        from bench.faults.spec import parse_all
+
+        parse_all(self.faults)  # ConfigError on a bad spec
         for name in ("load_kg", "ff_load_kg", "duration_s", "amplitude_deg", "move_start_s",
                      "move_time_s", "dead_time_us", "coulomb_nm", "ts_us"):
             if not math.isfinite(getattr(self, name)):
@@ -215,7 +220,14 @@ def _drive_args(s: Scenario, bus: BusConfig, record: Path, telemetry: list[str])
             "--load", str(s.load_kg), "--dead-time-us", str(s.dead_time_us),
             "--substeps", str(s.substeps), "--coulomb-nm", str(s.coulomb_nm),
             "--ts-us", str(s.ts_us), "--record", str(record), "--parent-pid", str(os.getpid()),
-            *telemetry]
+            *_fault_args(s), *telemetry]
+
+
+def _fault_args(s: Scenario) -> list[str]:
+    """The faults for a child: each process picks its own side's."""
+    if not s.faults:
+        return []
+    return ["--seed", str(s.seed), *(a for f in s.faults for a in ("--fault", f))]
 
 
 def _controller_args(s: Scenario, bus: BusConfig, record: Path,
@@ -225,7 +237,7 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             *law, "--ff-load", str(s.ff_load_kg), "--duration", str(s.duration_s),
             "--amplitude-deg", str(s.amplitude_deg), "--move-start", str(s.move_start_s),
             "--move-time", str(s.move_time_s), "--clock", s.clock, "--ts-us", str(s.ts_us),
-            "--record", str(record), *telemetry]
+            "--record", str(record), *_fault_args(s), *telemetry]
 
 
 class _Recorder:
@@ -428,8 +440,9 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
         ctrl = tees["controller"].start(
             _controller_args(s, bus, out_dir / "controller.npz", telemetry), env)
         procs.append(ctrl)
+        _arm_bus_faults(s, bus, {"drive": drive.pid, "master": ctrl.pid})
         try:
-            _wait_for(drive, ctrl, tees, timeout)
+            _wait_for(drive, ctrl, tees, timeout, tolerate=_expected_stops(s))
         except RunError as err:
             # Say what became of the recording too: on a full disk it is the first to know.
             if recorder is None:
@@ -441,9 +454,41 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
         return recorder.stop() if recorder is not None else RecorderOutcome()
 
 
+def _expected_stops(s: Scenario) -> frozenset[int]:
+    """Controller exit codes that a fault schedule may cause as a reaction: 1 (the
+    master stopped the run safely), 4 (its bus failed), -9 (killed by master-die)."""
+    if not s.faults:
+        return frozenset()
+    from bench.faults.spec import parse_all
+
+    kinds = {f.kind for f in parse_all(s.faults)}
+    return frozenset({1, 4} | ({-signal.SIGKILL} if "master-die" in kinds else set()))
+
+
+def _arm_bus_faults(s: Scenario, bus: BusConfig, pids: dict[str, int]) -> None:
+    """Give the broker the run's bus faults (before the master's first SYNC: the
+    children are still starting up)."""
+    from bench.faults.bus_side import fault_config, has_bus_faults
+    from bench.faults.spec import parse_all
+
+    specs = parse_all(s.faults)
+    if not has_bus_faults(specs) or bus.interface != "hilbench":
+        return
+    from bench.embedded_bus.control import set_faults
+
+    set_faults(bus.channel, fault_config(specs, s.ts_us * 1e-6, s.seed, pids))
+
+
+class ControllerDied(RunError):
+    """The controller was killed as a fault schedule asked (master-die)."""
+
+
 def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
-              tees: dict[str, _LogTee], timeout: float) -> None:
-    """Wait for the controller to end its run, then stop the drive; raise if either fails."""
+              tees: dict[str, _LogTee], timeout: float,
+              tolerate: frozenset[int] = frozenset()) -> None:
+    """Wait for the controller to end its run, then stop the drive; raise if either fails.
+
+    Controller exit codes in ``tolerate`` are fault reactions, judged later."""
     deadline = time.monotonic() + timeout
     while ctrl.poll() is None:
         if drive.poll() is not None:
@@ -452,9 +497,10 @@ def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
         if time.monotonic() > deadline:
             raise RunError(f"run did not finish within {timeout:.0f} s")
         time.sleep(0.02)
-    if ctrl.returncode != 0:
+    if ctrl.returncode != 0 and ctrl.returncode not in tolerate:
         raise RunError(f"controller exited with code {ctrl.returncode}: "
                        f"{tees['controller'].reason()}")
+    died = ctrl.returncode < 0
     drive.send_signal(signal.SIGTERM)
     try:
         drive.wait(timeout=15.0 * timing_slack())
@@ -463,6 +509,10 @@ def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
     if drive.returncode != 0:
         raise RunError(f"drive emulator exited with code {drive.returncode}: "
                        f"{tees['drive'].reason()}")
+    if died:
+        raise ControllerDied(f"controller killed by "
+                             f"{signal.Signals(-ctrl.returncode).name} (fault master-die); "
+                             f"the drive stopped cleanly on SIGTERM")
 
 
 def _load_npz(path: Path, who: str) -> dict[str, np.ndarray]:
@@ -510,7 +560,8 @@ def bus_load(ctrl: dict[str, np.ndarray], bus: BusConfig, ts_s: float) -> dict[s
 def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
             recording: RecorderOutcome | None = None,
             allow_loss: bool = False,
-            max_late_fraction: float = MAX_LATE_FRACTION) -> dict[str, Any]:
+            max_late_fraction: float = MAX_LATE_FRACTION,
+            bus_faults: dict[str, int] | None = None) -> dict[str, Any]:
     """Turn the processes' records into metrics.json and run.png.
 
     A cycle is late when the master got no samples for it (``late_cycles``) or
@@ -523,6 +574,11 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     and gaps (or why it failed) go into the metrics under ``telemetry``. Lost or
     refused samples make the verdict ``telemetry_incomplete`` (not valid) unless
     ``allow_loss``, which turns it into a note.
+
+    With faults, their expected reactions go under ``fault_reactions``
+    (:mod:`bench.faults.reactions`); a failed one adds ``fault_reaction`` to the
+    verdict. A master that stopped the run is ``controller_stopped`` (not
+    valid) unless a passed reaction expected that stop (then a note).
     """
     drive = _load_npz(out_dir / "drive.npz", "drive emulator")
     ctrl = _load_npz(out_dir / "controller.npz", "controller")
@@ -531,6 +587,15 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     enable = int(ctrl["enable_cycle"])
     t = ctrl["time_s"]
     n = len(t)
+    # A drive that missed SYNCs (bus-off, SYNC lost) handled fewer cycles than the master
+    # ran: the metrics cover the cycles both have.
+    n = max(0, min(n, len(drive["time_s"]) - enable + 1))
+    if n < 2:
+        why = (meta.get("stop") or {}).get("message", "no control cycles")
+        raise RunError(f"the controller stopped before the run began: {why}")
+    if n < len(t):
+        ctrl = {k: (v[:n] if k in _PER_CYCLE else v) for k, v in ctrl.items()}
+        t = ctrl["time_s"]
     # Controller sample k is the drive's sample of SYNC enable + k (record index - 1).
     idx = np.arange(n) + enable - 1
     arm_true_deg = np.degrees(drive["theta_a"][idx])
@@ -545,6 +610,9 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     stats = json.loads(str(drive["stats_json"]))
     load = bus_load(ctrl, bus, ts_s)
     late = int(meta.get("late_cycles", 0))
+    if s.faults and s.clock == "lockstep":
+        # Cycles an injected fault cost are the fault's, judged by its reactions.
+        late -= min(late, int(meta.get("lost_cycles", 0)))
     missing = int(stats.get("rpdo_missed", 0))
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
@@ -572,6 +640,8 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         "telemetry": _telemetry_metrics(recording, meta.get("telemetry")),
     }
     _judge_telemetry(metrics["verdict"], metrics["telemetry"], allow_loss)
+    if s.faults or meta.get("stop"):
+        _judge_faults(s, metrics, drive, ctrl, meta, stats, bus_faults or {})
     if load.get("overloaded_cycles"):
         kind = f"CAN FD {bus.bitrate}/{bus.data_bitrate}" if bus.fd else f"CAN {bus.bitrate}"
         need_us = load["max_pct"] * s.ts_us / 100.0
@@ -590,6 +660,51 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     _write_output(out_dir / "run.png", lambda tmp: plot_run(
         tmp, t, arm_meas_deg, ref, ctrl["tau_cmd_nm"], applied, title))
     return metrics
+
+
+#: Reactions that expect the master to stop the run.
+_STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
+                             "master_reports_bus_off"})
+
+
+#: The controller record's per-cycle arrays (cut to the cycles the drive handled).
+_PER_CYCLE = frozenset({"time_s", "ref_deg", "ref_ff_deg", "motor_counts", "arm_counts",
+                        "w_m_rad_s", "tau_cmd_nm", "tau_actual_nm", "statusword", "late"})
+
+
+def _judge_faults(s: Scenario, metrics: dict[str, Any], drive: dict[str, np.ndarray],
+                  ctrl: dict[str, np.ndarray], meta: dict[str, Any], stats: dict[str, Any],
+                  bus_faults: dict[str, int]) -> None:
+    """``fault_reactions``, the master's stop and their verdict (see :func:`collect`)."""
+    from bench.faults.reactions import RunFacts, judge
+    from bench.faults.spec import parse_all
+
+    v = metrics["verdict"]
+    stop = meta.get("stop")
+    exit_code = int(meta.get("exit_code", 0))
+    facts = RunFacts(ts_s=s.ts_us * 1e-6, seed=s.seed, node_id=s.node_id, drive=drive,
+                     ctrl=ctrl, meta={**meta, "clock": s.clock,
+                                      "dead_time_s": s.dead_time_us * 1e-6},
+                     drive_stats=stats, bus_faults=bus_faults, controller_exit=exit_code)
+    reactions = judge(parse_all(s.faults), facts, metrics)
+    metrics["fault_reactions"] = reactions
+    metrics["lost_cycles"] = int(meta.get("lost_cycles", 0))
+    metrics["controller_stop"] = stop
+    metrics["bus_faults"] = bus_faults
+    failed = [r for r in reactions if not r["passed"]]
+    if failed:
+        v["reasons"].append("fault_reaction")
+        v["explanations"]["fault_reaction"] = "expected reaction did not happen: " + "; ".join(
+            f"{r['name']} ({r['fault']}: measured {r['measured']}, limit {r['limit']})"
+            for r in failed)
+    if stop:
+        expected = any(r["passed"] and r["name"] in _STOP_REACTIONS for r in reactions)
+        (v["notes"] if expected else v["reasons"]).append("controller_stopped")
+        v["explanations"]["controller_stopped"] = (
+            f"the master stopped the run at SYNC {stop.get('cycle')}: {stop.get('message')}"
+            + (" (the expected reaction to the fault; the metrics cover the cycles before)"
+               if expected else ""))
+    v["valid"] = not v["reasons"]
 
 
 def _judge_telemetry(v: dict[str, Any], telemetry: dict[str, Any], allow_loss: bool) -> None:
@@ -645,17 +760,58 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     refused) has exit code 3.
     """
     run_name = safe_chunk(out_dir.name)
+    bus_faults: dict[str, int] = {}
     with _bus_service(bus):
-        outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
+        try:
+            outcome = execute(s, bus, out_dir, timeout_s, recording, run_name)
+        except ControllerDied as err:
+            return _master_died(s, out_dir, err)
+        if s.faults and bus.interface == "hilbench":
+            from bench.embedded_bus.control import bus_stats
+
+            with contextlib.suppress(HilBenchError):
+                bus_faults = dict(bus_stats(bus.channel).faults)
     metrics = collect(s, bus, out_dir, run_name, outcome,
                       allow_loss=recording is not None and recording.allow_loss,
-                      max_late_fraction=max_late_fraction)
+                      max_late_fraction=max_late_fraction, bus_faults=bus_faults)
     files = {k: str(out_dir / k) for k in ("metrics.json", "run.png")}
     if outcome.path is not None and outcome.path.exists():
         files["recording.mcap"] = str(outcome.path)
-    code = EXIT_FAILED if outcome.error else (
+    failed = any(not r["passed"] for r in metrics.get("fault_reactions", []))
+    code = EXIT_FAILED if outcome.error or failed else (
         EXIT_OK if metrics["verdict"]["valid"] else EXIT_INVALID)
     return RunResult(out_dir, metrics, code, error=outcome.error, files=files)
+
+
+def _master_died(s: Scenario, out_dir: Path, err: ControllerDied) -> RunResult:
+    """The master was killed (fault master-die): judge what is left.
+
+    There is no master record, so no move metrics: the run is not a valid
+    measurement (exit code 3) even when the bench coped; a failed reaction
+    (the drive left no record, or did not stop cleanly) makes it exit 1.
+    """
+    drive_ok = (out_dir / "drive.npz").exists()
+    reactions: list[dict[str, Any]] = [
+        {"name": "master_death_reported", "passed": True, "limit": "controller exit by SIGKILL",
+         "measured": str(err), "reason": "the runner sees the master die and stops the drive",
+         "fault": next(f for f in s.faults if f.startswith("master-die"))},
+        {"name": "drive_stops_cleanly", "passed": drive_ok, "limit": "drive record written",
+         "measured": "drive.npz written" if drive_ok else "no drive record",
+         "reason": "the drive exits 0 on SIGTERM with its record: no orphan, nothing lost",
+         "fault": next(f for f in s.faults if f.startswith("master-die"))},
+    ]
+    failed = [r for r in reactions if not r["passed"]]
+    v: dict[str, Any] = {"valid": False, "reasons": ["controller_died"], "notes": [],
+                         "explanations": {"controller_died": str(err)}}
+    if failed:
+        v["reasons"].append("fault_reaction")
+        v["explanations"]["fault_reaction"] = "expected reaction did not happen: " + ", ".join(
+            r["name"] for r in failed)
+    metrics = {"scenario": asdict(s), "verdict": v, "fault_reactions": reactions}
+    text = json.dumps(metrics, indent=2)
+    _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
+    return RunResult(out_dir, metrics, EXIT_FAILED if failed else EXIT_INVALID,
+                     files={"metrics.json": str(out_dir / "metrics.json")})
 
 
 @contextlib.contextmanager
@@ -685,6 +841,12 @@ def _bus_service(bus: BusConfig) -> Iterator[None]:
 
 def summary(metrics: dict[str, Any]) -> str:
     """A few lines for the terminal."""
+    if "settling_time_s" not in metrics:  # no master record (master-die)
+        v = metrics["verdict"]
+        return "\n".join(["verdict: NOT VALID: " + "; ".join(
+            v["explanations"][c] for c in v["reasons"])] + [
+            f"fault {r['fault']}: {r['name']} {'ok' if r['passed'] else 'FAILED'} "
+            f"({r['measured']})" for r in metrics.get("fault_reactions", [])])
     st = metrics["settling_time_s"]
     load = metrics.get("bus_load", {})
     over = metrics["overshoot_deg"]
@@ -721,6 +883,10 @@ def summary(metrics: dict[str, Any]) -> str:
         lines.append(f"SYNC period off Ts by {sync['p50_us']:.0f} us p50, "
                      f"{sync['p99_us']:.0f} us p99, {sync['max_us']:.0f} us max "
                      f"(at the drive, {sync['count']} periods)")
+    for r in metrics.get("fault_reactions", []):
+        lines.append(f"fault {r['fault']}: {r['name']} "
+                     f"{'ok' if r['passed'] else 'FAILED'} (measured {r['measured']}, "
+                     f"limit {r['limit']})")
     lines += metrics.get("warnings", [])
     return "\n".join(lines)
 

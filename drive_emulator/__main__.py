@@ -9,6 +9,7 @@ from pathlib import Path
 
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
+from bench.faults.spec import parse_all
 from bench.telemetry.config import (
     add_publish_arguments,
     publish_options_from_args,
@@ -18,6 +19,7 @@ from bench.telemetry.publisher import Publisher
 from bench.telemetry.sources import drive_config
 from drive_emulator.actuator import DEFAULT_DEAD_TIME_S
 from drive_emulator.axis import PEAK_TORQUE_NM, Axis, AxisConfig
+from drive_emulator.faults import DriveFaults
 from drive_emulator.node import DriveNode, NodeClock
 from drive_emulator.plant import Load, arm_params
 from drive_emulator.runner import serve
@@ -60,6 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
     p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a drive-side fault (repeatable; grammar: docs/faults.md); "
+                   "bus and master faults are ignored here")
+    p.add_argument("--seed", type=integer(ge=0), default=0,
+                   help="seed of the faults that give none (default: %(default)s)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz) on exit")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -78,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         axis = Axis(params, AxisConfig(
             ts_s=args.ts_us * 1e-6, substeps=args.substeps, dead_time_s=args.dead_time_us * 1e-6,
             max_torque_nm=args.max_torque_nm))
+        faults = DriveFaults(parse_all(args.fault), args.ts_us * 1e-6, args.seed)
         od = od_module.load_file(args.eds, args.node) if args.eds else None
         publish = publish_options_from_args(args)
         node = DriveNode(args.node, axis, heartbeat_ms=args.heartbeat_ms,
@@ -103,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry)
+    return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
+                 faults=faults if faults.faults else None)
 
 
 if __name__ == "__main__":

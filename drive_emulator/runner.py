@@ -17,6 +17,7 @@ import can
 import numpy as np
 
 from bench.atomic import write_whole
+from drive_emulator.faults import DriveFaults
 from drive_emulator.node import DriveNode, NodeClock
 from protocols import cob
 from protocols.cia402 import State
@@ -44,6 +45,7 @@ def serve(
     stop: threading.Event | None = None,
     fd: bool = False,
     telemetry: Publisher | None = None,
+    faults: DriveFaults | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
@@ -60,6 +62,9 @@ def serve(
     With a realtime node the loop also gives the node the wall clock
     (``time.monotonic``) and polls its timers (heartbeat, SDO timeout, event
     timers) in time; a lockstep node never sees the wall clock.
+
+    ``faults`` (:class:`drive_emulator.faults.DriveFaults`) act before each SYNC
+    the node handles; their frames go out first.
     """
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
@@ -87,6 +92,11 @@ def serve(
     sync_arrivals: list[float] = []
     timeout, nap = 0.5, 0.0
     try:
+        if faults is not None and faults.boot_delay_s():
+            wake = clock() + faults.boot_delay_s()
+            while clock() < wake and (parent_pid is None or os.getppid() == parent_pid):
+                time.sleep(min(0.05, max(0.0, wake - clock())))
+            now = clock() if realtime else None
         for cob_id, data in node.boot(now):
             send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
         while True:
@@ -113,6 +123,9 @@ def serve(
                 continue
             if msg.arbitration_id == cob.SYNC_ID and node.drive.state == State.OPERATION_ENABLED:
                 sync_arrivals.append(clock())
+            if faults is not None and msg.arbitration_id == cob.SYNC_ID:
+                for cob_id, data in faults.before_sync(node):
+                    send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
                                    clock() if realtime else None)
             if len(frames) > 1 and send_batch is not None:

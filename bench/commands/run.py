@@ -61,6 +61,12 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="motor Coulomb friction in Nm (default: %(default)s)")
     p.add_argument("--seed", type=integer(ge=0), default=0,
                    help="seed for randomness (recorded)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable): KIND[:KEY=VALUE,...], e.g. "
+                   "drop:cob=0x181,at=0.5,for=0.002; windows at/for/every (simulated s), "
+                   "p, seed; its expected reactions go into metrics.json "
+                   "'fault_reactions', and one that does not happen fails the run (exit "
+                   "1). Kinds: docs/faults.md")
     p.add_argument("--out", type=Path,
                    help="output directory (default: runs/<time>-<law>-<load>kg)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of a summary")
@@ -110,6 +116,17 @@ def _bus(args: argparse.Namespace) -> BusConfig:
     return bus
 
 
+def _check_fault_bus(scenario: Scenario, bus: BusConfig) -> None:
+    """Bus faults need the embedded bus (SocketCAN cannot drop another node's frames)."""
+    from bench.faults.bus_side import has_bus_faults
+    from bench.faults.spec import parse_all
+
+    if bus.interface != "hilbench" and has_bus_faults(parse_all(scenario.faults)):
+        raise ConfigError(f"bus faults need the embedded bus (--interface hilbench); "
+                          f"{bus.interface} cannot drop, delay or corrupt frames "
+                          f"(docs/faults.md, 'SocketCAN')")
+
+
 def _run(args: argparse.Namespace) -> int:
     name = args.controller.stem if args.controller else args.law
     try:
@@ -119,10 +136,12 @@ def _run(args: argparse.Namespace) -> int:
             move_start_s=args.move_start, move_time_s=args.move_time,
             dead_time_us=args.dead_time_us,
             coulomb_nm=args.coulomb_nm, clock=args.clock, seed=args.seed,
+            faults=tuple(args.fault),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err
     bus = _bus(args)
+    _check_fault_bus(scenario, bus)
     plan = recording_plan_from_args(args)
     if plan.net.zenoh_config is not None:
         existing_file(plan.net.zenoh_config, "Zenoh configuration")

@@ -31,6 +31,8 @@ from bench.controller.master import (
 )
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
+from bench.faults.master_side import master_hook
+from bench.faults.spec import parse_all
 from bench.reference import SCurve
 from bench.telemetry.config import (
     add_publish_arguments,
@@ -67,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
     p.add_argument("--boot-timeout", type=number(gt=0, unit=" s"), default=20.0,
                    help="seconds to wait for the drive's boot-up (default: %(default)s)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a master-side fault (stall, master-die; repeatable; grammar: "
+                   "docs/faults.md); bus and drive faults are ignored here")
+    p.add_argument("--seed", type=integer(ge=0), default=0,
+                   help="seed of the faults that give none (default: %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -162,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             law = CascadeLaw(spec, cfg.max_torque_nm)
         ref = SCurve(args.amplitude_deg, args.move_start, args.move_time)
         process_data = load_process_data(cfg.node_id, cfg.eds_path)
+        fault_hook = master_hook(parse_all(args.fault), ts_s, args.seed)
         publish = publish_options_from_args(args)
         bus = bus_config.open()
         try:
@@ -199,15 +207,19 @@ def main(argv: list[str] | None = None) -> int:
             tap.on_cycle(cycle)
 
     master.on_cycle = on_cycle
+    master.fault_hook = fault_hook
     code = 0
+    stop: dict[str, object] | None = None
     try:
         master.run(args.duration)
     except DriveError as err:
         print(f"error: {err}", file=sys.stderr)
         code = 1
+        stop = {"reason": type(err).__name__, "cycle": master._cycle, "message": str(err)}
     except (BusError, can.CanError, OSError) as err:
         print(f"error: bus failed: {err}", file=sys.stderr)
         code = 4
+        stop = {"reason": type(err).__name__, "cycle": master._cycle, "message": str(err)}
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         code = 130
@@ -218,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
             meta = {"controller": spec.to_dict(), "law": args.law if not args.controller
                     else str(args.controller), "late_cycles": master.late_cycles,
                     "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
+                    "lost_cycles": master.lost_cycles,
+                    "first_lost_cycle": master.first_lost_cycle,
+                    "rebooted_cycle": master.rebooted_cycle, "stop": stop,
                     "reference": {"kind": "quintic S-curve", "amplitude_deg": ref.amplitude_deg,
                                   "start_s": ref.start_s, "duration_s": ref.duration_s},
                     "exit_code": code, "loop_timing": timer.summary(),

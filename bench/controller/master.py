@@ -49,6 +49,7 @@ import can
 import numpy as np
 import scipy.signal
 
+from bench.config import timing_slack
 from bench.controller.laws import Law
 from drive_emulator.axis import nm_to_per_mille, per_mille_to_nm
 from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, wrap_int32
@@ -86,7 +87,11 @@ class MasterConfig:
     max_torque_nm : command limit (Nm)
     clock : lockstep or real time
     boot_timeout_s : wall time to wait for the drive's boot-up
-    frame_timeout_s : wall time to wait for a cycle's TPDOs in lockstep
+    frame_timeout_s : longest wall time to wait for a cycle's TPDOs in lockstep
+    loss_timeout_s : lockstep: wall time after which a cycle's missing TPDOs are
+        lost (counted, command held, next SYNC); see :func:`lost_cycle`
+    max_lost_cycles : consecutive cycles without their TPDOs after which the
+        master stops the run safely (:class:`TpdoLossError`)
     enable_timeout_cycles : statusword updates (TPDO2 periods) the CiA 402 enable
         sequence may take
     fd : send CAN FD frames with bit rate switch
@@ -106,6 +111,8 @@ class MasterConfig:
     enable_timeout_cycles: int = 100
     fd: bool = False
     eds_path: str | None = None
+    loss_timeout_s: float = 0.25
+    max_lost_cycles: int = 20
 
 
 @dataclass
@@ -262,6 +269,16 @@ class Master:
         self._torque_actual = 0
         self._have = 0
         self._fresh = False
+        #: Lockstep cycles whose TPDOs did not come (lost), in all and in a row.
+        self.lost_cycles = 0
+        self.lost_streak = 0
+        #: SYNC of the first lost cycle, or None.
+        self.first_lost_cycle: int | None = None
+        #: SYNC at which the drive's boot-up came during the run, or None.
+        self.rebooted_cycle: int | None = None
+        self._booted = False
+        #: Called once per control cycle with the SYNC number (master-side faults).
+        self.fault_hook: Callable[[int], None] | None = None
 
     # -- bus helpers ---------------------------------------------------
     def _send(self, *frames: tuple[int, bytes, int]) -> None:
@@ -294,13 +311,9 @@ class Master:
             self.statusword, self._torque_actual = self._tpdo2_map.unpack(data)
             self._have |= 2
         elif cid == self._emcy:
-            try:
-                e = emcy.Emergency.decode(data)
-            except FrameDecodeError:
-                return
-            self.record.emergencies.append((self._cycle, e.error_code, e.error_register))
-            if e.error_code != emcy.ERROR_RESET:
-                log.warning("EMCY 0x%04X from node %d", e.error_code, self.cfg.node_id)
+            on_emergency(self, data)
+        elif cid == self._heartbeat and self._booted and data == _BOOT_UP:
+            on_boot_up(self)
 
     # -- NMT ---------------------------------------------------------------
     def boot_node(self) -> None:
@@ -333,32 +346,40 @@ class Master:
                 NmtState.BOOT_UP
             ):
                 break
+        self._booted = True
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
 
     # -- cycles ------------------------------------------------------------
-    def _exchange(self, controlword: int, torque_per_mille: int) -> None:
+    def _exchange(self, controlword: int, torque_per_mille: int) -> bool:
         """One lockstep cycle: RPDO and SYNC, then wait for the TPDOs due at that SYNC.
+
+        Returns False when they did not come within ``loss_timeout_s`` (the
+        cycle is lost: counted, see :func:`lost_cycle`).
 
         Raises
         ------
-        DriveTimeoutError
-            If they do not come within ``frame_timeout_s``.
+        TpdoLossError
+            After ``max_lost_cycles`` lost cycles in a row.
         """
+        if self.lost_cycles:
+            self._drop_stale()  # what comes after its cycle is never used as fresh
         rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
         self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
         self._have = 0
         due = self.process_data.due(self._cycle)
         bus = self.bus
-        limit = time.monotonic() + self.cfg.frame_timeout_s
-        while self._have & due != due:
-            msg = bus.recv(timeout=self.cfg.frame_timeout_s)
-            if msg is None or time.monotonic() > limit:
-                raise DriveTimeoutError(
-                    f"node {self.cfg.node_id}: no TPDOs for SYNC {self._cycle} within "
-                    f"{self.cfg.frame_timeout_s:g} s (drive stopped or died?)"
-                )
+        wait_s = min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * timing_slack())
+        limit = time.monotonic() + wait_s
+        while self._have & due != due and self.rebooted_cycle is None:
+            left = limit - time.monotonic()
+            msg = bus.recv(timeout=left) if left > 0 else None
+            if msg is None:
+                lost_cycle(self, due)
+                return False
             self._dispatch(msg)
+        self.lost_streak = 0
+        return self.rebooted_cycle is None
 
     def _drop_stale(self) -> None:
         """Empty the receive queue before a SYNC: its TPDOs missed their cycle."""
@@ -413,6 +434,13 @@ class Master:
         DriveTimeoutError
             If the drive stops answering.
         """
+        try:
+            return self._run(duration_s)
+        except DriveError:
+            stop_safely(self)
+            raise
+
+    def _run(self, duration_s: float) -> ControllerRecord:
         cfg, rec = self.cfg, self.record
         self.boot_node()
         realtime = cfg.clock == Clock.REALTIME
@@ -424,6 +452,8 @@ class Master:
             # each step depends on the statusword the previous one produced, so
             # the controlword only moves on when a new statusword came.
             self._exchange(controlword, 0)
+            if self.rebooted_cycle is not None:
+                check_cycle(self)
             if not self._have & 2:
                 continue
             state = cia402.state_from_statusword(self.statusword)
@@ -480,18 +510,15 @@ class Master:
                 on_time = self._exchange_realtime(
                     controlword, None if held else torque, t0 + tick * cfg.ts_s)
             else:
-                self._exchange(controlword, torque)
-                on_time = True
+                on_time = self._exchange(controlword, torque)
             rec.late.append(0 if on_time else 1)
             if not on_time:
                 self.late_cycles += 1
             if self.on_cycle is not None:
                 self.on_cycle(self._cycle)
-            if self.statusword & cia402.SW_FAULT:
-                raise DriveError(
-                    f"node {cfg.node_id} in FAULT at cycle {self._cycle} "
-                    f"(statusword 0x{self.statusword:04X}, EMCY {rec.emergencies[-1:]})"
-                )
+            if self.fault_hook is not None:
+                self.fault_hook(self._cycle)
+            check_cycle(self)
         rec.loop_wall_s = time.perf_counter() - loop_start
         # Leave the drive safe: disable operation, and stop the node.
         if realtime:
@@ -595,3 +622,104 @@ def _enable_step(state: State, previous: int) -> int:
     if state in (State.SWITCHED_ON, State.OPERATION_ENABLED):
         return cia402.CONTROLWORD_ENABLE_OPERATION
     return cia402.CONTROLWORD_SHUTDOWN
+
+
+# -- fault handling -----------------------------------------------------------
+#
+# What the master does when the drive or the bus misbehaves, as a careful
+# integrator's master would (docs/faults.md, "The built-in master"):
+#
+# - lost TPDOs (lockstep: none within ``loss_timeout_s``; real time: late):
+#   the cycle is counted, the law is not stepped, the last command is held;
+#   after ``max_lost_cycles`` in a row the master stops safely
+#   (:class:`TpdoLossError`). TPDOs that arrive after their cycle are dropped
+#   before the next SYNC (``stale_frames``), never used as fresh.
+# - EMCY: logged with its code; FAULT in the statusword stops the run with a
+#   message naming the last EMCY (:class:`DriveFaultError`).
+# - the drive's boot-up during the run (it rebooted: its mapping and
+#   parameters are back to their defaults): policy "stop" - the master stops
+#   safely (:class:`DriveRebootedError`) rather than drive a re-initialised
+#   node with a law whose state belongs to the old one.
+# - bus-off: the bus raises on send; the process reports it and exits 4.
+#
+# Stopping safely: controlword SHUTDOWN with zero torque, then NMT STOP, as far
+# as the bus still takes frames.
+
+_BOOT_UP = nmt.encode_heartbeat(NmtState.BOOT_UP)
+
+
+class TpdoLossError(DriveTimeoutError):
+    """Too many cycles in a row without the drive's TPDOs."""
+
+
+class DriveRebootedError(DriveError):
+    """The drive booted again during the run."""
+
+
+class DriveFaultError(DriveError):
+    """The drive reports FAULT."""
+
+
+def lost_cycle(master: Master, due: int) -> None:
+    """Count a lockstep cycle whose TPDOs (``due`` bits) did not come; stop after the limit."""
+    master.lost_cycles += 1
+    master.lost_streak += 1
+    if master.first_lost_cycle is None:
+        master.first_lost_cycle = master._cycle
+        log.warning("node %d: TPDOs of SYNC %d lost; holding the command",
+                    master.cfg.node_id, master._cycle)
+    if due & 1:
+        master._fresh = False
+    if master.lost_streak >= master.cfg.max_lost_cycles:
+        raise TpdoLossError(
+            f"node {master.cfg.node_id}: no TPDOs for {master.lost_streak} cycles in a row "
+            f"(SYNC {master._cycle - master.lost_streak + 1}-{master._cycle}; limit "
+            f"{master.cfg.max_lost_cycles}): stopped the run safely")
+
+
+def on_emergency(master: Master, data: bytes) -> None:
+    """Record an EMCY frame and log it by code."""
+    try:
+        e = emcy.Emergency.decode(data)
+    except FrameDecodeError:
+        return
+    master.record.emergencies.append((master._cycle, e.error_code, e.error_register))
+    if e.error_code != emcy.ERROR_RESET:
+        log.warning("EMCY 0x%04X (error register 0x%02X) from node %d at SYNC %d",
+                    e.error_code, e.error_register, master.cfg.node_id, master._cycle)
+
+
+def on_boot_up(master: Master) -> None:
+    """The drive sent its boot-up after the master started it: it rebooted."""
+    if master.rebooted_cycle is None:
+        master.rebooted_cycle = master._cycle
+        log.warning("node %d sent its boot-up at SYNC %d: it rebooted", master.cfg.node_id,
+                    master._cycle)
+
+
+def check_cycle(master: Master) -> None:
+    """After a cycle: stop on a reboot or a FAULT, with a message that says why."""
+    nid = master.cfg.node_id
+    if master.rebooted_cycle is not None:
+        raise DriveRebootedError(
+            f"node {nid} rebooted (boot-up at SYNC {master.rebooted_cycle}; its mapping and "
+            f"parameters are back to their defaults): stopped the run (policy: stop)")
+    if master.statusword & cia402.SW_FAULT:
+        last = [e for e in master.record.emergencies if e[1] != emcy.ERROR_RESET][-1:]
+        why = (f"EMCY 0x{last[0][1]:04X} at SYNC {last[0][0]}" if last else "no EMCY seen")
+        raise DriveFaultError(
+            f"node {nid} in FAULT at cycle {master._cycle} (statusword "
+            f"0x{master.statusword:04X}, {why}): stopped the run")
+
+
+def stop_safely(master: Master) -> None:
+    """Zero torque, SHUTDOWN and NMT STOP, as far as the bus still takes frames."""
+    nid = master.cfg.node_id
+    rpdo = master._rpdo1_map.pack(cia402.CONTROLWORD_SHUTDOWN, 0)
+    try:
+        master._send((master._rpdo1, rpdo, master._cycle),
+                     (cob.SYNC_ID, b"", master._cycle + 1))
+        master._cycle += 1
+        master._send((cob.NMT_ID, nmt.encode_command(NmtCommand.STOP, nid), master._cycle))
+    except (can.CanError, OSError) as err:
+        log.warning("could not stop node %d safely: %s", nid, err)

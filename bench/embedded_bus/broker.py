@@ -278,7 +278,7 @@ class BrokerConfig:
         argv += ["--stuffing", self.stuffing, "--sync-id", hex(self.sync_id)]
         argv += ["--max-queue-bytes", str(self.max_queue_bytes)]
         argv += ["--max-cycles", str(self.max_cycles)]
-        if self.faults.rules or self.faults.seed:
+        if self.faults.rules or self.faults.seed or self.faults.events:
             argv += ["--faults-json", json.dumps(self.faults.to_dict())]
         return argv
 
@@ -1068,9 +1068,14 @@ class Broker:
     def _put_on_bus(self, frames: list[bytes]) -> None:
         """Apply faults to frames in bus order, then deliver and count them."""
         sent: list[bytes] = []
-        rules = self._rules
+        rules = self._rules or self._any_rules
         held = self._delayed
+        sync_id = self.config.sync_id
         for rec in frames:
+            if (self._events or rules) and _CID.unpack_from(rec, 8)[0] == sync_id:
+                self._fault_sync += 1
+                if self._events:
+                    sent.extend(self._fault_events())
             fate = self._fate(rec) if rules else None
             if fate is None:
                 sent.append(rec)
@@ -1095,7 +1100,7 @@ class Broker:
             self._tx_count += 1
             while held and held[0][0] <= self._tx_count:
                 sent.append(heapq.heappop(held)[2])
-        self._simple = not self._rules and not self._delayed
+        self._simple = not self._rules and not self._delayed and not self._events
         if not sent:
             return
         everything = b"".join(sent)
@@ -1117,12 +1122,40 @@ class Broker:
     def _fate(self, rec: bytes) -> FaultRule | None:
         (cid,) = _CID.unpack_from(rec, 8)
         rules = self._rules.get(cid)
+        if self._any_rules and not cid & (fr.ID_ERROR | fr.ID_EXTENDED):
+            rules = [*(rules or ()), *self._any_rules]
         if not rules:
             return None
+        sync = self._fault_sync
         for rule in rules:
-            if rule.probability >= 1.0 or self._rng.random() < rule.probability:
+            if rule.active(sync) and (
+                rule.probability >= 1.0 or self._rng.random() < rule.probability
+            ):
                 return rule
         return None
+
+    def _fault_events(self) -> list[bytes]:
+        """Bus-off changes and babble frames due at the SYNC just counted."""
+        sync = self._fault_sync
+        out: list[bytes] = []
+        for event in self._events:
+            active = event.active(sync)
+            if event.op == "bus_off":
+                try:
+                    conn = self._find_client(event.node)
+                except KeyError:
+                    continue
+                if active != conn.bus_off:
+                    self._set_bus_off(conn, active)
+                    if active:
+                        self._faults_hit["bus_off_events"] = (
+                            self._faults_hit.get("bus_off_events", 0) + 1)
+            elif active:
+                out.extend(fr.RECORD.pack(time.time(), event.cob_id, 0, len(event.data),
+                                          fr.SOURCE_BROKER, event.data)
+                           for _ in range(event.count))
+                self._faults_hit["babble"] = self._faults_hit.get("babble", 0) + event.count
+        return out
 
     def _corrupt(self, rec: bytes, rule: FaultRule) -> bytes:
         (cid,) = _CID.unpack_from(rec, 8)
@@ -1150,10 +1183,16 @@ class Broker:
         self._faults = faults
         self._rng = random.Random(faults.seed)
         self._rules: dict[int, list[FaultRule]] = {}
+        self._any_rules = [rule for rule in faults.rules if rule.any_id]
         for rule in faults.rules:
+            if rule.any_id:
+                continue
             cid = rule.cob_id | (fr.ID_EXTENDED if rule.extended else 0)
             self._rules.setdefault(cid, []).append(rule)
-        self._simple = not self._rules and not self._delayed
+        self._events = faults.events
+        self._fault_sync = 0
+        self._simple = (not self._rules and not self._any_rules and not self._delayed
+                        and not self._events)
 
     def _find_client(self, node: Any) -> _Conn:
         for conn in self._clients:

@@ -1,0 +1,270 @@
+"""Expected reactions to faults, judged from what the run's processes recorded.
+
+Each fault kind has its reactions (docs/faults.md has the table); each is a
+criterion ``{"name", "passed", "limit", "measured", "reason"}`` in
+``metrics.json["fault_reactions"]``. A reaction that did not happen fails
+the run (exit code 1) and the verdict names it.
+
+Reaction keys of a spec:
+
+``hold_deg``
+    How far (deg) the true arm may stray from the reference while the fault
+    lasts and for ``within`` cycles after (default 0.5; encoder jumps add
+    the jump).
+``within``
+    Cycles the master may take to report a loss, a reboot or an EMCY
+    (default 1: in the cycle it happens or the next).
+
+The master's numbers (lost cycles, stop reason, reboot seen) come from its
+own record; the truth (arm angle, applied torque, drive state) from the
+drive's; the frames a fault hit from the embedded bus.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bench.faults.spec import FaultSpec, Window
+from protocols import cob
+from protocols.cia402 import State
+
+#: What the drive applies at most without derating (Nm, 0x6072 default).
+PEAK_NM = 3.8
+DEFAULT_HOLD_DEG = 0.5
+
+
+@dataclass
+class RunFacts:
+    """What the reactions are judged on.
+
+    Attributes
+    ----------
+    ts_s : cycle time (s)
+    seed : the run's seed
+    node_id : drive node id
+    drive : the drive's record arrays (``time_s``, ``theta_a``, ``tau_applied_nm``,
+        ``state``), one entry per SYNC it handled
+    ctrl : the master's record arrays (``ref_deg``, ``emergencies``, ...)
+    meta : the master's meta (lost cycles, stop, reboot)
+    drive_stats : the drive's counters
+    bus_faults : frames hit per fault action on the embedded bus
+    controller_exit : the controller process's exit code
+    max_lost_cycles : the master's limit of lost cycles in a row
+    """
+
+    ts_s: float
+    seed: int
+    node_id: int
+    drive: dict[str, np.ndarray]
+    ctrl: dict[str, np.ndarray]
+    meta: dict[str, Any]
+    drive_stats: dict[str, Any]
+    bus_faults: dict[str, int]
+    controller_exit: int
+    max_lost_cycles: int = 20
+
+    @property
+    def enable(self) -> int:
+        return int(self.ctrl["enable_cycle"])
+
+    @property
+    def stop(self) -> dict[str, Any]:
+        return self.meta.get("stop") or {}
+
+
+def _crit(name: str, passed: bool, limit: Any, measured: Any, reason: str) -> dict[str, Any]:
+    return {"name": name, "passed": bool(passed), "limit": limit, "measured": measured,
+            "reason": reason}
+
+
+def _window_end(w: Window, cycles: int) -> int:
+    end = w.end()
+    if w.every is not None or end is None:
+        return cycles
+    return min(end, cycles)
+
+
+def _arm_error(f: RunFacts, first: int, last: int) -> float:
+    """Largest |true arm - reference| (deg) over SYNCs first..last (inclusive)."""
+    drive, ref = f.drive, f.ctrl["ref_deg"]
+    worst = 0.0
+    for sync in range(max(first, f.enable), last + 1):
+        j, k = sync - 1, sync - f.enable
+        if not (0 <= j < len(drive["theta_a"]) and 0 <= k < len(ref)):
+            continue
+        worst = max(worst, abs(math.degrees(float(drive["theta_a"][j])) - float(ref[k])))
+    return worst
+
+
+def _max_torque(f: RunFacts, first: int, last: int) -> float:
+    tau = f.drive["tau_applied_nm"]
+    seg = tau[max(0, first - 1): max(0, last)]
+    return float(np.max(np.abs(seg))) if len(seg) else 0.0
+
+
+def _torque(f: RunFacts, spec: FaultSpec, w: Window, cycles: int) -> dict[str, Any]:
+    if spec.kind == "derate":
+        end = _window_end(w, cycles)
+        # The torque in the dead time when the limit dropped was commanded before it.
+        delay = 1 + math.ceil(1e-9 + float(f.meta.get("dead_time_s", f.ts_s)) / f.ts_s)
+        limit = float(spec.params["nm"])
+        measured = _max_torque(f, w.start + delay, end)
+        return _crit("torque_within_limit", measured <= limit + 1e-9, limit, measured,
+                     f"applied torque during the derating (Nm, from SYNC {w.start + delay})")
+    measured = _max_torque(f, 1, cycles)
+    return _crit("torque_within_limit", measured <= PEAK_NM + 1e-9, PEAK_NM, measured,
+                 "largest applied torque of the run (Nm)")
+
+
+def _holds(f: RunFacts, spec: FaultSpec, w: Window, cycles: int,
+           extra_deg: float = 0.0) -> dict[str, Any]:
+    within = int(spec.reaction.get("within", 1))
+    limit = spec.reaction.get("hold_deg", DEFAULT_HOLD_DEG) + extra_deg
+    end = _window_end(w, cycles)
+    measured = _arm_error(f, w.start, min(end + within, cycles))
+    return _crit("arm_holds", measured <= limit, limit, measured,
+                 f"largest |true arm - reference| (deg) from SYNC {w.start} to the fault's "
+                 f"end + {within}")
+
+
+def _completes(f: RunFacts, spec: FaultSpec, end: dict[str, Any]) -> dict[str, Any]:
+    limit = spec.reaction.get("hold_deg", DEFAULT_HOLD_DEG)
+    error = abs(float(end.get("final_error_deg", math.inf)))
+    ok = f.controller_exit == 0 and not end.get("diverged") and error <= limit
+    got = (f"ran to the end, final error {error:.4g} deg" if f.controller_exit == 0
+           else f"controller exit {f.controller_exit}: {f.stop.get('message', '')}")
+    return _crit("move_completes", ok, f"exit 0, not diverged, final |error| <= {limit:g} deg",
+                 got, "after the fault the run goes on to its end and the arm reaches the "
+                 "target")
+
+
+def _no_loss(f: RunFacts) -> dict[str, Any]:
+    lost = int(f.meta.get("lost_cycles", 0))
+    return _crit("no_lost_cycles", lost == 0, 0, lost,
+                 "retransmitted or ignored frames cost the master no cycle")
+
+
+def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int) -> list[dict[str, Any]]:
+    within = int(spec.reaction.get("within", 1))
+    lost = int(f.meta.get("lost_cycles", 0))
+    first = f.meta.get("first_lost_cycle")
+    out = []
+    if hits == 0:
+        out.append(_crit("master_reports_lost", lost == 0, 0, lost,
+                         "no frame was hit, so no cycle may be lost"))
+        return out
+    reported = first is not None and w.start <= first
+    delay = None if first is None else int(first) - w.start
+    late = w.p >= 1.0 and delay is not None and delay > within
+    out.append(_crit("master_reports_lost", reported and not late and lost >= 1,
+                     f"first lost at SYNC {w.start}..{w.start + within}" if w.p >= 1.0
+                     else f"first lost at or after SYNC {w.start}",
+                     {"lost_cycles": lost, "first_lost_cycle": first, "frames_hit": hits},
+                     "the master counts the cycles whose TPDOs did not come"))
+    if f.stop.get("reason") == "TpdoLossError" or (
+            w.p >= 1.0 and (w.length is None or w.length >= f.max_lost_cycles)
+            and spec.kind in ("drop", "busoff")):
+        ok = f.stop.get("reason") == "TpdoLossError" and f.controller_exit == 1
+        out.append(_crit("master_stops_safely", ok,
+                         f"stop after {f.max_lost_cycles} lost cycles in a row",
+                         f.stop.get("message", "did not stop"),
+                         "past its limit of lost cycles the master stops the run safely"))
+    return out
+
+
+def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
+          end: dict[str, Any]) -> list[dict[str, Any]]:
+    """The reactions of every fault in ``specs`` (list of criteria); ``end`` holds the
+    run's move metrics (``final_error_deg``, ``diverged``)."""
+    cycles = len(f.drive["time_s"])
+    tpdos = {cob.tpdo_id(1, f.node_id), cob.tpdo_id(2, f.node_id), cob.SYNC_ID}
+    out: list[dict[str, Any]] = []
+    for spec in specs:
+        w = spec.window(f.ts_s, f.seed)
+        kind, params = spec.kind, spec.params
+        here: list[dict[str, Any]] = []
+        if kind in ("drop", "delay", "corrupt", "error"):
+            hits = int(f.bus_faults.get(kind, 0))
+            if kind == "error":
+                here += [_no_loss(f), _completes(f, spec, end)]
+            elif kind == "corrupt":
+                here += [_holds(f, spec, w, cycles), _torque(f, spec, w, cycles)]
+            elif params["cob"] in tpdos:
+                here += _lost(f, spec, w, hits)
+                here.append(_holds(f, spec, w, cycles))
+            elif params["cob"] == cob.rpdo_id(1, f.node_id):
+                missed = int(f.drive_stats.get("rpdo_missed", 0))
+                ok = (missed >= 1) == (hits >= 1) and missed <= hits
+                here.append(_crit("drive_reports_missing_rpdo", ok, {"frames_hit": hits},
+                                  missed, "the drive counts each SYNC without a new RPDO"))
+                here.append(_holds(f, spec, w, cycles))
+            else:
+                here += [_no_loss(f)]
+        elif kind == "burst":
+            here += [_no_loss(f), _completes(f, spec, end)]
+        elif kind == "busoff":
+            if params.get("node", "drive") == "master":
+                ok = f.controller_exit == 4 and "bus" in f.stop.get("message", "").lower()
+                here.append(_crit("master_reports_bus_off", ok, "exit 4, bus failure reported",
+                                  f"exit {f.controller_exit}: {f.stop.get('message', '')}",
+                                  "a master that is bus-off says so and exits non-zero"))
+            else:
+                hits = int(f.bus_faults.get("bus_off_events", 0))
+                here += _lost(f, spec, w, hits)
+        elif kind == "babble":
+            here += [_no_loss(f), _completes(f, spec, end)]
+        elif kind == "stall":
+            missed = int(f.drive_stats.get("rpdo_missed", 0))
+            if f.meta.get("clock", "lockstep") == "lockstep":
+                here.append(_crit("lockstep_unaffected", missed == 0 and
+                                  int(f.meta.get("lost_cycles", 0)) == 0, 0, missed,
+                                  "in lockstep simulated time waits with the master: the "
+                                  "drive misses no RPDO"))
+            else:
+                here.append(_crit("drive_reports_missing_rpdo", missed >= 1, ">= 1", missed,
+                                  "in real time the drive counts the cycles without RPDO"))
+            here.append(_completes(f, spec, end))
+        elif kind == "power-cycle":
+            within = int(spec.reaction.get("within", 1))
+            seen = f.meta.get("rebooted_cycle")
+            ok = (seen is not None and w.start <= seen <= w.start + within
+                  and f.stop.get("reason") == "DriveRebootedError")
+            here.append(_crit("master_detects_reboot", ok,
+                              f"boot-up seen at SYNC {w.start}..{w.start + within}, stop",
+                              {"rebooted_cycle": seen, "stop": f.stop.get("message")},
+                              "the master sees the boot-up and stops (policy: stop)"))
+            states = f.drive["state"][w.start - 1:] if w.start >= 1 else f.drive["state"]
+            enabled = int(np.count_nonzero(states == int(State.OPERATION_ENABLED)))
+            here.append(_crit("drive_disabled_after_reboot", enabled == 0, 0, enabled,
+                              "SYNCs in OPERATION ENABLED after the reboot (defaults: "
+                              "the drive waits for a new enable)"))
+            after = _max_torque(f, w.start + 3, cycles)
+            here.append(_crit("no_torque_after_reboot", after == 0.0, 0.0, after,
+                              "applied torque once the dead time has passed (Nm)"))
+        elif kind == "boot-delay":
+            here.append(_completes(f, spec, end))
+        elif kind == "master-die":
+            continue  # judged by the runner: there is no master record
+        elif kind == "emcy-storm":
+            code = int(params.get("code", 0xFF00))
+            sent = int(f.drive_stats.get(f"emcy_{code:04X}", 0))
+            em = np.asarray(f.ctrl["emergencies"]).reshape(-1, 3)
+            seen = int(np.count_nonzero(em[:, 1] == code)) if len(em) else 0
+            here.append(_crit("master_reports_emcy", 1 <= seen <= sent,
+                              f"1..{sent} (EMCY the drive raised)", seen,
+                              f"EMCY 0x{code:04X} frames the master received and logged"))
+            here.append(_completes(f, spec, end))
+        else:  # encoder-*, derate, dead-time
+            extra = 0.0
+            if kind == "encoder-jump" and params.get("enc", "arm") == "arm":
+                extra = abs(params["counts"]) * 360.0 / 2**20
+            here.append(_holds(f, spec, w, cycles, extra))
+            here.append(_torque(f, spec, w, cycles))
+        for c in here:
+            c["fault"] = spec.text
+        out += here
+    return out

@@ -1,0 +1,254 @@
+"""Fault injection: the spec grammar, the windows on the embedded bus and in the
+drive, and whole runs whose reactions are judged (real processes, real bus)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from bench.embedded_bus import BrokerConfig, BrokerProcess
+from bench.embedded_bus.control import set_faults
+from bench.embedded_bus.faults import FaultConfig, FaultEvent, FaultRule
+from bench.faults.bus_side import fault_config
+from bench.faults.spec import KINDS, parse, parse_all
+from drive_emulator.axis import Axis
+from drive_emulator.faults import DriveFaults
+from drive_emulator.node import DriveNode
+from drive_emulator.plant import Load, arm_params
+from protocols import cob, nmt
+from protocols.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def hilbench(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "bench.cli", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+# -- the grammar -------------------------------------------------------------
+
+
+def test_a_spec_parses_into_kind_keys_and_window() -> None:
+    spec = parse("drop:cob=0x181,at=0.5,for=0.02,p=0.5,seed=7")
+    assert (spec.kind, spec.params, spec.side) == ("drop", {"cob": 0x181}, "bus")
+    w = spec.window(250e-6)
+    assert (w.start, w.length, w.every, w.p, w.seed) == (2000, 80, None, 0.5, 7)
+    assert w.active(2000) and w.active(2079) and not w.active(2080) and not w.active(1999)
+
+
+def test_windows_one_shot_periodic_and_states() -> None:
+    one = parse("encoder-jump:counts=5,at=0.001").window(250e-6)
+    assert (one.start, one.length) == (4, 1)
+    periodic = parse("drop:cob=0x181,at=0.001,for=0.0005,every=0.002").window(250e-6)
+    assert [c for c in range(4, 30) if periodic.active(c)] == [4, 5, 12, 13, 20, 21, 28, 29]
+    state = parse("derate:nm=1,at=0.01").window(250e-6)
+    assert state.length is None and state.active(10**6)
+    # The run's seed is the default; a spec's own wins.
+    assert parse("burst").window(250e-6, run_seed=3).seed == 3
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    ("explode", "unknown kind 'explode'"),
+    ("drop", "drop needs cob="),
+    ("drop:cob=0x900", "bad value of cob"),
+    ("drop:cob=0x181,at=-1", "must not be negative"),
+    ("drop:cob=0x181,p=2", "p=2 outside 0-1"),
+    ("drop:cob=0x181,colour=red", "unknown key 'colour'"),
+    ("drop:cob=0x181,at", "'at' is not KEY=VALUE"),
+    ("drop:cob=0x181,at=1,at=2", "given twice"),
+    ("stall:ms=nan", "bad value of ms"),
+    ("derate:nm=9", "nm must be 0..3.8"),
+    ("busoff:node=broker", "use drive or master"),
+    ("encoder-jump:counts=0", "non-zero"),
+])
+def test_a_bad_spec_is_one_clear_line(text: str, words: str) -> None:
+    with pytest.raises(ConfigError, match=None) as err:
+        parse(text)
+    message = str(err.value)
+    assert words in message and text in message and "\n" not in message
+
+
+def test_every_kind_is_documented() -> None:
+    doc = (ROOT / "docs" / "faults.md").read_text()
+    for kind in KINDS:
+        assert f"`{kind}" in doc, kind
+    scenarios = {p.stem for p in (ROOT / "scenarios" / "faults").glob("*.toml")}
+    assert len(scenarios) >= 8
+
+
+def test_a_bad_fault_exits_2_before_anything_starts(tmp_path: Path) -> None:
+    out = tmp_path / "never"
+    proc = hilbench("run", "--out", str(out), "--fault", "drop:cob=0x181,for=0")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    lines = (proc.stdout + proc.stderr).strip().splitlines()
+    assert len(lines) == 1 and "for=0 s must be positive" in lines[0]
+    assert not out.exists()
+
+
+# -- the drive's hooks, in process -------------------------------------------
+
+
+def _node() -> DriveNode:
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=True)
+    node.boot()
+    return node
+
+
+def _syncs(node: DriveNode, faults: DriveFaults, n: int) -> list[list[tuple[int, bytes]]]:
+    out = []
+    for _ in range(n):
+        frames = faults.before_sync(node)
+        out.append(frames + node.on_frame(cob.SYNC_ID, b""))
+    return out
+
+
+def test_drive_faults_are_deterministic_per_seed() -> None:
+    specs = parse_all(["encoder-noise:counts=40,at=0.0005,for=0.002,p=0.5"])
+
+    def readings(seed: int) -> list[int]:
+        node = _node()
+        faults = DriveFaults(specs, 250e-6, seed)
+        _syncs(node, faults, 12)
+        assert node.record is not None
+        return list(node.record.arm_counts)
+    first, again, other = readings(1), readings(1), readings(2)
+    assert first == again and first != other
+    # SYNC 2 (0.5 ms) to SYNC 9: record entries 1 to 8; the arm is at rest at count 0.
+    assert first[0] == 0 and any(first[1:9]) and first[9:] == [0, 0, 0]
+    assert all(abs(c) <= 40 for c in first)
+
+
+def test_a_power_cycle_boots_the_drive_again_with_defaults() -> None:
+    node = _node()
+    node.od.set(0x1017, 0, 250)  # a parameter changed at run time
+    faults = DriveFaults(parse_all(["power-cycle:at=0.001"]), 250e-6)
+    frames = _syncs(node, faults, 5)
+    boot = (cob.heartbeat_id(1), nmt.encode_heartbeat(nmt.NmtState.BOOT_UP))
+    assert [i for i, f in enumerate(frames) if boot in f] == [3]  # SYNC 4 = 1 ms
+    assert node.od.get(0x1017) == 100 and node.stats["fault_power-cycle"] == 1
+
+
+def test_emcy_storm_and_derate_act_in_their_window() -> None:
+    node = _node()
+    faults = DriveFaults(parse_all(["emcy-storm:code=0xFF01,per=3,at=0.0005,for=0.0005",
+                                    "derate:nm=0.5,at=0.00025,for=0.00025"]), 250e-6)
+    limits = []
+    emcys = []
+    for _ in range(4):
+        frames = _syncs(node, faults, 1)[0]
+        limits.append(node.axis.max_torque_nm)
+        emcys.append(sum(1 for c, d in frames if c == cob.emcy_id(1) and d[:2] == b"\x01\xff"))
+    assert emcys == [0, 3, 3, 0]
+    assert limits == [0.5, 3.8, 3.8, 3.8]
+
+
+# -- the bus: windows counted in SYNCs, on a real broker ---------------------
+
+
+def test_broker_rules_act_only_in_their_sync_window(tmp_path: Path) -> None:
+    config = BrokerConfig(channel=f"flt{id(tmp_path) % 100000}", runtime_dir=str(tmp_path))
+    with BrokerProcess(config) as broker:
+        kw = {"interface": "hilbench", "channel": config.channel, "runtime_dir": str(tmp_path)}
+        with can.Bus(**kw) as tx, can.Bus(**kw) as rx:
+            set_faults(config.channel, FaultConfig(
+                (FaultRule(0x181, "drop", start_sync=3, length_syncs=2, every_syncs=5),),
+                events=(FaultEvent("babble", cob_id=0x001, count=2, start_sync=8,
+                                   length_syncs=1),)), str(tmp_path))
+            for _ in range(10):
+                tx.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+                tx.send(can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False))
+            got: list[int] = []
+            deadline = time.monotonic() + 10
+            while len(got) < 10 + 6 + 2 and time.monotonic() < deadline:
+                msg = rx.recv(timeout=1.0)
+                if msg is not None:
+                    got.append(msg.arbitration_id)
+        stats = broker.stats()
+    # Cycles 3, 4 and 8, 9 lose their 0x181; cycle 8 starts with two babble frames.
+    cycles: list[list[int]] = []
+    for cid in got:
+        if cid == 0x080 or not cycles:
+            cycles.append([])
+        cycles[-1].append(cid)
+    assert [0x181 in c for c in cycles] == [True, True, False, False, True, True, True,
+                                            False, False, True]
+    assert cycles[6][-2:] == [0x001, 0x001]
+    assert stats.faults["drop"] == 4 and stats.faults["babble"] == 2
+
+
+def test_bus_faults_compile_to_rules_and_events() -> None:
+    specs = parse_all(["drop:cob=0x181,at=0.001,for=0.0005,seed=9", "burst:at=0.002",
+                       "busoff:node=master,at=0.003,for=0.001", "babble:rate=4"])
+    cfg = fault_config(specs, 250e-6, 0, {"drive": 11, "master": 22})
+    assert cfg.seed == 9
+    assert [(r.action, r.any_id, r.start_sync, r.length_syncs) for r in cfg.rules] == [
+        ("drop", False, 4, 2), ("error", True, 8, 1)]
+    assert [(e.op, e.node, e.start_sync, e.length_syncs, e.count) for e in cfg.events] == [
+        ("bus_off", 22, 12, 4, 1), ("babble", None, 0, None, 4)]
+    assert FaultConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+# -- whole runs --------------------------------------------------------------
+
+
+def _run(out: Path, *faults: str, duration: str = "0.25") -> tuple[int, dict]:
+    args = [a for f in faults for a in ("--fault", f)]
+    proc = hilbench("run", "--out", str(out), "--duration", duration, "--no-telemetry", *args)
+    assert "Traceback" not in proc.stdout + proc.stderr
+    return proc.returncode, json.loads((out / "metrics.json").read_text())
+
+
+def _reactions(metrics: dict) -> dict[str, dict]:
+    return {f"{r['fault'].split(':')[0]}/{r['name']}": r for r in metrics["fault_reactions"]}
+
+
+@pytest.mark.slow
+def test_faults_the_master_rides_through_and_a_reaction_that_fails(tmp_path: Path) -> None:
+    code, m = _run(tmp_path / "a",
+                   "drop:cob=0x181,at=0.15,for=0.002",
+                   "error:cob=0x201,at=0.16,for=0.001",
+                   "emcy-storm:code=0xFF01,at=0.17,for=0.001",
+                   "derate:nm=0.6,at=0.18,for=0.01",
+                   "encoder-jump:counts=300,at=0.2,hold_deg=0.0001")
+    r = _reactions(m)
+    lost = r["drop/master_reports_lost"]
+    assert lost["passed"] and lost["measured"]["lost_cycles"] == 8
+    assert lost["measured"]["first_lost_cycle"] == 600
+    assert r["emcy-storm/master_reports_emcy"]["measured"] == 4
+    assert r["derate/torque_within_limit"]["measured"] <= 0.6
+    assert all(v["passed"] for k, v in r.items() if not k.startswith("encoder-jump/arm"))
+    # The deliberately tight limit fails, the run exits 1 and the verdict names it.
+    assert not r["encoder-jump/arm_holds"]["passed"]
+    assert code == 1 and "fault_reaction" in m["verdict"]["reasons"]
+    assert "arm_holds (encoder-jump" in m["verdict"]["explanations"]["fault_reaction"]
+
+
+@pytest.mark.slow
+def test_a_rebooting_drive_and_a_bus_off_master_stop_the_run_safely(tmp_path: Path) -> None:
+    code, m = _run(tmp_path / "pc", "power-cycle:at=0.1")
+    r = _reactions(m)
+    assert code == 0, m["verdict"]
+    assert r["power-cycle/master_detects_reboot"]["measured"]["rebooted_cycle"] == 400
+    assert r["power-cycle/no_torque_after_reboot"]["passed"]
+    assert m["verdict"]["notes"][-1] == "controller_stopped"
+    code, m = _run(tmp_path / "bo", "busoff:node=master,at=0.1")
+    assert code == 0 and _reactions(m)["busoff/master_reports_bus_off"]["passed"]
+
+
+@pytest.mark.slow
+def test_a_killed_master_leaves_no_process_and_says_so(tmp_path: Path) -> None:
+    proc = hilbench("run", "--out", str(tmp_path / "die"), "--duration", "0.25",
+                    "--no-telemetry", "--fault", "master-die:at=0.1")
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    m = json.loads((tmp_path / "die" / "metrics.json").read_text())
+    assert m["verdict"]["reasons"] == ["controller_died"]
+    assert all(r["passed"] for r in m["fault_reactions"])
+    left = subprocess.run(["pgrep", "-f", str(tmp_path / "die")], capture_output=True)
+    assert left.stdout == b""
