@@ -307,6 +307,8 @@ class Master:
             self._motor, self._arm = self._tpdo1_map.unpack(data)
             self._have |= 1
             self._fresh = True
+            # Boot-ups before the first TPDO answer the master's own resets.
+            self._booted = True
         elif cid == self._tpdo2:
             self.statusword, self._torque_actual = self._tpdo2_map.unpack(data)
             self._have |= 2
@@ -346,7 +348,6 @@ class Master:
                 NmtState.BOOT_UP
             ):
                 break
-        self._booted = True
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
 
     # -- cycles ------------------------------------------------------------
