@@ -32,7 +32,7 @@ import subprocess
 import sys
 import time
 import tomllib
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -202,7 +202,14 @@ def main(argv: list[str] | None = None) -> int:
         futures = [pool.submit(one, args.out, name, faults, duration, i, args.timeout,
                                not args.no_telemetry)
                    for i, (name, faults, duration) in enumerate(jobs)]
-        outcomes = [f.result() for f in tqdm(futures, desc="fault runs", unit="run")]
+        outcomes = []
+        with (args.out / "outcomes.jsonl").open("w") as log:
+            for f in tqdm(as_completed(futures), total=len(futures), desc="fault runs",
+                          unit="run"):
+                outcomes.append(f.result())
+                log.write(json.dumps(outcomes[-1].__dict__) + "\n")
+                log.flush()
+        outcomes.sort(key=lambda o: o.name)
     wall = time.monotonic() - t0
     hung = sum(o.hung for o in outcomes)
     orphans = sum(bool(o.orphans) for o in outcomes)

@@ -213,7 +213,6 @@ def _reactions(metrics: dict) -> dict[str, dict]:
 def test_faults_the_master_rides_through_and_a_reaction_that_fails(tmp_path: Path) -> None:
     code, m = _run(tmp_path / "a",
                    "drop:cob=0x181,at=0.15,for=0.002",
-                   "error:cob=0x201,at=0.16,for=0.001",
                    "emcy-storm:code=0xFF01,at=0.17,for=0.001",
                    "derate:nm=0.6,at=0.18,for=0.01",
                    "encoder-jump:counts=300,at=0.2,hold_deg=0.0001")

@@ -27,7 +27,8 @@ EXIT_INTERRUPTED = 130
 
 EXIT_CODES_HELP = (
     "Exit codes: 0 the run completed and its result is valid; 1 a process failed (the "
-    "message names it and says why); 2 bad arguments (nothing was started); 3 the run "
+    "message names it and says why) or an expected fault reaction did not happen "
+    "(metrics.json 'fault_reactions'); 2 bad arguments (nothing was started); 3 the run "
     "completed but its result is not valid (diverged, the torque saturated for most of "
     "the run, too many late cycles in real time, telemetry lost or refused unless "
     "--allow-loss: see 'verdict' in metrics.json); 130 "
