@@ -251,3 +251,76 @@ def test_a_killed_master_leaves_no_process_and_says_so(tmp_path: Path) -> None:
     assert all(r["passed"] for r in m["fault_reactions"])
     left = subprocess.run(["pgrep", "-f", str(tmp_path / "die")], capture_output=True)
     assert left.stdout == b""
+
+
+# -- the master against a node served in this process ------------------------
+
+
+class _Still:
+    r_arm = 0.0
+
+    def update(self, t_s: float, r: float, n_theta_a: float, w_m: float,
+               n_acc_a: float = 0.0) -> float:
+        return 0.0
+
+
+def _master_run(tmp_path: Path, faults: FaultConfig, duration_s: float,
+                node: DriveNode | None = None, drive_faults: DriveFaults | None = None):
+    import threading
+
+    from bench.controller.master import Master, MasterConfig
+    from drive_emulator.runner import serve
+
+    channel = f"fm{id(tmp_path) % 100000}"
+    config = BrokerConfig(channel=channel, runtime_dir=str(tmp_path))
+    kw = {"interface": "hilbench", "channel": channel, "runtime_dir": str(tmp_path)}
+    node = node or DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False)
+    with BrokerProcess(config):
+        set_faults(channel, faults, str(tmp_path))
+        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        stop = threading.Event()
+        thread = threading.Thread(target=serve, args=(drive_bus, node),
+                                  kwargs={"stop": stop, "faults": drive_faults})
+        thread.start()
+        master = Master(bus, _Still(), lambda t: 0.0, MasterConfig(boot_timeout_s=20.0))
+        error = None
+        try:
+            master.run(duration_s)
+        except Exception as err:  # the test looks at what the master raised
+            error = err
+        finally:
+            stop.set()
+            thread.join(timeout=10.0)
+            bus.shutdown()
+            drive_bus.shutdown()
+    return master, error
+
+
+def test_the_master_counts_lost_tpdos_and_holds(tmp_path: Path) -> None:
+    rule = FaultRule(0x181, "drop", start_sync=40, length_syncs=3)
+    master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.02)
+    assert error is None
+    assert (master.lost_cycles, master.first_lost_cycle) == (3, 40)
+    # The drive's answer to the SDO probe, not a timeout, told the loss.
+    assert master._probes_sent >= 3
+
+
+def test_the_master_stops_safely_after_its_limit_of_lost_cycles(tmp_path: Path) -> None:
+    from bench.controller.master import TpdoLossError
+
+    rule = FaultRule(0x080, "drop", start_sync=40)
+    master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
+    assert isinstance(error, TpdoLossError) and "20 cycles in a row" in str(error)
+    assert master.first_lost_cycle == 40 and master.lost_cycles == 20
+    # The safe stop went out: SHUTDOWN with zero torque, then NMT STOP.
+    tx = [(c, d) for _, way, c, d in master.record.frames if way == "tx"]
+    assert tx[-1] == (0x000, bytes([0x02, 0x01]))
+
+
+def test_the_master_stops_when_the_drive_reboots(tmp_path: Path) -> None:
+    from bench.controller.master import DriveRebootedError
+
+    faults = DriveFaults(parse_all(["power-cycle:at=0.01"]), 250e-6)
+    master, error = _master_run(tmp_path, FaultConfig(), 0.05, drive_faults=faults)
+    assert isinstance(error, DriveRebootedError) and "policy: stop" in str(error)
+    assert master.rebooted_cycle == 40

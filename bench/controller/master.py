@@ -53,7 +53,7 @@ from bench.config import timing_slack
 from bench.controller.laws import Law
 from drive_emulator.axis import nm_to_per_mille, per_mille_to_nm
 from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, wrap_int32
-from protocols import cia402, cob, emcy, nmt, od, pdo
+from protocols import cia402, cob, emcy, nmt, od, pdo, sdo
 from protocols.cia402 import State
 from protocols.errors import (
     ConfigError,
@@ -89,7 +89,10 @@ class MasterConfig:
     boot_timeout_s : wall time to wait for the drive's boot-up
     frame_timeout_s : longest wall time to wait for a cycle's TPDOs in lockstep
     loss_timeout_s : lockstep: wall time after which a cycle's missing TPDOs are
-        lost (counted, command held, next SYNC); see :func:`lost_cycle`
+        lost (counted, command held, next SYNC) when the drive does not answer
+        at all; see :func:`lost_cycle`
+    probe_after_s : lockstep: wall time after which the master asks the drive
+        by SDO whether it handled the SYNC (:func:`probe`)
     max_lost_cycles : consecutive cycles without their TPDOs after which the
         master stops the run safely (:class:`TpdoLossError`)
     enable_timeout_cycles : statusword updates (TPDO2 periods) the CiA 402 enable
@@ -111,7 +114,8 @@ class MasterConfig:
     enable_timeout_cycles: int = 100
     fd: bool = False
     eds_path: str | None = None
-    loss_timeout_s: float = 0.25
+    loss_timeout_s: float = 1.0
+    probe_after_s: float = 0.1
     max_lost_cycles: int = 20
 
 
@@ -277,6 +281,8 @@ class Master:
         #: SYNC at which the drive's boot-up came during the run, or None.
         self.rebooted_cycle: int | None = None
         self._booted = False
+        self._sdo_tx = cob.sdo_tx_id(nid)
+        self._probes_sent = self._probes_answered = 0
         #: Called once per control cycle with the SYNC number (master-side faults).
         self.fault_hook: Callable[[int], None] | None = None
 
@@ -316,6 +322,8 @@ class Master:
             on_emergency(self, data)
         elif cid == self._heartbeat and self._booted and data == _BOOT_UP:
             on_boot_up(self)
+        elif cid == self._sdo_tx:
+            self._probes_answered += 1
 
     # -- NMT ---------------------------------------------------------------
     def boot_node(self) -> None:
@@ -370,15 +378,25 @@ class Master:
         self._have = 0
         due = self.process_data.due(self._cycle)
         bus = self.bus
-        wait_s = min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * timing_slack())
-        limit = time.monotonic() + wait_s
+        start = time.monotonic()
+        limit = start + min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * timing_slack())
+        probe_at = start + self.cfg.probe_after_s * timing_slack()
+        probing = False
         while self._have & due != due and self.rebooted_cycle is None:
-            left = limit - time.monotonic()
+            now = time.monotonic()
+            if not probing and now >= probe_at:
+                probing = probe(self)
+            left = (limit if probing else min(limit, probe_at)) - now
             msg = bus.recv(timeout=left) if left > 0 else None
             if msg is None:
-                lost_cycle(self, due)
-                return False
+                if probing or now >= limit:
+                    lost_cycle(self, due)
+                    return False
+                continue
             self._dispatch(msg)
+            if probing and msg.arbitration_id == self._sdo_tx and probe_answered(self):
+                lost_cycle(self, due)  # the drive answered what came after the SYNC
+                return False
         self.lost_streak = 0
         return self.rebooted_cycle is None
 
@@ -676,6 +694,29 @@ def lost_cycle(master: Master, due: int) -> None:
             f"node {master.cfg.node_id}: no TPDOs for {master.lost_streak} cycles in a row "
             f"(SYNC {master._cycle - master.lost_streak + 1}-{master._cycle}; limit "
             f"{master.cfg.max_lost_cycles}): stopped the run safely")
+
+
+#: The probe: an SDO upload of the device type (0x1000), which every CANopen node has.
+_PROBE = sdo.encode_upload_request(0x1000, 0)
+
+
+def probe(master: Master) -> bool:
+    """Lockstep: the TPDOs of a SYNC are overdue; ask the drive something by SDO.
+
+    The drive handles frames in order, so its answer comes after whatever it sent
+    for the SYNC: an answer with TPDOs still missing means they are lost (a
+    dropped SYNC or TPDO), while a drive that is merely slow (a loaded host) sends
+    its TPDOs first. This keeps the count of lost cycles independent of the
+    host's speed; only a drive that answers nothing waits for ``loss_timeout_s``.
+    """
+    master._probes_sent += 1
+    master._send((cob.sdo_rx_id(master.cfg.node_id), _PROBE, master._cycle))
+    return True
+
+
+def probe_answered(master: Master) -> bool:
+    """Whether the latest probe has its answer (every SDO response is counted)."""
+    return master._probes_answered >= master._probes_sent
 
 
 def on_emergency(master: Master, data: bytes) -> None:

@@ -1257,8 +1257,8 @@ class Broker:
             return {"ok": True}, b""
         if op == "faults":
             faults = FaultConfig.from_dict(req.get("faults"))
-            if len(faults.rules) > _FAULT_RULES_MAX:
-                raise _BadRequest(f"more than {_FAULT_RULES_MAX} fault rules")
+            if len(faults.rules) > _FAULT_RULES_MAX or len(faults.events) > _FAULT_RULES_MAX:
+                raise _BadRequest(f"more than {_FAULT_RULES_MAX} fault rules or events")
             self._set_faults(faults)
             return {"ok": True}, b""
         if op == "get_faults":
