@@ -191,7 +191,9 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             hits = int(f.bus_faults.get(kind, 0))
             if kind == "error":
                 here += [_no_loss(f), _completes(f, spec, end)]
-            elif kind == "corrupt":
+            elif kind in ("corrupt", "delay"):
+                # A delayed TPDO comes late within its cycle (the next frame on the bus
+                # frees it) or is lost; either way the law must not be thrown.
                 here += [_holds(f, spec, w, cycles), _torque(f, spec, w, cycles)]
             elif params["cob"] in tpdos:
                 here += _lost(f, spec, w, hits)
