@@ -175,6 +175,28 @@ def one(out: Path, name: str, faults: list[str], duration_s: float, seed: int,
     return res
 
 
+def summarize(outcomes: list[Outcome], wall_s: float | None) -> dict[str, Any]:
+    """The campaign's counts."""
+    codes: dict[str, int] = {}
+    for o in outcomes:
+        codes[str(o.code)] = codes.get(str(o.code), 0) + 1
+    kinds: dict[str, int] = {}
+    for o in outcomes:
+        for f in o.faults:
+            kinds[f.split(":")[0]] = kinds.get(f.split(":")[0], 0) + 1
+    return {"runs": len(outcomes), "wall_s": None if wall_s is None else round(wall_s, 1),
+            "run_wall_s_sum": round(sum(o.wall_s for o in outcomes), 1),
+            "hangs": sum(o.hung for o in outcomes),
+            "runs_with_orphans": sum(bool(o.orphans) for o in outcomes),
+            "recordings_unreadable": sum(o.recording.startswith(("unreadable", "missing"))
+                                         for o in outcomes),
+            "recordings_readable": sum(o.recording == "readable" for o in outcomes),
+            "unexplained": sum(not o.explained for o in outcomes), "exit_codes": codes,
+            "reactions": sum(len(o.reactions) for o in outcomes),
+            "reactions_failed": sum(not r["passed"] for o in outcomes for r in o.reactions),
+            "faults_by_kind": dict(sorted(kinds.items()))}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--count", type=int, default=200, help="random schedules (default 200)")
@@ -186,7 +208,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-telemetry", action="store_true", help="no recorder (faster)")
     p.add_argument("--out", type=Path, default=Path("runs/bench-faults"))
     p.add_argument("--json", type=Path, help="write every outcome here")
+    p.add_argument("--summarize", type=Path, metavar="DIR",
+                   help="only count the outcomes a (possibly interrupted) campaign logged "
+                   "in DIR/outcomes.jsonl")
     args = p.parse_args(argv)
+    if args.summarize:
+        done = [Outcome(**json.loads(line))
+                for line in (args.summarize / "outcomes.jsonl").read_text().splitlines()]
+        print(json.dumps(summarize(done, None), indent=1))
+        return 0
     rng = random.Random(args.seed)
     jobs: list[tuple[str, list[str], float]] = []
     if args.scenarios:
@@ -211,19 +241,9 @@ def main(argv: list[str] | None = None) -> int:
                 log.flush()
         outcomes.sort(key=lambda o: o.name)
     wall = time.monotonic() - t0
-    hung = sum(o.hung for o in outcomes)
-    orphans = sum(bool(o.orphans) for o in outcomes)
-    unreadable = sum(o.recording.startswith(("unreadable", "missing")) for o in outcomes)
-    unexplained = sum(not o.explained for o in outcomes)
-    codes: dict[str, int] = {}
-    for o in outcomes:
-        codes[str(o.code)] = codes.get(str(o.code), 0) + 1
-    summary = {"runs": len(outcomes), "wall_s": round(wall, 1), "hangs": hung,
-               "runs_with_orphans": orphans, "recordings_unreadable": unreadable,
-               "recordings_readable": sum(o.recording == "readable" for o in outcomes),
-               "unexplained": unexplained, "exit_codes": codes,
-               "reactions": sum(len(o.reactions) for o in outcomes),
-               "reactions_failed": sum(not r["passed"] for o in outcomes for r in o.reactions)}
+    summary = summarize(outcomes, wall)
+    hung, orphans = summary["hangs"], summary["runs_with_orphans"]
+    unreadable, unexplained = summary["recordings_unreadable"], summary["unexplained"]
     if args.scenarios:
         print("| scenario | fault | reaction | measured | verdict |")
         print("|---|---|---|---|---|")
