@@ -16,7 +16,7 @@ counts as
 ``--scenarios DIR`` runs the ``[[fault]]`` tables of every scenario file in DIR
 instead (one run each) and prints the fault -> reaction -> verdict table.
 
-    python benchmarks/bench_faults.py --count 200 -j 2 --seed 1
+    python benchmarks/bench_faults.py --count 200 -j 2 --seed 1 --duration 0.12
     python benchmarks/bench_faults.py --scenarios scenarios/faults -j 2
 
 Exit code 0 when no run hung, orphaned, lost its recording or went unexplained.
@@ -202,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--count", type=int, default=200, help="random schedules (default 200)")
     p.add_argument("-j", "--jobs", type=int, default=2, help="runs at once (default 2)")
     p.add_argument("--seed", type=int, default=1, help="seed of the schedule generator")
-    p.add_argument("--duration", type=float, default=0.1, help="simulated s per run")
+    p.add_argument("--duration", type=float, default=0.12,
+                   help="simulated s per run (the move ends at 0.11 s)")
     p.add_argument("--timeout", type=float, default=300.0, help="a run longer than this hangs")
     p.add_argument("--scenarios", type=Path, help="run these scenario files' faults instead")
     p.add_argument("--no-telemetry", action="store_true", help="no recorder (faster)")
