@@ -212,21 +212,22 @@ def _reactions(metrics: dict) -> dict[str, dict]:
 @pytest.mark.slow
 def test_faults_the_master_rides_through_and_a_reaction_that_fails(tmp_path: Path) -> None:
     code, m = _run(tmp_path / "a",
-                   "drop:cob=0x181,at=0.15,for=0.002",
+                   "drop:cob=0x181,at=0.15,for=0.002,hold_deg=0.0001",
                    "emcy-storm:code=0xFF01,at=0.17,for=0.001",
                    "derate:nm=0.6,at=0.18,for=0.01",
-                   "encoder-jump:counts=300,at=0.2,hold_deg=0.0001")
+                   "encoder-jump:counts=300,at=0.2")
     r = _reactions(m)
     lost = r["drop/master_reports_lost"]
     assert lost["passed"] and lost["measured"]["lost_cycles"] == 8
     assert lost["measured"]["first_lost_cycle"] == 600
     assert r["emcy-storm/master_reports_emcy"]["measured"] == 4
     assert r["derate/torque_within_limit"]["measured"] <= 0.6
-    assert all(v["passed"] for k, v in r.items() if not k.startswith("encoder-jump/arm"))
+    assert r["encoder-jump/arm_holds"]["limit"] > 0.5  # the jump is allowed for
+    assert all(v["passed"] for k, v in r.items() if k != "drop/arm_holds")
     # The deliberately tight limit fails, the run exits 1 and the verdict names it.
-    assert not r["encoder-jump/arm_holds"]["passed"]
+    assert not r["drop/arm_holds"]["passed"]
     assert code == 1 and "fault_reaction" in m["verdict"]["reasons"]
-    assert "arm_holds (encoder-jump" in m["verdict"]["explanations"]["fault_reaction"]
+    assert "arm_holds (drop:cob=0x181" in m["verdict"]["explanations"]["fault_reaction"]
 
 
 @pytest.mark.slow
