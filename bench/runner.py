@@ -610,14 +610,18 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     stats = json.loads(str(drive["stats_json"]))
     load = bus_load(ctrl, bus, ts_s)
     late = int(meta.get("late_cycles", 0))
-    if s.faults and s.clock == "lockstep":
-        # Cycles an injected fault cost are the fault's, judged by its reactions.
-        late -= min(late, int(meta.get("lost_cycles", 0)))
     missing = int(stats.get("rpdo_missed", 0))
+    judged_missing = missing
+    if s.faults and s.clock == "lockstep":
+        # Cycles an injected fault cost (lost TPDOs at the master, missing RPDOs at the
+        # drive: in lockstep nothing else loses them) are the fault's, judged by its
+        # reactions.
+        late -= min(late, int(meta.get("lost_cycles", 0)))
+        judged_missing = 0
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
         "bus": asdict(bus),
-        "verdict": verdict(m, closed_loop, late_fraction=max(late, missing) / max(1, n),
+        "verdict": verdict(m, closed_loop, late_fraction=max(late, judged_missing) / max(1, n),
                            max_late_fraction=max_late_fraction),
         **m.to_dict(),
         "overshoot_true_deg": None if beyond_true is None else max(0.0, beyond_true),
