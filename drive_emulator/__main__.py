@@ -10,6 +10,7 @@ from pathlib import Path
 from bench import rtsched
 from bench.commands._args import Parser, integer, number
 from bench.config import add_bus_arguments, bus_config_from_args
+from bench.faults.spec import parse_all
 from bench.telemetry.config import (
     add_publish_arguments,
     publish_options_from_args,
@@ -19,6 +20,7 @@ from bench.telemetry.publisher import Publisher
 from bench.telemetry.sources import drive_config
 from drive_emulator.actuator import DEFAULT_DEAD_TIME_S
 from drive_emulator.axis import PEAK_TORQUE_NM, Axis, AxisConfig
+from drive_emulator.faults import DriveFaults
 from drive_emulator.node import DriveNode, NodeClock, PlantTime
 from drive_emulator.plant import Load, arm_params
 from drive_emulator.runner import serve
@@ -75,6 +77,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="object dictionary to serve (default: the bundled hilbench_drive.eds)")
     p.add_argument("--sdo-timeout", type=number(gt=0, unit=" s"), default=1.0,
                    help="SDO transfer timeout in s on the --clock (default: %(default)s)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a drive-side fault (repeatable; grammar: docs/faults.md); "
+                   "bus and master faults are ignored here")
+    p.add_argument("--seed", type=integer(ge=0), default=0,
+                   help="seed of the faults that give none (default: %(default)s)")
     rtsched.add_arguments(p, "the drive's serve loop; with --clock realtime")
     p.add_argument("--record", type=Path,
                    help="write the per-cycle record into this directory as the run goes "
@@ -109,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             ts_s=(args.ts_us or 250.0) * 1e-6, substeps=args.substeps,
             dead_time_s=args.dead_time_us * 1e-6,
             max_torque_nm=args.max_torque_nm))
+        faults = DriveFaults(parse_all(args.fault), args.ts_us * 1e-6, args.seed)
         od = od_module.load_file(args.eds, args.node) if args.eds else None
         publish = publish_options_from_args(args)
         node = DriveNode(args.node, axis, heartbeat_ms=args.heartbeat_ms,
@@ -138,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     return serve(bus, node, args.record, args.parent_pid, fd=bus_config.fd, telemetry=telemetry,
                  run_for_s=args.run_for, idle_timeout_s=args.idle_timeout,
                  start_timeout_s=args.start_timeout, ready_file=args.ready_file,
-                 scheduling=rtsched.from_args(args))
+                 scheduling=rtsched.from_args(args),
+                 faults=faults if faults.faults else None)
 
 
 def _two_link(args: argparse.Namespace) -> int:

@@ -21,6 +21,7 @@ import numpy as np
 from bench import rtsched
 from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
 from bench.rtsched import Scheduling
+from drive_emulator.faults import DriveFaults
 from drive_emulator.node import CycleRecord, DriveNode, NodeClock
 from protocols import cob
 from protocols.cia402 import State
@@ -53,6 +54,7 @@ def serve(
     start_timeout_s: float | None = None,
     ready_file: Path | None = None,
     scheduling: Scheduling | None = None,
+    faults: DriveFaults | None = None,
 ) -> int:
     """Run the node on the bus until SIGTERM / SIGINT or the parent dies.
 
@@ -90,6 +92,9 @@ def serve(
     the wall clock. Its loop thread then also asks for ``scheduling``
     (SCHED_FIFO, CPU affinity; :mod:`bench.rtsched`); what it got goes into
     the record's counters as ``scheduling``.
+
+    ``faults`` (:class:`drive_emulator.faults.DriveFaults`) act before each SYNC
+    the node handles; their frames go out first.
     """
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
@@ -151,6 +156,11 @@ def serve(
             assert writer is not None
             take(writer, columns, release)
     try:
+        if faults is not None and faults.boot_delay_s():
+            wake = clock() + faults.boot_delay_s()
+            while clock() < wake and (parent_pid is None or os.getppid() == parent_pid):
+                time.sleep(min(0.05, max(0.0, wake - clock())))
+            now = clock() if realtime else None
         for cob_id, data in node.boot(now):
             send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
         if ready_file is not None:
@@ -196,6 +206,9 @@ def serve(
                                                     last_sync_bus)
                 if node.drive.state == State.OPERATION_ENABLED:
                     sync.arrival(arrived)
+            if faults is not None and msg.arbitration_id == cob.SYNC_ID:
+                for cob_id, data in faults.before_sync(node):
+                    send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             # One reading for both: the plant advances by the period the drive timed.
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
                                    arrived if realtime else None)

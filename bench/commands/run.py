@@ -77,6 +77,12 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="motor Coulomb friction in Nm (default: %(default)s)")
     p.add_argument("--seed", type=integer(ge=0), default=0,
                    help="seed for randomness (recorded)")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable): KIND[:KEY=VALUE,...], e.g. "
+                   "drop:cob=0x181,at=0.5,for=0.002; windows at/for/every (simulated s), "
+                   "p, seed; its expected reactions go into metrics.json "
+                   "'fault_reactions', and one that does not happen fails the run (exit "
+                   "1). Kinds: docs/faults.md")
     p.add_argument("--out", type=Path,
                    help="output directory (default: runs/<time>-<law>-<load>kg)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of a summary")
@@ -195,6 +201,17 @@ def _bus(args: argparse.Namespace) -> BusConfig:
     return bus
 
 
+def _check_fault_bus(scenario: Scenario, bus: BusConfig) -> None:
+    """Bus faults need the embedded bus (SocketCAN cannot drop another node's frames)."""
+    from bench.faults.bus_side import has_bus_faults
+    from bench.faults.spec import parse_all
+
+    if bus.interface != "hilbench" and has_bus_faults(parse_all(scenario.faults)):
+        raise ConfigError(f"bus faults need the embedded bus (--interface hilbench); "
+                          f"{bus.interface} cannot drop, delay or corrupt frames "
+                          f"(docs/faults.md, 'SocketCAN')")
+
+
 def _run(args: argparse.Namespace) -> int:
     scenario_file = None
     if args.scenario is not None:
@@ -215,6 +232,7 @@ def _run(args: argparse.Namespace) -> int:
     name = args.controller.stem if args.controller else ("external" if ext else args.law)
     scenario = scenario_of(args)
     bus = _bus(args)
+    _check_fault_bus(scenario, bus)
     plan = recording_plan_from_args(args)
     live = live_from_args(args)
     if live is not None:

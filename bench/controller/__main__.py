@@ -31,6 +31,8 @@ from bench.controller.master import (
 )
 from bench.controller.options import add_scenario_arguments
 from bench.design import catalog
+from bench.faults.master_side import master_hook
+from bench.faults.spec import parse_all
 from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
 from bench.reference import Reference, SCurve, describe, parse_reference
 from bench.rtsched import DEFAULT_SPIN_S
@@ -79,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="real time: busy-wait this long before each SYNC instead of "
                    "sleeping (default: %(default)s)")
     rtsched.add_arguments(p, "the master's loop")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a master-side fault (stall, master-die; repeatable; grammar: "
+                   "docs/faults.md); bus and drive faults are ignored here")
+    p.add_argument("--seed", type=integer(ge=0), default=0,
+                   help="seed of the faults that give none (default: %(default)s)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -232,7 +239,14 @@ def main(argv: list[str] | None = None) -> int:
         cfg = MasterConfig(node_id=args.node, ts_s=ts_s, clock=Clock(args.clock),
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
                            eds_path=str(args.eds) if args.eds else None,
-                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args))
+                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args),
+                           # Without faults the lockstep bus loses nothing: no probe
+                           # frames, whatever the host's speed (the run's frames stay
+                           # the same run to run); a drive that stops answering for
+                           # frame_timeout_s stops the run.
+                           **({} if args.fault else {"probe_after_s": None,
+                                                     "loss_timeout_s": 5.0,
+                                                     "max_lost_cycles": 1}))
         process_data = load_process_data(cfg.node_id, cfg.eds_path)
         max_torque_nm = process_data.units.override(cfg).max_torque_nm
         law: Law
@@ -249,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
             law = CascadeLaw(spec, max_torque_nm)
         ref: Reference = (parse_reference(args.reference) if args.reference
                           else SCurve(args.amplitude_deg, args.move_start, args.move_time))
+        fault_hook = master_hook(parse_all(args.fault), ts_s, args.seed)
         publish = publish_options_from_args(args)
         bus = bus_config.open()
         try:
@@ -297,12 +312,15 @@ def main(argv: list[str] | None = None) -> int:
             spool.on_cycle(cycle)
 
     master.on_cycle = on_cycle
+    master.fault_hook = fault_hook
     code = 0
+    stop: dict[str, object] | None = None
     try:
         master.run(args.duration)
     except DriveError as err:
         print(f"error: {err}", file=sys.stderr)
         code = 1
+        stop = {"reason": type(err).__name__, "cycle": master._cycle, "message": str(err)}
     except RecordError as err:
         print(f"error: cannot write the controller's record: {err}", file=sys.stderr)
         code = EXIT_RECORD
@@ -310,6 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     except (BusError, can.CanError, OSError) as err:
         print(f"error: bus failed: {err}", file=sys.stderr)
         code = 4
+        stop = {"reason": type(err).__name__, "cycle": master._cycle, "message": str(err)}
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         code = 130
@@ -320,6 +339,9 @@ def main(argv: list[str] | None = None) -> int:
             meta = {"controller": spec.to_dict(), "law": args.law if not args.controller
                     else str(args.controller), "late_cycles": master.late_cycles,
                     "stale_frames": master.stale_frames, "held_cycles": master.held_cycles,
+                    "lost_cycles": master.lost_cycles,
+                    "first_lost_cycle": master.first_lost_cycle,
+                    "rebooted_cycle": master.rebooted_cycle, "stop": stop,
                     "reference": describe(ref),
                     "exit_code": code, "loop_timing": {
                         **timer.summary(), "spin_us": args.rt_spin_us,
