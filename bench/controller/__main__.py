@@ -12,7 +12,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import can
@@ -239,14 +239,13 @@ def main(argv: list[str] | None = None) -> int:
         cfg = MasterConfig(node_id=args.node, ts_s=ts_s, clock=Clock(args.clock),
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
                            eds_path=str(args.eds) if args.eds else None,
-                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args),
-                           # Without faults the lockstep bus loses nothing: no probe
-                           # frames, whatever the host's speed (the run's frames stay
-                           # the same run to run); a drive that stops answering for
-                           # frame_timeout_s stops the run.
-                           **({} if args.fault else {"probe_after_s": None,
-                                                     "loss_timeout_s": 5.0,
-                                                     "max_lost_cycles": 1}))
+                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args))
+        if not args.fault:
+            # Without faults the lockstep bus loses nothing: no probe frames, whatever
+            # the host's speed (the run's frames stay the same run to run); a drive
+            # that stops answering for frame_timeout_s stops the run.
+            cfg = replace(cfg, probe_after_s=None, loss_timeout_s=cfg.frame_timeout_s,
+                          max_lost_cycles=1)
         process_data = load_process_data(cfg.node_id, cfg.eds_path)
         max_torque_nm = process_data.units.override(cfg).max_torque_nm
         law: Law
