@@ -21,7 +21,7 @@ from drive_emulator.axis import Axis
 from drive_emulator.faults import DriveFaults
 from drive_emulator.node import DriveNode
 from drive_emulator.plant import Load, arm_params
-from protocols import cob, nmt
+from protocols import cob, nmt, sdo
 from protocols.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -135,8 +135,15 @@ def test_a_power_cycle_boots_the_drive_again_with_defaults() -> None:
     assert node.od.get(0x1017) == 100 and node.stats["fault_power-cycle"] == 1
 
 
-def test_emcy_storm_and_derate_act_in_their_window() -> None:
+@pytest.mark.parametrize(("inhibit_100us", "expected"), [(0, [0, 3, 3, 0]), (100, [0, 1, 0, 0])])
+def test_emcy_storm_and_derate_act_in_their_window(inhibit_100us: int,
+                                                   expected: list[int]) -> None:
     node = _node()
+    # 0x1015 = 0: every EMCY of the storm goes out; the EDS default (10 ms) lets the
+    # first go and holds the same code's repeats (one EMCY, one history entry).
+    answer = [d for i, d in node.on_frame(cob.sdo_rx_id(1), sdo.encode_expedited_download(
+        0x1015, 0, inhibit_100us.to_bytes(2, "little"))) if i == cob.sdo_tx_id(1)]
+    assert answer and answer[0][0] == 0x60, answer
     faults = DriveFaults(parse_all(["emcy-storm:code=0xFF01,per=3,at=0.0005,for=0.0005",
                                     "derate:nm=0.5,at=0.00025,for=0.00025"]), 250e-6)
     limits = []
@@ -145,7 +152,7 @@ def test_emcy_storm_and_derate_act_in_their_window() -> None:
         frames = _syncs(node, faults, 1)[0]
         limits.append(node.axis.max_torque_nm)
         emcys.append(sum(1 for c, d in frames if c == cob.emcy_id(1) and d[:2] == b"\x01\xff"))
-    assert emcys == [0, 3, 3, 0]
+    assert emcys == expected
     assert limits == [0.5, 3.8, 3.8, 3.8]
 
 

@@ -356,6 +356,7 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
             reference=args.reference,
             rt_spin_us=args.rt_spin_us, rt_priority=args.rt_priority,
             rt_master_cpu=args.rt_master_cpu, rt_drive_cpu=args.rt_drive_cpu,
+            faults=tuple(args.fault),
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err
