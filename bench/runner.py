@@ -1155,13 +1155,13 @@ def _master_died(s: Scenario, out_dir: Path, err: ControllerDied) -> RunResult:
     measurement (exit code 3) even when the bench coped; a failed reaction
     (the drive left no record, or did not stop cleanly) makes it exit 1.
     """
-    drive_ok = (out_dir / "drive.npz").exists()
+    drive_ok = (out_dir / DRIVE_RECORD).is_dir()
     reactions: list[dict[str, Any]] = [
         {"name": "master_death_reported", "passed": True, "limit": "controller exit by SIGKILL",
          "measured": str(err), "reason": "the runner sees the master die and stops the drive",
          "fault": next(f for f in s.faults if f.startswith("master-die"))},
         {"name": "drive_stops_cleanly", "passed": drive_ok, "limit": "drive record written",
-         "measured": "drive.npz written" if drive_ok else "no drive record",
+         "measured": f"{DRIVE_RECORD} written" if drive_ok else "no drive record",
          "reason": "the drive exits 0 on SIGTERM with its record: no orphan, nothing lost",
          "fault": next(f for f in s.faults if f.startswith("master-die"))},
     ]

@@ -227,7 +227,9 @@ def test_faults_the_master_rides_through_and_a_reaction_that_fails(tmp_path: Pat
     lost = r["drop/master_reports_lost"]
     assert lost["passed"] and lost["measured"]["lost_cycles"] == 8
     assert lost["measured"]["first_lost_cycle"] == 600
-    assert r["emcy-storm/master_reports_emcy"]["measured"] == 4
+    # Four EMCYs raised in 1 ms; the inhibit time (0x1015, 10 ms) sends the first, holds
+    # the next and folds the repeats of the waiting code into it: two reach the master.
+    assert r["emcy-storm/master_reports_emcy"]["measured"] == 2
     assert r["derate/torque_within_limit"]["measured"] <= 0.6
     assert r["encoder-jump/arm_holds"]["limit"] > 0.5  # the jump is allowed for
     assert all(v["passed"] for k, v in r.items() if k != "drop/arm_holds")

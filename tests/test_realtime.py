@@ -19,6 +19,7 @@ import pytest
 from bench.commands._args import EXIT_INVALID, EXIT_OK
 from bench.config import BusConfig, timing_slack
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
+from bench.records import load_record
 from bench.runner import Scenario, run
 from drive_emulator.axis import Axis
 from drive_emulator.node import MAX_SYNC_GAP_S, DriveNode, NodeClock
@@ -195,7 +196,7 @@ def test_a_realtime_run_counts_its_lateness_and_keeps_the_arm_near_its_target(
     # the loop it advanced about as long as the loop took (the SYNC's delivery
     # to a descheduled drive shifts it), and a SYNC period that strayed by
     # more than a sub-step (62.5 us) gave a cycle of another length.
-    drive = np.load(tmp_path / "rt" / "drive.npz")
+    drive = load_record(tmp_path / "rt" / "drive.rec")
     first = m["enable_cycle"] - 1
     cycle_s = np.diff(drive["time_s"][first:first + n + 1])
     assert cycle_s.sum() <= m["loop_wall_s"] + 0.5
