@@ -193,7 +193,10 @@ def test_a_dask_cluster_gives_the_local_verdicts_and_per_cycle_data(
 
 def test_the_shipped_scenarios_pass(tmp_path: Path) -> None:
     # The bench's own self-tests: the paper's claims as criteria and relations.
-    proc = hilbench("test", str(ROOT / "scenarios"), "--results", str(tmp_path / "runs"),
+    # The paper's cases at the top of scenarios/ (faults/ and two-link/ have tests of
+    # their own).
+    shipped = sorted(str(p) for p in (ROOT / "scenarios").glob("*.toml"))
+    proc = hilbench("test", *shipped, "--results", str(tmp_path / "runs"),
                     "--junit", str(tmp_path / "junit.xml"), "--quiet")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     root = ET.parse(tmp_path / "junit.xml").getroot()
@@ -202,3 +205,18 @@ def test_the_shipped_scenarios_pass(tmp_path: Path) -> None:
     assert {"chirp", "fig8[load=10]", "fig21[load=10,law=hinf-afb]",
             "Fig. 8: the 15 kg feedforward fits 10 kg worse",
             "Fig. 21: H-inf+AFB settles sooner than P-PI [load=10.0]"} <= names
+
+
+def test_the_fault_scenarios_pass(tmp_path: Path) -> None:
+    # One scenario per fault class, each with the reactions it must cause: every one
+    # ends as its scenario expects (the killed master: no measurement, exit 3).
+    proc = hilbench("test", str(ROOT / "scenarios" / "faults"), "-j", "2", "--results",
+                    str(tmp_path / "runs"), "--junit", str(tmp_path / "junit.xml"), "--quiet")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    root = ET.parse(tmp_path / "junit.xml").getroot()
+    assert root.get("failures") == "0"
+    assert len(list(root.iter("testcase"))) == len(list((ROOT / "scenarios" / "faults")
+                                                        .glob("*.toml")))
+    died = json.loads(next((tmp_path / "runs").glob("*master-dies*/metrics.json")).read_text())
+    assert died["verdict"]["reasons"] == ["controller_died"]
+    assert died["fault_reactions"] and all(r["passed"] for r in died["fault_reactions"])

@@ -76,6 +76,7 @@ class Outcome:
     error: str | None = None
     runner_pid: int = 0
     files: dict[str, bytes] = field(default_factory=dict)
+    expect_exit: int = EXIT_OK
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready: who ran it where, how long, and the verdict."""
@@ -86,14 +87,18 @@ class Outcome:
 
     @property
     def passed(self) -> bool:
-        """The run is valid and every criterion passed."""
-        return self.exit_code == EXIT_OK
+        """The run ended as its scenario expects (``[scenario] expect_exit``; by default
+        valid with every criterion passed)."""
+        return self.exit_code == self.expect_exit
 
     def failures(self) -> list[str]:
         """Why it did not pass, one line per reason (criterion: limit, measured)."""
         if self.passed:
             return []
-        out = [f"criterion {r['name']}: limit {r['limit']}, measured {_fmt(r['measured'])}: "
+        out = [] if self.expect_exit == EXIT_OK else [
+            f"hilbench run exited with code {self.exit_code}, the scenario expects "
+            f"{self.expect_exit} (expect_exit)"]
+        out += [f"criterion {r['name']}: limit {r['limit']}, measured {_fmt(r['measured'])}: "
                f"{r['reason']}" for r in (self.metrics or {}).get("criteria", [])
                if not r["passed"]]
         v = (self.metrics or {}).get("verdict") or {}
@@ -151,7 +156,8 @@ def run_job(job: Job) -> Outcome:
         if tmp is not None:
             files = _returned(out)
         return Outcome(job.index, job.name, code, metrics, time.monotonic() - started,
-                       str(out), socket.gethostname(), error, os.getpid(), files)
+                       str(out), socket.gethostname(), error, os.getpid(), files,
+                       int(job.record.get("expect_exit", EXIT_OK)))
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -51,6 +51,10 @@ TABLE_OF: dict[str, str] = {
 }
 #: Tables of the run parser's argument groups, by group title.
 GROUP_TABLES = {"bus": "bus", "recording": "telemetry", "telemetry network (Zenoh)": "telemetry"}
+#: Exit codes a scenario may expect of its run (``[scenario] expect_exit``): 0 valid and
+#: every criterion met (the default), 1 a failed verdict, 3 a run that is no measurement
+#: (a killed master); anything else is never a pass.
+EXPECTABLE_EXITS = (0, 1, 3)
 #: Flags that are no scenario's business.
 NOT_KEYS = {"help", "scenario", "scenario_record"}
 #: Path flags that name outputs: relative to the working directory, not to the file.
@@ -133,12 +137,14 @@ class ScenarioFile:
     cells: list[Cell]
     criteria: dict[str, Any]
     relations: list[dict[str, Any]]
+    expect_exit: int = 0
 
     def record(self, cell: Cell) -> dict[str, Any]:
         """What a run stores about its scenario (recording metadata, metrics.json)."""
         return {"path": str(self.path), "name": self.name, "cell": cell.name,
                 "matrix": cell.matrix, "values": cell.values, "argv": cell.argv,
-                "criteria": self.criteria, "text": self.text}
+                "criteria": self.criteria, "text": self.text,
+                "expect_exit": self.expect_exit}
 
 
 class _Where:
@@ -225,9 +231,13 @@ def loads(text: str, path: Path = Path("<string>")) -> ScenarioFile:
             raise error(name, f"must be a table: [{name}]")
     meta = data.get("scenario", {})
     for k in meta:
-        if k not in ("name", "description"):
-            raise error(f"scenario.{k}", "unknown key (keys: name, description)")
-        if not isinstance(meta[k], str):
+        if k not in ("name", "description", "expect_exit"):
+            raise error(f"scenario.{k}", "unknown key (keys: name, description, expect_exit)")
+        if k == "expect_exit":
+            if meta[k] not in EXPECTABLE_EXITS or isinstance(meta[k], bool):
+                raise error(f"scenario.{k}", f"must be one of "
+                            f"{', '.join(map(str, EXPECTABLE_EXITS))}, not {meta[k]!r}")
+        elif not isinstance(meta[k], str):
             raise error(f"scenario.{k}", f"must be a string, not {_type(meta[k])}")
     base = {t: dict(v) for t, v in data.items() if t not in SPECIAL}
     faults = data.get("fault", [])
@@ -270,7 +280,7 @@ def loads(text: str, path: Path = Path("<string>")) -> ScenarioFile:
     for cell in cells:
         _parse(parse_check, cell.argv, path, cell.name)
     return ScenarioFile(path, text, stem, meta.get("description", ""), cells, criteria,
-                        relations)
+                        relations, int(meta.get("expect_exit", 0)))
 
 
 def _short(value: Any) -> str:
