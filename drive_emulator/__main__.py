@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             ts_s=(args.ts_us or 250.0) * 1e-6, substeps=args.substeps,
             dead_time_s=args.dead_time_us * 1e-6,
             max_torque_nm=args.max_torque_nm))
-        faults = DriveFaults(parse_all(args.fault), args.ts_us * 1e-6, args.seed)
+        faults = DriveFaults(parse_all(args.fault), (args.ts_us or 250.0) * 1e-6, args.seed)
         od = od_module.load_file(args.eds, args.node) if args.eds else None
         publish = publish_options_from_args(args)
         node = DriveNode(args.node, axis, heartbeat_ms=args.heartbeat_ms,
