@@ -493,7 +493,7 @@ MUTANTS: tuple[Mutant, ...] = (
        "0x6072 (max torque) is stored but not applied",
        "cia402.mode_cst"),
     _m("cia402.csv_velocity_actual_scale", f"{_NODE}._sample",
-       "velocity = round(delta * self._per_ts)", "velocity = round(delta * self._per_ts / 2)",
+       "velocity = round(delta * per_ts)", "velocity = round(delta * per_ts / 2)",
        "0x606C (velocity actual value) reads half the motor velocity",
        "cia402.mode_csv"),
     _m("cia402.csp_error_sign", f"{_DRIVE}._mode_torque",

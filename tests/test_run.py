@@ -217,7 +217,8 @@ def test_a_broker_that_dies_mid_run_is_named_as_the_cause(tmp_path: Path) -> Non
     os.kill(pid, signal.SIGKILL)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 1
-    assert "embedded bus broker exited with code -9" in stdout + stderr, stdout + stderr
+    said = stdout + stderr
+    assert "embedded bus broker (pid" in said and "killed by SIGKILL" in said, said
     time.sleep(0.5)
     leftovers = subprocess.run(["pgrep", "-f", str(out)], capture_output=True)
     assert leftovers.stdout == b""
