@@ -3,7 +3,6 @@ criteria and the campaign's report; one real run from a scenario file."""
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -120,7 +119,7 @@ def test_flags_override_the_file() -> None:
     ("[criteria]\nemcy = 'some'\n", 2, "criteria.emcy: use \"none\" or an array"),
     ("[matrix]\n'plant.load' = []\n", 2, "matrix.plant.load: must be a non-empty array"),
     ("[matrix]\n'plant.load' = [15, 11]\n", 2, "matrix.plant.load: 11 is not one of"),
-    ("[[fault]]\nkind = 'drop'\n", 1, "fault: this bench's `hilbench run` has no --fault"),
+    ("[[fault]]\ncob = '0x181'\n", 1, 'fault[0]: needs kind = "..."'),
     ("[matrix]\n'plant.load' = [15, 10]\n[[relation]]\nmetric = 'overshoot_deg'\n"
      "a = {'plant.load' = 12.5}\nb = {'plant.load' = 15.0}\n", 3,
      "relation[0]: a: plant.load = 12.5 is not among the matrix's values"),
@@ -158,15 +157,7 @@ plant.load = [15.0, 10.0]
     assert sf.cells[3].matrix == {"plant.load": 10.0, "controller.law": "hinf"}
 
 
-def test_fault_tables_are_fault_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    real = sc.run_parser
-
-    def with_fault() -> argparse.ArgumentParser:
-        p = real()
-        p.add_argument("--fault", action="append", default=[])
-        return p
-
-    monkeypatch.setattr(sc, "run_parser", with_fault)
+def test_fault_tables_are_fault_specs(tmp_path: Path) -> None:
     sf = sc.load(write(tmp_path, """
 [[fault]]
 kind = "drop"
@@ -175,9 +166,10 @@ at = 0.5
 for = 0.02
 [[fault]]
 kind = "busoff"
+node = "drive"
 """))
-    args = with_fault().parse_args(sf.cells[0].argv)
-    assert args.fault == ["drop:cob=0x181,at=0.5,for=0.02", "busoff"]
+    args = sc.run_parser().parse_args(sf.cells[0].argv)
+    assert args.fault == ["drop:cob=0x181,at=0.5,for=0.02", "busoff:node=drive"]
 
 
 def test_the_shipped_scenarios_load() -> None:
