@@ -129,7 +129,8 @@ def serve(
     # When each SYNC came in OPERATION ENABLED (monotonic s): the SYNC period the
     # run really got, seen from the drive, whatever paced it.
     sync = SyncPeriods(node.axis.config.ts_s)
-    wire = WireLog(node.node_id)
+    # Two drives in one process (the two-link arm) log the first node's RPDOs.
+    wire = WireLog(getattr(node, "node_id", 1))
     enabled_at_s: float | None = None
     last_sync = time.monotonic()
     timeout, nap = 0.5, 0.0
