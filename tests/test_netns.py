@@ -95,7 +95,13 @@ def test_a_recorder_in_one_namespace_records_a_run_in_another(
     finally:
         if recorder.poll() is None:
             recorder.send_signal(signal.SIGINT)
-        rec_out, rec_err = recorder.communicate(timeout=60)
+        try:
+            rec_out, rec_err = recorder.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            recorder.kill()
+            rec_out, rec_err = recorder.communicate()
+            pytest.fail("the recorder did not stop within 60 s of SIGINT:\n"
+                        + (rec_out + rec_err).decode(errors="replace"))
     assert recorder.returncode == 0, (rec_out + rec_err).decode()
     m = json.loads((run_dir / "metrics.json").read_text())
     stats = json.loads((tmp_path / "stats.json").read_text())

@@ -8,6 +8,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -22,7 +23,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from bench.recording import read_columns, read_metadata, read_series
 from bench.records import load_record
-from bench.telemetry.config import PublishOptions, TelemetryConfig
+from bench.telemetry.config import PublishOptions, TelemetryConfig, close_bounded
 from bench.telemetry.publisher import ColumnTap, Publisher
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -325,3 +326,25 @@ def test_disk_full_fails_the_recording_and_keeps_the_other_outputs(tmp_path: Pat
     m = json.loads((out / "metrics.json").read_text())
     assert m["cycles"] == 600 and "No space left" in m["telemetry"]["error"]
     assert (out / "run.png").stat().st_size > 10_000
+
+
+def test_a_zenoh_teardown_that_hangs_is_bounded_and_named(caplog: pytest.LogCaptureFixture) -> None:
+    # A teardown step that never returns (a Zenoh close stuck on a half-gone peer)
+    # must not hold the recorder: the helper gives up after its bound and says so;
+    # steps that fail are named and the rest still run.
+    never = threading.Event()
+    ran: list[str] = []
+    t0 = time.monotonic()
+    with caplog.at_level("WARNING"):
+        assert not close_bounded([never.wait], "test", timeout_s=0.3)
+    assert time.monotonic() - t0 < 2.0
+    assert "did not finish within" in caplog.text
+
+    def fails() -> None:
+        raise RuntimeError("undeclare refused")
+
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert close_bounded([fails, lambda: ran.append("close")], "test", timeout_s=2.0)
+    assert ran == ["close"] and "undeclare refused" in caplog.text
+    never.set()

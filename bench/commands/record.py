@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -125,13 +126,20 @@ def _record(args: argparse.Namespace) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    recorder = Recorder(config)
     try:
-        stats = Recorder(config).run(stop)
+        stats = recorder.run(stop)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     if not args.quiet:
         _print_stats(stats)
+    if not recorder.session_closed:
+        # The file and stats are written; a Zenoh teardown that hung (warned) must not
+        # keep the process from exiting, and the interpreter's own exit would wait on it.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -25,16 +25,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import zenoh
 
 from bench.commands._args import number
 from bench.embedded_bus import framing as fr
 from protocols.errors import ConfigError, HilBenchError
+
+log = logging.getLogger(__name__)
 
 UNIXSOCK = "unixsock-stream/"
 _SUN_PATH_MAX = 107  # sockaddr_un.sun_path on Linux, less the terminating NUL
@@ -264,3 +267,31 @@ def publish_options_from_args(args: argparse.Namespace) -> PublishOptions | None
         return None
     return PublishOptions(args.run_name, args.telemetry_batch, args.telemetry_queue,
                           args.telemetry_wait)
+
+
+def close_bounded(steps: list[Any], what: str, timeout_s: float = 5.0) -> bool:
+    """Run the Zenoh teardown ``steps`` (callables: undeclare, close) in a helper
+    thread and wait at most ``timeout_s``; False (and a warning) if they did not
+    finish. A teardown that hangs (a peer half gone, a callback still running) must
+    not keep a finished process from exiting or its file from being written."""
+    import threading
+
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        for step in steps:
+            try:
+                step()
+            except Exception as err:  # reported below; the teardown goes on
+                errors.append(err)
+
+    t = threading.Thread(target=run, name=f"close {what}", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        log.warning("%s: Zenoh teardown did not finish within %.0f s; going on without it",
+                    what, timeout_s)
+        return False
+    for err in errors:
+        log.warning("%s: Zenoh teardown: %s", what, err)
+    return True

@@ -55,7 +55,7 @@ from typing import Any
 import zenoh
 
 from bench.recording import RecordingError
-from bench.telemetry.config import TelemetryConfig, TelemetryError
+from bench.telemetry.config import TelemetryConfig, TelemetryError, close_bounded
 from bench.telemetry.encoding import (
     KIND_BATCH,
     KIND_CONFIG,
@@ -147,6 +147,7 @@ class Recorder:
         self._config_seen: dict[str, str] = {}
         self.flushes = 0
         self.max_backlog = 0
+        self.session_closed = True
         self.first_packet_unix_s: float | None = None
         self.last_packet_unix_s: float | None = None
         self.error: str | None = None
@@ -199,6 +200,7 @@ class Recorder:
             self._writer.abandon()
             self._write_stats()
             raise
+        steps: list[Any] = []
         try:
             sub = session.declare_subscriber(cfg.key, self._on_sample)
             if cfg.ready_path is not None:
@@ -209,11 +211,13 @@ class Recorder:
             try:
                 self._loop(stop, started)
             finally:
-                sub.undeclare()
+                steps = [sub.undeclare]
         except RecordingError as err:
             self.error = str(err)
         finally:
-            session.close()
+            # Bounded: what has arrived is in the inbox and goes into the file below
+            # even if Zenoh's teardown hangs.
+            self.session_closed = close_bounded([*steps, session.close], "recorder")
         try:
             self._close()
         finally:
@@ -421,6 +425,7 @@ class Recorder:
             "first_packet_unix_s": self.first_packet_unix_s,
             "last_packet_unix_s": self.last_packet_unix_s,
             "error": self.error,
+            "zenoh_closed": self.session_closed,
             **({"live": self._live.stats.to_dict()} if self._live is not None else {}),
         }
 
