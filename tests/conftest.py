@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -39,6 +40,14 @@ def no_leaks() -> Iterator[None]:
         t.join(timeout=5.0)
     leaked_threads = [t.name for t in set(threading.enumerate()) - threads_before if t.is_alive()]
     leaked = _children() - children_before
+    # The leak fails this test only: killed and reaped here, a leaked child cannot
+    # run on into later tests (or warn from a Popen collected during one of them).
+    for pid in leaked:
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except (ProcessLookupError, ChildProcessError):
+            pass
     assert not leaked_threads, f"threads left running: {leaked_threads}"
     assert not leaked, f"child processes left running: {sorted(leaked)}"
 
