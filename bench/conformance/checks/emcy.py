@@ -37,6 +37,9 @@ def _bad_rpdo(t: Tester, eds: EdsFile) -> emcy.Emergency:
     t.drain()
     t0 = time.monotonic()
     t.send(rpdo, bytes(max(0, length - 1)))
+    # A synchronous RPDO is processed at the next SYNC (CiA 301), so a device may
+    # find the length error only then; one that reports it on reception already has.
+    t.sync()
     rx = t.wait_for(lambda r: r.cob_id == t.emcy_id, 0.5)
     expect(rx is not None, f"no EMCY for a {length - 1}-byte RPDO1 mapped to {length}")
     found = t.emergencies_since(t0)
@@ -198,6 +201,7 @@ def inhibit_time(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         sent = 0
         while time.monotonic() - t0 < 0.3:  # a bad RPDO every ~5 ms for 300 ms
             t.send(rpdo, bytes(max(0, length - 1)))
+            t.sync()  # a synchronous RPDO is processed (and found short) at the SYNC
             sent += 1
             t.collect(0.005)
         flooded_s = time.monotonic() - t0
