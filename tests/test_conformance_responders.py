@@ -42,6 +42,12 @@ RESPONDERS = ROOT / "tests" / "responders"
 TABLES = ROOT / "tests" / "data" / "conformance"
 IO_EDS = RESPONDERS / "io_device.eds"
 VERDICTS = ("pass", "skip", "fail")
+#: The durand runs, each against a fresh process (see the durand test).
+DURAND_PARTS: tuple[tuple[str, dict[str, list[str]]], ...] = (
+    ("all-but-nmt", {"skip_patterns": ["NMT"]}),
+    ("nmt", {"only": ["NMT"], "skip_patterns": ["nmt.reset_node"]}),
+    ("nmt.reset_node", {"only": ["nmt.reset_node"]}),
+)
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -158,12 +164,14 @@ def test_canopen_local_node_on_vcan_as_its_table_says(tmp_path: Path) -> None:
 
 def test_the_suite_judges_durand_as_its_table_says(tmp_path: Path) -> None:
     """durand's resets keep every written value (its table says so), so the
-    short heartbeat the NMT checks write would stay on for the rest of the run:
-    the NMT category runs against a durand process of its own."""
+    7 ms heartbeat that ``nmt.reset_communication`` writes would stay on for
+    the rest of the run and flood the bus (a tester waiting for a quiet bus
+    could wait for ever): the NMT category runs against a durand process of
+    its own, and ``nmt.reset_node``, which comes after it, against a third."""
     exported, eds = tmp_path / "durand-export.eds", tmp_path / "durand.eds"
     table = load_table("durand")
     results = []
-    for part, kw in (("all-but-nmt", {"skip_patterns": ["NMT"]}), ("nmt", {"only": ["NMT"]})):
+    for part, kw in DURAND_PARTS:
         exported.unlink(missing_ok=True)
         with embedded_bus("rdu") as bus, \
                 responder("durand_node.py", bus, 6, tmp_path / f"{part}.log",
