@@ -139,6 +139,24 @@ def test_the_table_names_every_check_and_every_deviation(device: str) -> None:
     assert fails and len(passes) >= 20, "a table that proves nothing either way"
 
 
+def test_a_false_failure_and_a_missed_deviation_are_both_named() -> None:
+    from bench.conformance.result import fail, ok, skip
+    from bench.conformance.suite import CaseResult
+
+    checks = {c.name: c for c in all_checks()}
+    result = SuiteResult(5, IO_EDS, [
+        CaseResult(checks["sdo.expedited"], fail("no answer"), 0.0),
+        CaseResult(checks["od.absent"], ok("absent objects answer as missing"), 0.0),
+        CaseResult(checks["sdo.block_upload"], skip("no block transfer"), 0.0),
+        CaseResult(checks["sdo.abort.timeout"], fail("no abort within 5 s"), 0.0),
+    ])
+    wrong = compare(result, load_table("canopen-local-node"))
+    assert wrong == [
+        "sdo.expedited: fail, table says pass (false failure): no answer",
+        "od.absent: pass, table says fail (missed deviation): absent objects answer as missing",
+    ]
+
+
 # -- the canopen library's LocalNode -----------------------------------------
 
 
