@@ -30,6 +30,7 @@ import contextlib
 import os
 import signal
 import sys
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -212,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
                 text = node.eds.content
                 tmp.write_text(corrected_eds(text) if args.fix_eds else text)
                 tmp.replace(args.write_eds)
-            print(f"durand {getattr(durand, '__version__', '')}: node {args.node} on "
+            print(f"durand {metadata.version('durand')}: node {args.node} on "
                   f"{args.interface}:{args.channel}", file=sys.stderr, flush=True)
             while not stop.is_set() and os.getppid() == args.parent_pid:
                 with contextlib.suppress(TimeoutError):
