@@ -310,8 +310,9 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
 class _Recorder:
     """The run's ``hilbench record`` process: started before the children, stopped after."""
 
-    def __init__(self, s: Scenario, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
-                 run_name: str, env: dict[str, str], log: _LogTee) -> None:
+    def __init__(self, s: Any, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
+                 run_name: str, env: dict[str, str], log: _LogTee,
+                 sources: tuple[str, ...] | None = None) -> None:
         self.path = plan.path or out_dir / "recording.mcap"
         self.log = log
         # A socket of its own in the private runtime directory: parallel runs
@@ -325,7 +326,8 @@ class _Recorder:
                 "--key", f"hilbench/{run_name}/**", "--listen", self.endpoint,
                 "--flush-ms", str(plan.flush_interval_s * 1000), "--stats", str(self.stats_path),
                 "--ready-file", str(ready), "--parent-pid", str(os.getpid()), "--quiet",
-                "--source", f"drive{s.node_id}", "--source", "controller", "--source", "bus",
+                *(w for src in (sources or (f"drive{s.node_id}", "controller", "bus"))
+                  for w in ("--source", src)),
                 "--metadata", "scenario=" + json.dumps(asdict(s)),
                 "--metadata", "run=" + json.dumps({"name": run_name, "out_dir": str(out_dir)}),
                 *(w for name, value in plan.metadata for w in ("--metadata", f"{name}={value}"))]

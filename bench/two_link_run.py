@@ -38,7 +38,20 @@ import numpy as np
 
 from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK
 from bench.config import BusConfig
-from bench.runner import RunError, _bus_service, _child_env, _processes, _tees, _wait_for
+from bench.runner import (
+    RecorderOutcome,
+    RecordingPlan,
+    RunError,
+    _bus_service,
+    _child_env,
+    _judge_telemetry,
+    _processes,
+    _Recorder,
+    _tees,
+    _telemetry_metrics,
+    _wait_for,
+)
+from bench.telemetry.config import PublishOptions, TelemetryConfig, safe_chunk
 from bench.two_link_reference import STEP_AT_S
 
 #: A joint further than this from its reference at the end has diverged (deg).
@@ -64,6 +77,8 @@ class TwoLinkScenario:
     ts_us : cycle time (us)
     m2_step : (simulated time s, new m2 kg) or None
     params_file : the arm's parameter file (default: the bundled one)
+    reference_filter : "on", "off", or "auto" (on for the step, off for the sine): the
+        controller's reference filter (:mod:`bench.design.h2`)
     """
 
     law: str = "h2"
@@ -73,6 +88,14 @@ class TwoLinkScenario:
     ts_us: float = 1000.0
     m2_step: tuple[float, float] | None = None
     params_file: str | None = None
+    reference_filter: str = "auto"
+
+    @property
+    def filtered(self) -> bool:
+        """Whether the master feeds the reference through the reference filter."""
+        if self.reference_filter == "auto":
+            return self.reference == "step"
+        return self.reference_filter == "on"
 
     def drive_args(self, bus: BusConfig, record: Path) -> list[str]:
         """The drive emulator's arguments."""
@@ -88,15 +111,22 @@ class TwoLinkScenario:
         """The master's arguments."""
         args = ["-m", "bench.controller.two_link", *bus.to_args(), "--law", self.law,
                 "--reference", self.reference, "--duration", f"{self.duration_s:.17g}",
-                "--ts-us", f"{self.ts_us:g}", "--record", str(record)]
+                "--ts-us", f"{self.ts_us:g}", "--record", str(record),
+                "--reference-filter", "on" if self.filtered else "off"]
         if self.controller_file is not None:
             args += ["--controller", self.controller_file]
         return args
 
 
 def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
-            timeout_s: float | None = None) -> None:
-    """Start the broker, the drives and the master; wait for the master; stop the drives.
+            timeout_s: float | None = None, recording: RecordingPlan | None = None,
+            run_name: str | None = None) -> RecorderOutcome | None:
+    """Start the broker, (the recorder,) the drives and the master; wait for the master;
+    stop the drives.
+
+    With ``recording`` (telemetry on) both drives publish ``drive1/state`` and
+    ``drive2/state``, the master ``controller/state``, and the recorder writes them
+    to ``OUT/recording.mcap``; returns its outcome (None without a recording).
 
     Raises
     ------
@@ -109,16 +139,43 @@ def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
     out_dir.mkdir(parents=True, exist_ok=True)
     env = _child_env()
     timeout = timeout_s if timeout_s is not None else 120.0 + 200.0 * s.duration_s
-    logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller")}
+    logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
+    plan = recording if recording is not None and recording.telemetry else None
+    name = safe_chunk(run_name or out_dir.name)
     with _bus_service(bus), _tees(logs) as tees, _processes() as procs:
+        recorder = None
+        telemetry: list[str] = []
+        if plan is not None:
+            connect = list(plan.net.connect)
+            if plan.recorder:
+                recorder = _Recorder(s, bus, plan, out_dir, name, env, tees["recorder"],
+                                     sources=("drive1", "drive2", "controller"))
+                procs.append(recorder.proc)
+                connect.insert(0, recorder.endpoint)
+            expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
+            net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
+                                  plan.net.zenoh_config)
+            telemetry = [*net.to_args(), *PublishOptions(
+                name, plan.batch_cycles, plan.queue_batches,
+                10.0 if expected else 0.0).to_args()]
         pid = ["--parent-pid", str(os.getpid())]
         drive = tees["drive"].start(
-            [sys.executable, *s.drive_args(bus, out_dir / "drive.npz"), *pid], env)
+            [sys.executable, *s.drive_args(bus, out_dir / "drive.npz"), *pid, *telemetry], env)
         procs.append(drive)
         ctrl = tees["controller"].start(
-            [sys.executable, *s.controller_args(bus, out_dir / "controller.npz"), *pid], env)
+            [sys.executable, *s.controller_args(bus, out_dir / "controller.npz"), *pid,
+             *telemetry], env)
         procs.append(ctrl)
-        _wait_for(drive, ctrl, tees, timeout)
+        try:
+            _wait_for(drive, ctrl, tees, timeout)
+        except RunError as err:
+            if recorder is None:
+                raise
+            rec = recorder.stop()
+            if rec.error is None:
+                raise
+            raise RunError(f"{err}; {rec.error}") from err
+        return recorder.stop() if recorder is not None else None
 
 
 def _load(path: Path, who: str) -> dict[str, np.ndarray]:
@@ -246,6 +303,7 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any]) -> dict[st
     ref_deg = np.degrees(data["ref_rad"])
     err = ref_deg - q_deg
     m: dict[str, Any] = {"robot": "two-link", "law": s.law, "reference": s.reference,
+                         "reference_filter": bool(data["meta"].get("reference_filter", False)),
                          "cycles": len(t), "ts_us": s.ts_us}
     notes: list[str] = []
     text: dict[str, str] = {}
@@ -320,8 +378,11 @@ def plot(s: TwoLinkScenario, data: dict[str, Any], path: Path) -> None:
 
 
 def run(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
-        timeout_s: float | None = None) -> tuple[dict[str, Any], int]:
-    """Execute, score and plot; returns (metrics, exit code).
+        timeout_s: float | None = None, recording: RecordingPlan | None = None
+        ) -> tuple[dict[str, Any], int]:
+    """Execute, score and plot; returns (metrics, exit code). With a recording, its
+    counts and gaps go under ``telemetry``; lost or refused samples make the verdict
+    ``telemetry_incomplete`` (not valid) unless the plan allows loss.
 
     Raises
     ------
@@ -329,9 +390,18 @@ def run(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
         A process failed.
     """
     start = time.monotonic()
-    execute(s, bus, out_dir, timeout_s)
+    outcome = execute(s, bus, out_dir, timeout_s, recording)
     data = aligned(out_dir)
     m = metrics(s, bus, data)
+    if outcome is not None:
+        assert recording is not None
+        m["telemetry"] = _telemetry_metrics(outcome, None)
+        if outcome.error:
+            m["verdict"]["reasons"].append("telemetry_incomplete")
+            m["verdict"].setdefault("explanations", {})["telemetry_incomplete"] = outcome.error
+        else:
+            _judge_telemetry(m["verdict"], m["telemetry"], recording.allow_loss)
+        m["verdict"]["valid"] = not m["verdict"]["reasons"]
     m["wall_s"] = time.monotonic() - start
     (out_dir / "metrics.json").write_text(json.dumps(m, indent=2))
     plot(s, data, out_dir / "run.png")
@@ -366,3 +436,51 @@ def summary(m: dict[str, Any]) -> str:
 
 
 __all__ = ["EXIT_FAILED", "TwoLinkScenario", "run", "summary"]
+
+
+def plot_recording(path: Path, out_dir: Path) -> list[Path]:
+    """``run.png`` of a two-link run from its recording alone (``hilbench inspect --plot``):
+    the drives' true angles against the references, the error and the currents.
+
+    The master's rows are matched to the drives' by the joint encoder counts the
+    master used (the drives' cycles before enable have no master row).
+
+    Raises
+    ------
+    RecordingError
+        A channel is missing or the two sides never agree on the counts.
+    """
+    from bench.recording import RecordingError, read_columns, read_metadata
+
+    topics = {c.rsplit("/", 2)[-2]: c for c in _topics(path)}
+    missing = [x for x in ("controller", "drive1", "drive2") if x not in topics]
+    if missing:
+        raise RecordingError(f"{path}: no {', '.join(missing)} state channel to plot")
+    ctrl = read_columns(path, topics["controller"])
+    d1, d2 = read_columns(path, topics["drive1"]), read_columns(path, topics["drive2"])
+    n, m = len(ctrl), min(len(d1), len(d2))
+    counts = np.stack([ctrl["counts1"], ctrl["counts2"]], axis=1)
+    drive_counts = np.stack([d1["arm_counts"][:m], d2["arm_counts"][:m]], axis=1)
+    first = next((o for o in range(0, m - n + 1)
+                  if np.array_equal(drive_counts[o:o + n], counts)), None)
+    if first is None:
+        raise RecordingError(f"{path}: the controller's counts match no stretch of the drives'")
+    sl = slice(first, first + n)
+    scen = read_metadata(path).get("scenario", {})
+    m2 = scen.get("m2_step")
+    s = TwoLinkScenario(law=str(scen.get("law", "?")), reference=str(scen.get("reference", "?")),
+                        m2_step=None if m2 is None else (float(m2[0]), float(m2[1])))
+    data = {"t_s": ctrl["t"],
+            "ref_rad": np.stack([ctrl["ref1_rad"], ctrl["ref2_rad"]], axis=1),
+            "q_rad": np.stack([d1["theta_a"][sl], d2["theta_a"][sl]], axis=1),
+            "current_a": np.stack([d1["current_a"][sl], d2["current_a"][sl]], axis=1)}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    target = out_dir / "run.png"
+    plot(s, data, target)
+    return [target]
+
+
+def _topics(path: Path) -> list[str]:
+    from bench.recording import channels
+
+    return [c.topic for c in channels(path)]

@@ -155,12 +155,12 @@ def _two_link(args: argparse.Namespace) -> int:
     from drive_emulator.two_link_node import TwoLinkDrives, save_records
 
     try:
-        if args.telemetry:
-            raise ValueError("--robot two-link publishes no telemetry yet; record with --record")
         params = load_params(args.params)
+        publish = publish_options_from_args(args)
         ts_us = args.ts_us if args.ts_us is not None else 1000.0
         drives = TwoLinkDrives(params, ts_us * 1e-6, heartbeat_ms=args.heartbeat_ms,
-                               record=args.record is not None, clock=args.clock,
+                               record=args.record is not None or publish is not None,
+                               clock=args.clock,
                                sdo_timeout_s=args.sdo_timeout)
         if args.m2_step:
             at, _, kg = args.m2_step.partition(":")
@@ -168,14 +168,29 @@ def _two_link(args: argparse.Namespace) -> int:
                 drives.schedule_m2(float(at), float(kg))
             except ValueError as err:
                 raise ValueError(f"--m2-step {args.m2_step!r}: expected AT_S:KG ({err})") from err
+        drives.keeps_record = args.record is not None
         bus_config = bus_config_from_args(args)
-        bus = bus_config.open()
+        telemetry = None
+        if publish is not None:
+            telemetry = Publisher(telemetry_from_args(args), publish)
+            for node in drives.nodes:
+                drive_config(telemetry, node, {
+                    "node_id": node.node_id, "robot": "two-link", "ts_us": ts_us,
+                    "params": params.to_dict(), "m2_step": args.m2_step,
+                    "heartbeat_ms": args.heartbeat_ms, "clock": args.clock})
+        try:
+            bus = bus_config.open()
+        except HilBenchError:
+            if telemetry is not None:
+                telemetry.close()
+            raise
     except (HilBenchError, ValueError) as err:
         if args.debug:
             raise
         print(f"error: {err}", file=sys.stderr)
         return 2
-    code = serve(bus, drives, None, args.parent_pid, fd=bus_config.fd)  # type: ignore[arg-type]
+    code = serve(bus, drives, None, args.parent_pid, fd=bus_config.fd,  # type: ignore[arg-type]
+                 telemetry=telemetry)
     if args.record is not None:
         try:
             save_records(args.record, drives)

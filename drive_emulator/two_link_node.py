@@ -291,6 +291,8 @@ class TwoLinkDrives:
             self.shared.peers[j] = _command_of(node)
         self.clock = self.nodes[0].clock
         self.stats = self.nodes[0].stats
+        #: The records are saved at the end (``--record``): telemetry must not drain them.
+        self.keeps_record = record
         self._m2_step: tuple[float, float] | None = None
 
     @property

@@ -13,8 +13,10 @@ from bench import cli
 from bench.config import BusConfig
 from bench.controller.mimo import build_mimo
 from bench.design.two_link_offline import simulate
+from bench.recording import read_columns
+from bench.runner import RecordingPlan
 from bench.two_link_reference import joint_reference
-from bench.two_link_run import TwoLinkScenario, aligned, execute, metrics
+from bench.two_link_run import TwoLinkScenario, aligned, execute, metrics, plot_recording
 from drive_emulator.two_link import TwoLinkArm, load_params
 from drive_emulator.two_link_node import VOLT_PER_COUNT, TwoLinkDrives
 from protocols import cob, nmt
@@ -73,13 +75,16 @@ def test_m2_step_changes_the_plant_at_its_time() -> None:
 
 def test_bench_run_matches_the_offline_loop_and_repeats(tmp_path: Path) -> None:
     """Over CAN in lockstep, the same counts and commands as the offline loop, every cycle;
-    a second run gives the same drive records, bit for bit."""
+    a second run, with the recorder, gives the same drive records, bit for bit, and its
+    MCAP recording holds both drives' channels and the controller's, row for row."""
     s = TwoLinkScenario(law="h2", reference="step", duration_s=0.25)
     records = []
+    outcome = None
     for i in range(2):
         bus = BusConfig(interface="hilbench", channel=f"tl{os.getpid()}x{i}", fd=True)
         out = tmp_path / f"run{i}"
-        execute(s, bus, out, timeout_s=240)
+        outcome = execute(s, bus, out, timeout_s=240,
+                          recording=RecordingPlan() if i else None)
         records.append(out)
     data = aligned(records[0])
     offline = simulate(build_mimo("h2", 1e-3), load_params(), joint_reference("step"),
@@ -97,6 +102,19 @@ def test_bench_run_matches_the_offline_loop_and_repeats(tmp_path: Path) -> None:
         for key in a.files:
             if key != "stats_json":
                 np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+        # The recording, read back: every drive cycle of both joints, every master cycle.
+        assert outcome is not None and outcome.error is None, outcome
+        assert outcome.stats is not None and outcome.stats["lost_samples"] == 0
+        mcap = records[1] / "recording.mcap"
+        for j in (1, 2):
+            rows = read_columns(mcap, f"/drive{j}/state")
+            np.testing.assert_array_equal(rows["arm_counts"], b[f"drive{j}_arm_counts"])
+            np.testing.assert_array_equal(rows["current_a"], b[f"drive{j}_current_a"])
+    ctrl = read_columns(mcap, "/controller/state")
+    np.testing.assert_array_equal(ctrl["counts1"], data["counts"][:, 0])
+    np.testing.assert_array_equal(ctrl["command2"], data["command"][:, 1])
+    assert [p.name for p in plot_recording(mcap, tmp_path / "plots")] == ["run.png"]
+    assert (tmp_path / "plots" / "run.png").stat().st_size > 10_000
 
 
 def test_both_nodes_pass_conformance_checks() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import control
@@ -12,6 +13,9 @@ from scipy.integrate import solve_ivp
 
 from bench.controller.mimo import MimoSpec, committed_h2, h2_spec, pid2_spec
 from bench.design import h2
+from bench.design.discrete import DiscreteSS
+from bench.design.two_link_offline import simulate
+from bench.two_link_reference import STEP_AT_S, joint_reference
 from drive_emulator import two_link
 from drive_emulator.two_link import TwoLinkArm, derivative, linearize, load_params
 from protocols.errors import ConfigError
@@ -147,6 +151,43 @@ def test_committed_h2_is_todays_design(design: h2.H2Design, tmp_path: Path) -> N
         fa, fb = (s.k.c @ np.linalg.solve(z * np.eye(4) - s.k.a, s.k.b) + s.k.d
                   for s in (committed, fresh))
         assert np.allclose(fa, fb, rtol=1e-6, atol=1e-9)
+    assert committed.reference_filter is not None and fresh.reference_filter is not None
+    ca, fr = committed.reference_filter, fresh.reference_filter
+    assert np.allclose(ca.a, fr.a, rtol=1e-6) and np.allclose(ca.c @ ca.b, fr.c @ fr.b, rtol=1e-6)
     path = tmp_path / "k.json"
     fresh.save(path)
-    assert MimoSpec.load(path).k.a.shape == (4, 4)
+    loaded = MimoSpec.load(path)
+    assert loaded.k.a.shape == (4, 4)
+    assert loaded.reference_filter is not None
+    np.testing.assert_array_equal(loaded.reference_filter.a, fr.a)
+
+
+def _unit_dc(f: DiscreteSS) -> np.ndarray:
+    return f.c @ np.linalg.solve(np.eye(f.a.shape[0]) - f.a, f.b) + f.d
+
+
+def test_reference_filter_takes_out_the_step_overshoot(design: h2.H2Design) -> None:
+    """The loop overshoots around the full arm, not around the design model; the
+    reference filter (unit DC gain, stable, from the sampled loop's poles) takes the
+    overshoot out in the continuous loop and in the bench's discrete loop, which
+    still settles well within the paper's half second."""
+    info = design.reference_filter_info
+    assert max(design.checks["step_overshoot_pct_design_model"]) < 0.5
+    assert min(info["step_overshoot_pct_full_model"]["without"]) > 2.0
+    assert max(info["step_overshoot_pct_full_model"]["with"]) < 0.5
+    f = design.reference_filter
+    assert f is not None
+    np.testing.assert_allclose(_unit_dc(f), np.eye(2), atol=1e-9)
+    assert np.max(np.abs(np.linalg.eigvals(f.a))) < 1.0
+    # The bench's loop: ZOH, one-cycle delay, 10 mV and encoder quantization, 100 V limit,
+    # the nonlinear arm; the paper's step at 0.5 s, half a second to settle.
+    step = round(STEP_AT_S / design.options.ts_s)
+    run = simulate(h2_spec(design), design.params, joint_reference("step"), 2 * step)
+    q = np.degrees(run.q_rad[step:])
+    assert np.all(q.max(axis=0) - 60.0 < 0.005 * 30.0)  # under 0.5 % of the step
+    inside = np.abs(q - 60.0) < 0.02 * 30.0
+    assert np.all(inside[round(0.3 / design.options.ts_s):])
+    # Without the filter the same loop overshoots by over 2 %.
+    bare = replace(h2_spec(design), reference_filter=None)
+    run = simulate(bare, design.params, joint_reference("step"), 2 * step)
+    assert np.all(np.degrees(run.q_rad[step:]).max(axis=0) - 60.0 > 0.02 * 30.0)

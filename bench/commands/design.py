@@ -139,6 +139,14 @@ def _two_link(args: argparse.Namespace) -> int:
           f"{checks['full_model_closed_loop_abscissa']:.3g} rad/s; sampled loop "
           f"({ts_s * 1e6:g} us, one-cycle delay) spectral radius "
           f"{checks['sampled_radius_full_model']:.8f}")
+    rf = d.reference_filter_info
+    if rf:
+        ov = rf["step_overshoot_pct_full_model"]
+        print(f"reference filter: {rf['kind']}, pole {rf['pole_rad_s']:.4g} rad/s; continuous "
+              f"step overshoot around the full model {ov['without'][0]:.2f} / "
+              f"{ov['without'][1]:.2f} % without, {ov['with'][0]:.2f} / {ov['with'][1]:.2f} % "
+              f"with (the design model: "
+              f"{max(checks['step_overshoot_pct_design_model']):.2f} %)")
     eps = checks["eps_check"]
     print(f"eps / 10: H2 norm ratio {eps['h2_norm_ratio']:.6f}, loop gain change "
           f"{eps['max_rel_change_loop_gain_1rad_s']:.2e}")

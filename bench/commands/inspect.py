@@ -327,6 +327,10 @@ def plot_recording(path: Path, out_dir: Path, reference: Any = None) -> list[Pat
     from bench.plots import plot_run
 
     topics = [c.topic for c in channels(path)]
+    if any(t.endswith("/drive2/state") for t in topics):
+        from bench.two_link_run import plot_recording as plot_two_link
+
+        return plot_two_link(path, out_dir)  # the two-link arm: both joints, Figs 5-8 style
     ctrl_topic = next((t for t in topics if t.endswith("/controller/state")), None)
     drive_topic = _drive_topic(topics)
     if drive_topic is None:

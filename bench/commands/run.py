@@ -104,6 +104,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="two-link: the gripper mass m2 becomes KG kg at AT_S s of the drives' "
                    "simulated time")
     t.add_argument("--arm-params", type=Path, help="two-link arm parameter file (TOML)")
+    t.add_argument("--reference-filter", choices=["auto", "on", "off"], default="auto",
+                   help="two-link: feed the reference through the controller file's reference "
+                   "filter (auto: for the step, not the sine; docs/two-link.md) (default: "
+                   "%(default)s)")
     rt = p.add_argument_group("real-time loop (--clock realtime; benchmarks/README.md has "
                               "what each buys)")
     rt.add_argument("--rt-spin-us", type=number(ge=0, le=1e5, unit=" us"),
@@ -325,13 +329,15 @@ def _run_two_link(args: argparse.Namespace) -> int:
     scenario = TwoLinkScenario(law=args.law if controller is None else "h2",
                                controller_file=controller, reference=args.joint_reference,
                                duration_s=args.duration, ts_us=ts_us, m2_step=m2,
+                               reference_filter=args.reference_filter,
                                params_file=(str(args.arm_params.resolve()) if args.arm_params
                                             else None))
     bus = _bus(args)
+    plan = recording_plan_from_args(args)
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-two-link-{law}"
     writable_dir(out, "output directory")
     try:
-        metrics, code = run(scenario, bus, out)
+        metrics, code = run(scenario, bus, out, recording=plan)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")

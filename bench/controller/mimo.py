@@ -41,6 +41,10 @@ class MimoSpec:
     #: integrators). Off for the H2 controller: its states are an observer of
     #: the plant, and a frozen observer is a wrong one.
     freeze_when_limited: bool = False
+    #: The second degree of freedom: ``r_f = F(r)``, 2x2 with unit DC gain, and
+    #: the loop is fed ``e = r_f - q`` (None: ``e = r - q``). See
+    #: ``bench.design.h2.reference_filter``.
+    reference_filter: DiscreteSS | None = None
 
     @property
     def ts_s(self) -> float:
@@ -49,9 +53,12 @@ class MimoSpec:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
-        return {"kind": "mimo", "name": self.name, "ts_s": self.ts_s, "k": self.k.to_dict(),
-                "limit_v": self.limit_v, "freeze_when_limited": self.freeze_when_limited,
-                "provenance": self.provenance}
+        out = {"kind": "mimo", "name": self.name, "ts_s": self.ts_s, "k": self.k.to_dict(),
+               "limit_v": self.limit_v, "freeze_when_limited": self.freeze_when_limited,
+               "provenance": self.provenance}
+        if self.reference_filter is not None:
+            out["reference_filter"] = self.reference_filter.to_dict()
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> MimoSpec:
@@ -71,8 +78,16 @@ class MimoSpec:
             limit = float(data.get("limit_v", DEFAULT_LIMIT_V))
             if not (math.isfinite(limit) and limit > 0):
                 raise ValueError(f"limit_v {limit} must be positive")
+            f = data.get("reference_filter")
+            rf = None if f is None else DiscreteSS.from_dict(f)
+            if rf is not None:
+                if rf.b.shape[1] != 2 or rf.c.shape[0] != 2:
+                    raise ValueError(f"reference_filter is {rf.c.shape[0]}x{rf.b.shape[1]}, "
+                                     "not 2x2")
+                if not math.isclose(rf.ts_s, k.ts_s, rel_tol=1e-9):
+                    raise ValueError(f"reference_filter ts_s {rf.ts_s} is not K's {k.ts_s}")
             return cls(str(data["name"]), k, limit, dict(data.get("provenance", {})),
-                       bool(data.get("freeze_when_limited", False)))
+                       bool(data.get("freeze_when_limited", False)), rf)
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ConfigError(f"bad MIMO controller description: {err}") from err
 
@@ -100,7 +115,16 @@ class MimoLaw:
     def __init__(self, spec: MimoSpec) -> None:
         self.spec = spec
         self._k = Stepper(spec.k)
+        self._f = None if spec.reference_filter is None else Stepper(spec.reference_filter)
         self.limited = False
+
+    def reference(self, r_rad: tuple[float, float]) -> tuple[float, float]:
+        """The reference the loop follows this cycle: ``F(r)`` with a reference
+        filter, ``r`` itself without (call once per cycle, before :meth:`update`)."""
+        if self._f is None:
+            return r_rad
+        rf = self._f.step(np.asarray(r_rad, float))
+        return float(rf[0]), float(rf[1])
 
     def update(self, e_rad: tuple[float, float]) -> tuple[float, float]:
         """Command voltages (V) for the joint errors ``e_rad`` (rad) of this cycle."""
@@ -190,4 +214,5 @@ def build_mimo(law: str, ts_s: float) -> MimoSpec:
 def h2_spec(design: Any) -> MimoSpec:
     """The controller file of an :class:`bench.design.h2.H2Design`."""
     limit = min(j.limit_v for j in design.params.joints)
-    return MimoSpec("h2", design.discrete, limit, design.provenance())
+    return MimoSpec("h2", design.discrete, limit, design.provenance(),
+                    reference_filter=design.reference_filter)

@@ -23,7 +23,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import can
@@ -34,6 +34,13 @@ from bench.commands._args import Parser, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.master import ProcessData, _enable_step, load_process_data
 from bench.controller.mimo import MIMO_LAWS, MimoLaw, MimoSpec, build_mimo
+from bench.telemetry.config import (
+    add_publish_arguments,
+    publish_options_from_args,
+    telemetry_from_args,
+)
+from bench.telemetry.publisher import Publisher
+from bench.telemetry.sources import two_link_controller_tap
 from bench.two_link_reference import (
     REFERENCES,
     JointReference,
@@ -96,6 +103,8 @@ class TwoLinkMaster:
         self._have = {n: 0 for n in NODES}
         self._cycle = 0
         self._send_batch = getattr(bus, "send_batch", None)
+        #: Called after each cycle's record entries are in (telemetry hooks in here).
+        self.on_cycle: Callable[[], None] | None = None
 
     def _send(self, *frames: tuple[int, bytes]) -> None:
         msgs = [can.Message(arbitration_id=c, data=d, is_extended_id=False, is_fd=self.fd,
@@ -198,8 +207,9 @@ class TwoLinkMaster:
         for k in range(cycles):
             t = k * self.ts_s
             r = self.reference(t)
+            rf = self.law.reference(r)
             c1, c2 = self.joint_counts[1], self.joint_counts[2]
-            u = self.law.update((r[0] - counts_to_rad(c1), r[1] - counts_to_rad(c2)))
+            u = self.law.update((rf[0] - counts_to_rad(c1), rf[1] - counts_to_rad(c2)))
             cmd = (volts_to_command(u[0]), volts_to_command(u[1]))
             rec.time_s.append(t)
             rec.ref1_rad.append(r[0])
@@ -210,6 +220,8 @@ class TwoLinkMaster:
             rec.command2.append(cmd[1])
             rec.statusword1.append(self.statusword[1])
             rec.statusword2.append(self.statusword[2])
+            if self.on_cycle is not None:
+                self.on_cycle()
             self._exchange(on, cmd)
             if any(self.statusword[n] & cia402.SW_FAULT for n in NODES):
                 raise DriveError(f"a node is in FAULT at cycle {self._cycle} "
@@ -230,12 +242,14 @@ def _rank(state: State) -> int:
     return order.index(state) if state in order else 0
 
 
-def save_record(path: Path, rec: TwoLinkRecord, law: str) -> None:
-    """The master's record as .npz, written atomically."""
+def save_record(path: Path, rec: TwoLinkRecord, law: str, filtered: bool = False) -> None:
+    """The master's record as .npz, written atomically (``filtered``: the law fed its
+    reference filter)."""
     data = asdict(rec)
     arrays = {k: np.asarray(v) for k, v in data.items() if isinstance(v, list)}
     arrays["meta_json"] = np.asarray(json.dumps(
         {"enable_cycle": rec.enable_cycle, "loop_wall_s": rec.loop_wall_s, "law": law,
+         "reference_filter": filtered,
          "emergencies": rec.emergencies}))
     write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
 
@@ -255,9 +269,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds after enable (default: %(default)s)")
     p.add_argument("--ts-us", type=number(gt=0, unit=" us"), default=1000.0,
                    help="cycle time in microseconds (default: %(default)s)")
+    p.add_argument("--reference-filter", choices=["on", "off"], default="on",
+                   help="feed the reference through the controller's reference filter, if it "
+                   "has one (default: %(default)s)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    add_publish_arguments(p)
     return p
 
 
@@ -268,30 +286,45 @@ def main(argv: list[str] | None = None) -> int:
     ts_s = args.ts_us * 1e-6
     try:
         spec = MimoSpec.load(args.controller) if args.controller else build_mimo(args.law, ts_s)
+        if args.reference_filter == "off":
+            spec = replace(spec, reference_filter=None)
         if not math.isclose(spec.ts_s, ts_s, rel_tol=1e-9):
             raise ConfigError(f"controller is for {spec.ts_s * 1e6:g} us, the run for "
                               f"{args.ts_us:g} us")
         bus_config = bus_config_from_args(args)
+        publish = publish_options_from_args(args)
         bus = bus_config.open()
     except (HilBenchError, ValueError) as err:
         if args.debug:
             raise
         print(f"error: {err}", file=sys.stderr)
         return 2
+    telemetry = None
     try:
         master = TwoLinkMaster(bus, MimoLaw(spec), joint_reference(args.reference), ts_s,
                                fd=bus_config.fd)
+        if publish is not None:
+            telemetry = Publisher(telemetry_from_args(args), publish)
+            tap = two_link_controller_tap(telemetry, master.record, drain=args.record is None)
+            master.on_cycle = tap.poll
+            telemetry.config("controller", {"robot": "two-link", "law": spec.name,
+                                            "reference": args.reference, "ts_us": args.ts_us,
+                                            "reference_filter": spec.reference_filter is not None,
+                                            "duration_s": args.duration,
+                                            "controller": spec.to_dict()})
         rec = master.run(args.duration)
     except (DriveError, DriveTimeoutError, HilBenchError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     finally:
         bus.shutdown()
+        if telemetry is not None:
+            telemetry.close()
     if args.parent_pid is not None and os.getppid() != args.parent_pid:
         return 1
     if args.record is not None:
         try:
-            save_record(args.record, rec, spec.name)
+            save_record(args.record, rec, spec.name, spec.reference_filter is not None)
         except OSError as err:
             print(f"error: cannot write {args.record}: {err.strerror or err}", file=sys.stderr)
             return 5

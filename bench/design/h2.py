@@ -16,6 +16,7 @@ Steps
    (scipy), ``u = -Kc x_hat``, a Kalman filter with gain ``Kf``; order =
    plant order + 2 (4 for the 2-state model), 2x2.
 6. Discretization at the bench's cycle time.
+7. The reference filter (the second degree of freedom), see below.
 
 The integrator in W1
 --------------------
@@ -26,6 +27,26 @@ rank at ``w = 0``). The pole is moved to ``-eps`` (default 1e-3 rad/s,
 a time constant of 17 min, far beyond any run). :func:`design` re-designs with
 ``eps / 10`` and reports how little the closed loop changes
 (``eps_check`` in the provenance).
+
+The reference filter
+--------------------
+On the design model the loop ``q = T r`` has no overshoot: the balanced
+residualization turns the arm's neglected lags (the mechanical poles near
+-74 and -94 rad/s, the electrical ones beyond) into a feedthrough with
+right-half-plane transmission zeros (near +69 and +85 rad/s), and the
+cheap-control H2 loop puts its poles on their mirror images, on the real
+axis. Around the full 8th-order model the same controller gives two pole
+pairs of damping ratio 0.71 instead (the integral-of-error weight with a
+small control weight: the Butterworth pattern) and a 4-5 % overshoot, which
+no ``W2`` changes (1e-2 to 1e4: 3.9-4.8 %). The feedback loop, the paper's,
+is left as it is (its H2 norm, stability margins and load rejection with
+it); the reference enters it through ``F``: per joint a critically damped
+double lag ``sigma^2 / (s + sigma)^2``, unit DC gain, ZOH, with ``-sigma`` the
+real part of the slowest oscillatory pole pair of the bench's sampled loop
+(1 ms, one-cycle delay) around the full model. The sampled loop's pairs are
+less damped than the continuous ones (0.62-0.64); a single lag at ``-sigma``
+still overshoots by 0.9 % there, the double lag by under 0.2 %.
+``H2Options(reference_filter=False)`` leaves it out.
 
 Discretization
 --------------
@@ -68,6 +89,7 @@ class H2Options:
     w1_eps : W1 pole at ``-eps`` (rad/s), see the module docstring
     w2_gain : W2 (eq 30: 1e-2)
     ts_s : cycle time of the discrete controller (s)
+    reference_filter : add the reference filter (module docstring)
     """
 
     q_op_deg: tuple[float, float] = (0.0, 0.0)
@@ -76,6 +98,7 @@ class H2Options:
     w1_eps: float = 1e-3
     w2_gain: float = 1e-2
     ts_s: float = TWO_LINK_TS_S
+    reference_filter: bool = True
 
     def __post_init__(self) -> None:
         if not 1 <= self.order <= 8:
@@ -258,17 +281,17 @@ def h2_norm_gramian(sys: control.StateSpace) -> float:
     return math.sqrt(max(float(np.trace(c @ wc @ c.T)), 0.0))
 
 
-def sampled_radius(plant: control.StateSpace, kd: DiscreteSS) -> float:
-    """Spectral radius of the bench's sampled loop: ZOH plant, one-cycle command delay.
+def sampled_loop(plant: control.StateSpace, kd: DiscreteSS) -> np.ndarray:
+    """State matrix of the bench's sampled loop: ZOH plant, one-cycle command delay.
 
     At SYNC k the drive samples ``q_k``; the master's ``u_k = K(r - q)`` is
-    latched at SYNC k+1 and held over [k+1, k+2].
+    latched at SYNC k+1 and held over [k+1, k+2]. State ``[x_plant, x_k, u_latched]``.
     """
     pd = control.c2d(plant, kd.ts_s, method="zoh")
     ap, bp, cp = (np.asarray(m, float) for m in (pd.A, pd.B, pd.C))
     n, nu = ap.shape[0], bp.shape[1]
     nk = kd.a.shape[0]
-    # State [x_plant, x_k, u_latched]; e = -C x (r = 0).
+    # e = -C x (r = 0).
     a = np.zeros((n + nk + nu,) * 2)
     a[:n, :n] = ap
     a[:n, n + nk:] = bp
@@ -276,7 +299,12 @@ def sampled_radius(plant: control.StateSpace, kd: DiscreteSS) -> float:
     a[n:n + nk, n:n + nk] = kd.a
     a[n + nk:, :n] = -kd.d @ cp
     a[n + nk:, n:n + nk] = kd.c
-    return float(np.max(np.abs(np.linalg.eigvals(a))))
+    return a
+
+
+def sampled_radius(plant: control.StateSpace, kd: DiscreteSS) -> float:
+    """Spectral radius of :func:`sampled_loop`."""
+    return float(np.max(np.abs(np.linalg.eigvals(sampled_loop(plant, kd)))))
 
 
 @dataclass
@@ -293,6 +321,8 @@ class H2Design:
     controller: H2Controller
     discrete: DiscreteSS
     checks: dict[str, Any] = field(default_factory=dict)
+    reference_filter: DiscreteSS | None = None
+    reference_filter_info: dict[str, Any] = field(default_factory=dict)
 
     def provenance(self) -> dict[str, Any]:
         """JSON-ready record of how the controller was made."""
@@ -313,6 +343,7 @@ class H2Design:
                            "poles": [_c(z) for z in np.linalg.eigvals(self.controller.k.A)],
                            "h2_norm": self.controller.norm},
             "discretization": "zoh",
+            "reference_filter": self.reference_filter_info or None,
             "ts_s": o.ts_s,
             "checks": self.checks,
         }
@@ -357,7 +388,60 @@ def design(opts: H2Options | None = None, params: TwoLinkParams | None = None) -
                       "max_rel_change_loop_gain_1rad_s": _loop_change(reduced, ctrl.k,
                                                                      finer.k)},
     }
-    return H2Design(opts, params, full, bal, reduced, truncated, plant, ctrl, kd, checks)
+    rf, info = None, {}
+    if opts.reference_filter:
+        sigma, fc = reference_filter(full, kd)
+        rf = DiscreteSS.from_continuous_zoh(fc, opts.ts_s)
+        info = {"kind": "double lag sigma^2/(s+sigma)^2 per joint, unit DC gain, ZOH",
+                "pole_rad_s": -sigma, "time_constant_s": 1.0 / sigma,
+                "rule": "-sigma: the real part of the slowest oscillatory pole pair of "
+                        "the bench's sampled loop (ZOH, one-cycle delay) around the full "
+                        "model",
+                "step_overshoot_pct_full_model": {
+                    "without": step_overshoot_pct(full, ctrl.k),
+                    "with": step_overshoot_pct(full, ctrl.k, fc)}}
+    checks["step_overshoot_pct_design_model"] = step_overshoot_pct(reduced, ctrl.k)
+    return H2Design(opts, params, full, bal, reduced, truncated, plant, ctrl, kd, checks, rf,
+                    info)
+
+
+def reference_filter(plant: control.StateSpace, kd: DiscreteSS
+                     ) -> tuple[float, control.StateSpace]:
+    """``(sigma, F)``: ``F = sigma^2 / (s + sigma)^2 I``, with ``-sigma`` the real part
+    of the slowest oscillatory pole pair of the bench's sampled loop around ``plant``
+    (:func:`sampled_loop`; its poles ``z`` seen as ``s = ln(z) / ts``).
+
+    Raises
+    ------
+    ValueError
+        If that loop has no oscillatory pole pair (no overshoot for the filter
+        to take out) or is not stable.
+    """
+    z = np.linalg.eigvals(sampled_loop(plant, kd))
+    z = z[np.abs(z) > 1e-9]
+    s = np.log(z.astype(complex)) / kd.ts_s
+    # Oscillatory: a pair with 0 < omega < Nyquist (z on the negative real axis is not one).
+    pairs = [p for p in s if 1e-9 * abs(p) < p.imag < 0.99 * math.pi / kd.ts_s]
+    if not pairs:
+        raise ValueError("the sampled loop has no oscillatory pole pair")
+    sigma = float(min(-p.real for p in pairs))
+    if sigma <= 0:
+        raise ValueError("the sampled loop around the full model is not stable")
+    lag = control.ss(-sigma, sigma, 1.0, 0.0)
+    return sigma, control.append(lag * lag, lag * lag)
+
+
+def step_overshoot_pct(g: control.StateSpace, k: control.StateSpace,
+                       f: control.StateSpace | None = None, horizon_s: float = 1.0
+                       ) -> list[float]:
+    """Per joint, the continuous loop's overshoot (% of a unit step on both references)."""
+    loop = control.feedback(g * k, np.eye(g.noutputs))
+    if f is not None:
+        loop = loop * f
+    t = np.linspace(0.0, horizon_s, 10001)
+    _, y = control.forced_response(loop, t, np.ones((g.noutputs, t.size)))
+    y = np.asarray(y)
+    return [float(max(0.0, (np.max(y[i]) - 1.0) * 100.0)) for i in range(g.noutputs)]
 
 
 def _abscissa(g: control.StateSpace, k: control.StateSpace) -> float:

@@ -3,7 +3,8 @@
 What the bench does in lockstep, cycle by cycle, from the cycle the master
 first runs its law (both drives OPERATION ENABLED, the arm at rest hanging
 down): at SYNC k the drives sample the joint encoders (2^20 counts/rev), the
-master computes ``u_k = K(q*(t_k) - q_k)``, rounds it to 10 mV and sends it;
+master computes ``u_k = K(F(q*)(t_k) - q_k)`` (``F`` the law's reference
+filter, if it has one), rounds it to 10 mV and sends it;
 the drives latch it at SYNC k+1 and the plant integrates [k+1, k+2] with it.
 Used to check a bench run count for count and to predict results quickly.
 """
@@ -63,7 +64,8 @@ def simulate(spec: MimoSpec, params: TwoLinkParams, reference: JointReference,
     for k in range(cycles):
         c = (enc.counts(arm.x[0]), enc.counts(arm.x[2]))
         r = reference(k * ts)
-        u = law.update((r[0] - counts_to_rad(c[0]), r[1] - counts_to_rad(c[1])))
+        rf = law.reference(r)
+        u = law.update((rf[0] - counts_to_rad(c[0]), rf[1] - counts_to_rad(c[1])))
         cmd = (volts_to_command(u[0]), volts_to_command(u[1]))
         out["ref"][k], out["counts"][k], out["cmd"][k] = r, c, cmd
         out["q"][k], out["i"][k] = (arm.x[0], arm.x[2]), (arm.x[4], arm.x[5])

@@ -4,6 +4,9 @@
   motor, gear-output and load-tip positions and velocities, the quantized
   encoder readings, torque commanded and applied, statusword and CiA 402
   state. Fields follow :class:`drive_emulator.node.CycleRecord`.
+* ``drive1/state``, ``drive2/state`` of the two-link arm (one process, both
+  joints): the same per joint, plus the armature current, the motor voltage
+  and the command voltage (:class:`drive_emulator.two_link_node.JointRecord`).
 * ``controller/state`` -- every control cycle: reference, the measurements
   the law used, its errors and command, its internal states. Fields follow
   :class:`bench.controller.master.ControllerRecord` plus the law's signals.
@@ -69,6 +72,43 @@ CONTROLLER_DOCS = {
 
 _NOT_PER_CYCLE = {"frames", "emergencies"}
 
+JOINT_DOCS = {
+    **DRIVE_DOCS,
+    "current_a": "armature current (A)",
+    "motor_voltage_v": "armature voltage, the amplifier's output (V)",
+    "command_v": "command voltage the drive holds this cycle (V)",
+}
+
+TWO_LINK_CONTROLLER_DOCS = {
+    "ref1_rad": "joint 1 reference as run (rad)",
+    "ref2_rad": "joint 2 reference as run (rad)",
+    "counts1": "joint 1 encoder counts the law used (2^20 per rev)",
+    "counts2": "joint 2 encoder counts the law used (2^20 per rev)",
+    "command1": "joint 1 command 0x6071 sent (10 mV)",
+    "command2": "joint 2 command 0x6071 sent (10 mV)",
+    "statusword1": "joint 1 statusword received",
+    "statusword2": "joint 2 statusword received",
+}
+
+
+class _Taps:
+    """Several taps polled, flushed and released as one (a process serving two nodes)."""
+
+    def __init__(self, taps: list[ColumnTap]) -> None:
+        self.taps = taps
+
+    def poll(self) -> None:
+        for t in self.taps:
+            t.poll()
+
+    def flush(self) -> None:
+        for t in self.taps:
+            t.flush()
+
+    def release(self) -> None:
+        for t in self.taps:
+            t.release()
+
 
 def _list_fields(record: Any, exclude: set[str]) -> dict[str, list[Any]]:
     """The per-cycle lists of a record dataclass (one entry per cycle)."""
@@ -76,8 +116,9 @@ def _list_fields(record: Any, exclude: set[str]) -> dict[str, list[Any]]:
             if f.name not in exclude and isinstance(value := getattr(record, f.name), list)}
 
 
-def drive_tap(publisher: Publisher, node: DriveNode, drain: bool) -> ColumnTap:
-    """The tap of ``drive<id>/state`` on the node's cycle record.
+def drive_tap(publisher: Publisher, node: DriveNode, drain: bool) -> ColumnTap | _Taps:
+    """The tap of ``drive<id>/state`` on the node's cycle record (of both joints'
+    ``drive1/state`` and ``drive2/state`` for the two-link arm's pair of nodes).
 
     Parameters
     ----------
@@ -85,12 +126,34 @@ def drive_tap(publisher: Publisher, node: DriveNode, drain: bool) -> ColumnTap:
     node : a node that keeps a record (``record=True``)
     drain : the record is kept only for telemetry (no record directory asked for)
     """
+    pair = getattr(node, "nodes", None)
+    if pair is not None:
+        # The two-link arm: one tap per joint node; a record kept for --record is not drained.
+        keep = bool(getattr(node, "keeps_record", False))
+        return _Taps([_joint_tap(publisher, n, drain and not keep) for n in pair])
     rec = node.record
     if rec is None:
         raise ValueError("the drive node keeps no cycle record to publish")
     columns = _list_fields(rec, {"time_s"})
     return ColumnTap(publisher, f"drive{node.node_id}", "state", "hilbench_msgs/msg/DriveState",
                      rec.time_s, columns, DRIVE_DOCS, drain)
+
+
+def _joint_tap(publisher: Publisher, node: DriveNode, drain: bool) -> ColumnTap:
+    rec = node.record
+    if rec is None:
+        raise ValueError("the joint node keeps no cycle record to publish")
+    return ColumnTap(publisher, f"drive{node.node_id}", "state", "hilbench_msgs/msg/JointState",
+                     rec.time_s, _list_fields(rec, {"time_s"}), JOINT_DOCS, drain)
+
+
+def two_link_controller_tap(publisher: Publisher, record: Any, drain: bool) -> ColumnTap:
+    """``controller/state`` of the two-link master's record
+    (:class:`bench.controller.two_link.TwoLinkRecord`)."""
+    return ColumnTap(publisher, "controller", "state",
+                     "hilbench_msgs/msg/TwoLinkControllerState", record.time_s,
+                     _list_fields(record, _NOT_PER_CYCLE | {"time_s"}),
+                     {**CONTROLLER_DOCS, **TWO_LINK_CONTROLLER_DOCS}, drain)
 
 
 def drive_config(publisher: Publisher, node: DriveNode, settings: dict[str, Any],
