@@ -227,7 +227,7 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise ConfigError(f"scenario record {args.scenario_record}: {err}") from err
     if args.robot == "two-link":
-        return _run_two_link(args)
+        return _run_two_link(args, scenario_file)
     from bench.controller.mimo import MIMO_LAWS
 
     if args.law in MIMO_LAWS:
@@ -287,7 +287,7 @@ def _run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def _run_two_link(args: argparse.Namespace) -> int:
+def _run_two_link(args: argparse.Namespace, scenario_file: dict[str, Any] | None = None) -> int:
     from bench.controller.mimo import MIMO_LAWS, MimoSpec
     from bench.two_link_run import TwoLinkScenario, run, summary
     from drive_emulator.two_link import load_params
@@ -342,11 +342,18 @@ def _run_two_link(args: argparse.Namespace) -> int:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")
         return EXIT_FAILED
+    criteria_passed = True
+    if scenario_file is not None:
+        criteria_passed = judge(metrics, scenario_file, out)
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
         print(f"run written to {out}/ (metrics.json, run.png, drive.npz, controller.npz)")
         print(summary(metrics))
+    for r in metrics.get("criteria", []):
+        print(f"criterion {'passed' if r['passed'] else 'FAILED'}: {r['name']}: {r['reason']}")
+    if code == 0 and not criteria_passed:
+        return EXIT_FAILED
     return code
 
 
