@@ -27,6 +27,7 @@ Metrics (``metrics.json``)
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -51,6 +52,7 @@ from bench.runner import (
     _telemetry_metrics,
     _wait_for,
 )
+from bench.telemetry.bustap import RunTap
 from bench.telemetry.config import PublishOptions, TelemetryConfig, safe_chunk
 from bench.two_link_reference import STEP_AT_S
 
@@ -125,8 +127,9 @@ def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
     stop the drives.
 
     With ``recording`` (telemetry on) both drives publish ``drive1/state`` and
-    ``drive2/state``, the master ``controller/state``, and the recorder writes them
-    to ``OUT/recording.mcap``; returns its outcome (None without a recording).
+    ``drive2/state``, the master ``controller/state``, a tap on the bus
+    ``bus/frames`` and ``bus/load``, and the recorder writes them to
+    ``OUT/recording.mcap``; returns its outcome (None without a recording).
 
     Raises
     ------
@@ -142,22 +145,27 @@ def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
     plan = recording if recording is not None and recording.telemetry else None
     name = safe_chunk(run_name or out_dir.name)
-    with _bus_service(bus), _tees(logs) as tees, _processes() as procs:
+    with _bus_service(bus), _tees(logs) as tees, contextlib.ExitStack() as stack, \
+            _processes() as procs:
         recorder = None
+        tap: RunTap | None = None
         telemetry: list[str] = []
         if plan is not None:
             connect = list(plan.net.connect)
             if plan.recorder:
                 recorder = _Recorder(s, bus, plan, out_dir, name, env, tees["recorder"],
-                                     sources=("drive1", "drive2", "controller"))
+                                     sources=("drive1", "drive2", "controller", "bus"))
                 procs.append(recorder.proc)
                 connect.insert(0, recorder.endpoint)
             expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
             net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
                                   plan.net.zenoh_config)
-            telemetry = [*net.to_args(), *PublishOptions(
-                name, plan.batch_cycles, plan.queue_batches,
-                10.0 if expected else 0.0).to_args()]
+            options = PublishOptions(name, plan.batch_cycles, plan.queue_batches,
+                                     10.0 if expected else 0.0)
+            telemetry = [*net.to_args(), *options.to_args()]
+            # The bus channel is the bus: a listening client, on before the drives boot.
+            tap = RunTap(bus, net, options, s.ts_us * 1e-6)
+            stack.callback(tap.close)
         pid = ["--parent-pid", str(os.getpid())]
         drive = tees["drive"].start(
             [sys.executable, *s.drive_args(bus, out_dir / "drive.npz"), *pid, *telemetry], env)
@@ -168,6 +176,8 @@ def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
         procs.append(ctrl)
         try:
             _wait_for(drive, ctrl, tees, timeout)
+            if tap is not None:
+                tap.close()  # after the drives' last frame, before the recorder stops
         except RunError as err:
             if recorder is None:
                 raise

@@ -110,6 +110,12 @@ def test_bench_run_matches_the_offline_loop_and_repeats(tmp_path: Path) -> None:
             rows = read_columns(mcap, f"/drive{j}/state")
             np.testing.assert_array_equal(rows["arm_counts"], b[f"drive{j}_arm_counts"])
             np.testing.assert_array_equal(rows["current_a"], b[f"drive{j}_current_a"])
+        # The bus channel: a SYNC per drive cycle, and each node's TPDO1 after each.
+        frames = read_columns(mcap, "/bus/frames")
+        syncs = int(np.sum(frames["id"] == cob.SYNC_ID))
+        assert syncs == len(b["drive1_arm_counts"])
+        for n in (1, 2):
+            assert int(np.sum(frames["id"] == cob.tpdo_id(1, n))) == syncs
     ctrl = read_columns(mcap, "/controller/state")
     np.testing.assert_array_equal(ctrl["counts1"], data["counts"][:, 0])
     np.testing.assert_array_equal(ctrl["command2"], data["command"][:, 1])
