@@ -104,6 +104,10 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    help="two-link: the gripper mass m2 becomes KG kg at AT_S s of the drives' "
                    "simulated time")
     t.add_argument("--arm-params", type=Path, help="two-link arm parameter file (TOML)")
+    t.add_argument("--reference-filter", choices=["auto", "on", "off"], default="auto",
+                   help="two-link: feed the reference through the controller file's reference "
+                   "filter (auto: for the step, not the sine; docs/two-link.md) (default: "
+                   "%(default)s)")
     rt = p.add_argument_group("real-time loop (--clock realtime; benchmarks/README.md has "
                               "what each buys)")
     rt.add_argument("--rt-spin-us", type=number(ge=0, le=1e5, unit=" us"),
@@ -223,7 +227,7 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise ConfigError(f"scenario record {args.scenario_record}: {err}") from err
     if args.robot == "two-link":
-        return _run_two_link(args)
+        return _run_two_link(args, scenario_file)
     from bench.controller.mimo import MIMO_LAWS
 
     if args.law in MIMO_LAWS:
@@ -283,7 +287,7 @@ def _run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def _run_two_link(args: argparse.Namespace) -> int:
+def _run_two_link(args: argparse.Namespace, scenario_file: dict[str, Any] | None = None) -> int:
     from bench.controller.mimo import MIMO_LAWS, MimoSpec
     from bench.two_link_run import TwoLinkScenario, run, summary
     from drive_emulator.two_link import load_params
@@ -325,22 +329,31 @@ def _run_two_link(args: argparse.Namespace) -> int:
     scenario = TwoLinkScenario(law=args.law if controller is None else "h2",
                                controller_file=controller, reference=args.joint_reference,
                                duration_s=args.duration, ts_us=ts_us, m2_step=m2,
+                               reference_filter=args.reference_filter,
                                params_file=(str(args.arm_params.resolve()) if args.arm_params
                                             else None))
     bus = _bus(args)
+    plan = recording_plan_from_args(args)
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-two-link-{law}"
     writable_dir(out, "output directory")
     try:
-        metrics, code = run(scenario, bus, out)
+        metrics, code = run(scenario, bus, out, recording=plan)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")
         return EXIT_FAILED
+    criteria_passed = True
+    if scenario_file is not None:
+        criteria_passed = judge(metrics, scenario_file, out)
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:
         print(f"run written to {out}/ (metrics.json, run.png, drive.npz, controller.npz)")
         print(summary(metrics))
+    for r in metrics.get("criteria", []):
+        print(f"criterion {'passed' if r['passed'] else 'FAILED'}: {r['name']}: {r['reason']}")
+    if code == 0 and not criteria_passed:
+        return EXIT_FAILED
     return code
 
 
