@@ -52,6 +52,7 @@ from bench.telemetry.config import (
     safe_chunk,
     telemetry_from_args,
 )
+from bench.telemetry.live import LiveAddress
 from drive_emulator.axis import PEAK_TORQUE_NM
 from protocols.errors import ConfigError, HilBenchError, PeerLostError
 
@@ -211,7 +212,7 @@ class RecordingPlan:
         (off: such a run's verdict is ``telemetry_incomplete``, exit code 3)
     metadata : further metadata records (name, JSON object) for the recording, such as
         the scenario file the run came from
-    live : (host, port) where the recorder serves the run's channels to Foxglove
+    live : where (and to whom) the recorder serves the run's channels to Foxglove
         while it runs (``--live``; :mod:`bench.telemetry.live`), None: no live view
     """
 
@@ -224,7 +225,7 @@ class RecordingPlan:
     queue_batches: int = 256
     allow_loss: bool = False
     metadata: tuple[tuple[str, str], ...] = ()
-    live: tuple[str, int] | None = None
+    live: LiveAddress | None = None
 
 
 def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
@@ -332,7 +333,8 @@ class _Recorder:
         if plan.net.zenoh_config is not None:
             args += ["--zenoh-config", str(plan.net.zenoh_config)]
         if plan.live is not None:
-            args += ["--live", "--live-host", plan.live[0], "--live-port", str(plan.live[1])]
+            args += ["--live", "--live-host", plan.live.host, "--live-port", str(plan.live.port),
+                     *(["--live-allow-others"] if plan.live.allow_others else [])]
         self.proc = log.start(args, env)
         deadline = time.monotonic() + 30.0 * timing_slack()
         while not ready.exists() and self.proc.poll() is None and time.monotonic() < deadline:

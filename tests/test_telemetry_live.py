@@ -1,4 +1,5 @@
-"""The live view: a WebSocket client subscribes to a recorded channel and decodes it."""
+"""The live view: a WebSocket client subscribes to a recorded channel and decodes it;
+another local user is turned away before it sees a byte."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import asyncio
 import json
 import os
 import secrets
+import shutil
 import signal
 import struct
 import subprocess
@@ -24,15 +26,65 @@ from bench.telemetry.config import PublishOptions, TelemetryConfig, local_endpoi
 from bench.telemetry.publisher import ColumnTap, Publisher
 
 ROOT = Path(__file__).resolve().parents[1]
-SUBPROTOCOL = "foxglove.sdk.v1"  # what the foxglove-sdk server speaks (ws-protocol v1 messages)
+SUBPROTOCOL = "foxglove.sdk.v1"  # what Foxglove asks for (ws-protocol v1 messages)
 OP_MESSAGE_DATA = 0x01
+
+
+# A hostile local user's first tries, in the system python (the other user cannot
+# read our virtualenv): a raw connection, then Foxglove's own handshake. Prints
+# what came back for each.
+PROBE = r"""
+import base64, json, os, socket, sys
+port = int(sys.argv[1])
+out = {}
+for kind in ("raw", "ws"):
+    s = socket.create_connection(("127.0.0.1", port), timeout=3)
+    got = b""
+    try:
+        if kind == "ws":
+            key = base64.b64encode(os.urandom(16)).decode()
+            s.sendall(("GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                       "Connection: Upgrade\r\nSec-WebSocket-Key: " + key + "\r\n"
+                       "Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: "
+                       "foxglove.sdk.v1\r\n\r\n").encode())
+        while True:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            got += chunk
+        out[kind] = "closed, %d bytes" % len(got)
+    except socket.timeout:
+        out[kind] = "left open, %d bytes" % len(got)
+    except ConnectionResetError:
+        out[kind] = "closed, 0 bytes"
+    finally:
+        s.close()
+print(json.dumps(out))
+"""
+
+
+def _as_nobody_connect(port: int) -> dict[str, str] | None:
+    """What the user ``nobody`` gets from the view; None where we cannot switch users."""
+    import pwd
+
+    if os.geteuid() != 0 or shutil.which("su") is None:
+        return None
+    try:
+        pwd.getpwnam("nobody")
+    except KeyError:
+        return None
+    done = subprocess.run(["su", "nobody", "-s", "/bin/sh", "-c",
+                           f"/usr/bin/python3 -c \"$0\" {port}", PROBE],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return dict(json.loads(done.stdout))
 
 
 def _start(out: Path, endpoint: str, *extra: str) -> tuple[subprocess.Popen[bytes], dict]:
     ready = out.with_suffix(".ready")
     proc = subprocess.Popen([sys.executable, "-m", "bench.commands.record", "--out", str(out),
                              "--listen", endpoint, "--ready-file", str(ready), "--linger",
-                             "0.5", *extra],
+                             "0.5", "--stats", str(out.with_suffix(".stats.json")), *extra],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 30
     while not (ready.exists() and ready.read_text()):
@@ -73,9 +125,13 @@ async def _first_messages(port: int, topic: str, want: int) -> tuple[dict, list[
 def test_a_websocket_client_subscribes_to_a_live_channel_and_decodes_it(tmp_path: Path) -> None:
     endpoint = local_endpoint(f"live{os.getpid()}-{secrets.token_hex(3)}")
     out = tmp_path / "live.mcap"
-    proc, ready = _start(out, endpoint, "--live", "--live-port", "0", "--quiet")
+    proc, ready = _start(out, endpoint, "--live", "--live-port", "0")
     port = ready["live_port"]
     assert port > 0
+    assert proc.stdout is not None
+    banner = proc.stdout.readline().decode()
+    assert f"ws://127.0.0.1:{port} " in banner, banner  # the port it got, not 0
+    refused = _as_nobody_connect(port)
     pub = Publisher(TelemetryConfig(connect=(endpoint,)), PublishOptions("live", batch_cycles=8,
                                                                           wait_s=10))
     t: list[float] = []
@@ -104,6 +160,12 @@ def test_a_websocket_client_subscribes_to_a_live_channel_and_decodes_it(tmp_path
         pub.close()
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=60)
+    if refused is not None:
+        # Another user's raw connection and WebSocket handshake: closed unanswered.
+        assert refused == {"raw": "closed, 0 bytes", "ws": "closed, 0 bytes"}, refused
+        stats = json.loads(out.with_suffix(".stats.json").read_text())
+        assert stats["live"]["refused_connections"] >= 2
+        assert stats["live"]["clients"] == 1
     assert channel["encoding"] == "cdr" and channel["schemaEncoding"] == "ros2msg"
     # Consecutive samples of the stream, with the values that were published.
     seqs = [s.seq for s in samples]
@@ -139,3 +201,32 @@ def test_run_live_needs_its_recorder(tmp_path: Path, capsys: pytest.CaptureFixtu
     err = capsys.readouterr()
     assert code == 2
     assert "--live" in (err.out + err.err) and not (tmp_path / "r").exists()
+
+
+def test_the_owner_check_reads_the_connecting_socket_s_uid() -> None:
+    import socket
+
+    from bench.telemetry.live import peer_uid
+
+    for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
+        try:
+            server = socket.create_server((host, 0), family=family)
+        except OSError:
+            continue  # no IPv6 loopback here
+        with server, socket.create_connection(server.getsockname()[:2]) as client:
+            conn, _ = server.accept()
+            with conn:
+                assert peer_uid(conn.getsockname(), conn.getpeername()) == os.getuid()
+                # Not a socket of this host: a remote peer, which is refused by default.
+                assert peer_uid(conn.getsockname(), (host, 9)) is None
+            assert client.getsockname()
+
+
+def test_allow_others_without_live_is_refused(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.cli import main
+
+    code = main(["record", "--out", str(tmp_path / "x.mcap"), "--live-allow-others"])
+    err = capsys.readouterr()
+    assert code == 2 and "--live-allow-others" in err.err
+    assert not (tmp_path / "x.mcap").exists()

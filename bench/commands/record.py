@@ -8,12 +8,16 @@ import os
 import signal
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from bench.commands._args import existing_file, integer, number, writable_file
 from bench.telemetry.config import add_zenoh_arguments, check_chunk, telemetry_from_args
 from protocols.errors import ConfigError
+
+if TYPE_CHECKING:
+    from bench.telemetry.live import LiveAddress
 
 DESCRIPTION = (
     "Subscribe to hilbench telemetry and write it to an MCAP file: one "
@@ -62,7 +66,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def add_live_arguments(p: argparse.ArgumentParser) -> None:
-    """``--live``, ``--live-host``, ``--live-port`` (also of ``hilbench run``)."""
+    """``--live``, ``--live-host``, ``--live-port``, ``--live-allow-others`` (also of
+    ``hilbench run``)."""
     from bench.telemetry.live import DEFAULT_HOST, DEFAULT_PORT
 
     g = p.add_argument_group("live view (Foxglove WebSocket)")
@@ -74,15 +79,28 @@ def add_live_arguments(p: argparse.ArgumentParser) -> None:
                    "only)")
     g.add_argument("--live-port", type=integer(ge=0, le=65535), default=DEFAULT_PORT,
                    help="its port; 0 picks a free one (default: %(default)s)")
+    g.add_argument("--live-allow-others", action="store_true",
+                   help="serve every peer that reaches the port; by default a connection "
+                   "from another user of this host, or from another host, is closed at once")
 
 
-def live_from_args(args: argparse.Namespace) -> tuple[str, int] | None:
-    """(host, port) of the live view, None without ``--live``."""
+def live_from_args(args: argparse.Namespace) -> LiveAddress | None:
+    """Where the live view listens (and for whom), None without ``--live``."""
+    from bench.telemetry.live import LiveAddress
+
     if not args.live:
+        if args.live_allow_others:
+            raise ConfigError("--live-allow-others is an option of --live: add --live")
         return None
     if not args.live_host or any(c.isspace() for c in args.live_host):
         raise ConfigError(f"--live-host {args.live_host!r}: expected a host name or address")
-    return (args.live_host, args.live_port)
+    return LiveAddress(args.live_host, args.live_port, args.live_allow_others)
+
+
+def live_banner(host: str, port: int, allow_others: bool) -> str:
+    """The line that tells where to point Foxglove."""
+    return (f"live view: ws://{host}:{port} (Foxglove: Open connection, Foxglove "
+            f"WebSocket; {'any user' if allow_others else 'this user only'})")
 
 
 def _metadata(items: list[str]) -> dict[str, dict[str, Any]]:
@@ -118,8 +136,10 @@ def _record(args: argparse.Namespace) -> int:
         sources=tuple(check_chunk(x, "--source") for x in args.source),
         live=live_from_args(args))
     if config.live is not None and not args.quiet:
-        print(f"live view: ws://{config.live[0]}:{config.live[1]} (Foxglove: Open connection, "
-              "Foxglove WebSocket)", flush=True)
+        host, others = config.live.host, config.live.allow_others
+        # The port it got (--live-port 0), once it listens.
+        config = replace(config, on_ready=lambda ready: print(
+            live_banner(host, ready["live_port"], others), flush=True))
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:

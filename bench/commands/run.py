@@ -20,7 +20,7 @@ from bench.commands._args import (
     writable_dir,
     writable_file,
 )
-from bench.commands.record import add_live_arguments, live_from_args
+from bench.commands.record import add_live_arguments, live_banner, live_from_args
 from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_config_from_args
 from bench.controller.options import LOADS_KG, add_scenario_arguments
 from bench.external import DEFAULT_STALL_S, DEFAULT_START_S, ExternalMaster, check_startable
@@ -35,6 +35,7 @@ from bench.runner import (
     summary,
 )
 from bench.scenario import canonical
+from bench.telemetry.live import free_port
 from drive_emulator.axis import PEAK_TORQUE_NM
 from protocols.errors import BusError, ConfigError
 
@@ -239,6 +240,9 @@ def _run(args: argparse.Namespace) -> int:
         if not plan.telemetry or not plan.recorder:
             raise ConfigError("--live serves what the run's recorder takes: it needs the "
                               "recorder (drop --no-recorder / --no-telemetry)")
+        if live.port == 0:
+            # Picked here, so that the line below names the port the view gets.
+            live = live._replace(port=free_port(live.host))
         plan = replace(plan, live=live)
     if plan.net.zenoh_config is not None:
         existing_file(plan.net.zenoh_config, "Zenoh configuration")
@@ -257,8 +261,7 @@ def _run(args: argparse.Namespace) -> int:
         plan = replace(plan, metadata=(*plan.metadata,
                                        ("scenario_file", canonical(scenario_file))))
     if plan.live is not None and not args.json:
-        print(f"live view: ws://{plan.live[0]}:{plan.live[1]} (Foxglove: Open connection, "
-              "Foxglove WebSocket)", flush=True)
+        print(live_banner(*plan.live), flush=True)
     try:
         result = run(scenario, bus, out, recording=plan,
                      max_late_fraction=args.max_late_pct / 100.0, external=ext)

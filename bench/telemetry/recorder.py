@@ -47,7 +47,7 @@ import queue
 import struct
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,7 +63,7 @@ from bench.telemetry.encoding import (
     StreamSchema,
     decode_packet,
 )
-from bench.telemetry.live import LiveView, LiveViewError
+from bench.telemetry.live import LiveAddress, LiveView, LiveViewError
 from bench.telemetry.mcapwriter import BatchWriter
 
 log = logging.getLogger(__name__)
@@ -93,8 +93,10 @@ class RecorderConfig:
     parent_pid : stop when this process is gone (an orchestrator that was killed)
     sources : the sources (``drive1``, ``controller``, ``bus``) whose samples are
         taken; empty: any source under ``key``
-    live : (host, port) to serve the recorded channels to Foxglove on while recording
-        (:mod:`bench.telemetry.live`); None: no live view
+    live : where to serve the recorded channels to Foxglove while recording, and to
+        whom (:mod:`bench.telemetry.live`); None: no live view
+    on_ready : called with what goes into ``ready_path`` (the live view's real
+        port as ``live_port``) once subscribed
     """
 
     out: Path
@@ -109,7 +111,8 @@ class RecorderConfig:
     duration_s: float | None = None
     parent_pid: int | None = None
     sources: tuple[str, ...] = ()
-    live: tuple[str, int] | None = None
+    live: LiveAddress | None = None
+    on_ready: Callable[[dict[str, Any]], None] | None = None
 
 
 @dataclass
@@ -203,11 +206,13 @@ class Recorder:
         steps: list[Any] = []
         try:
             sub = session.declare_subscriber(cfg.key, self._on_sample)
+            ready: dict[str, Any] = {"pid": os.getpid()}
+            if self._live is not None:
+                ready["live_port"] = self._live.port
             if cfg.ready_path is not None:
-                ready: dict[str, Any] = {"pid": os.getpid()}
-                if self._live is not None:
-                    ready["live_port"] = self._live.port
                 cfg.ready_path.write_text(json.dumps(ready))
+            if cfg.on_ready is not None:
+                cfg.on_ready(ready)
             try:
                 self._loop(stop, started)
             finally:
