@@ -1,4 +1,6 @@
-"""Spanning hosts: a recorder in one network namespace records a run in another.
+"""Spanning hosts: a recorder in one network namespace records a run in another,
+with Zenoh's user-password authentication, and keeps out publishers without the
+right credentials.
 
 The test makes two namespaces joined by a veth pair with link-local addresses
 (169.254.0.0/16, never routed); neither end exists outside the namespaces,
@@ -63,13 +65,52 @@ def namespaces() -> Iterator[tuple[str, str, str, str]]:
         ip("netns", "del", b)
 
 
+# A publisher on the other host that reaches the recorder's port but holds no (or
+# wrong) credentials: it tries to add a source, forge an end marker and feed a
+# stream of the run, for two seconds.
+INTRUDER = """
+import sys, time
+import numpy as np
+from pathlib import Path
+from bench.telemetry.config import TelemetryConfig
+from bench.telemetry.encoding import BUS_LOAD_SCHEMA, encode_batch, encode_end, encode_records
+endpoint, name, conf = sys.argv[1], sys.argv[2], sys.argv[3]
+net = TelemetryConfig(connect=(endpoint,), zenoh_config=Path(conf) if conf else None)
+session = net.open("publisher")
+n = 64
+t = np.arange(n) * 250e-6
+batch = encode_batch(BUS_LOAD_SCHEMA, 0, n, encode_records(
+    BUS_LOAD_SCHEMA, 0, t, {"cycle": np.arange(n)}))
+end = time.monotonic() + 2.0
+puts = 0
+while time.monotonic() < end:
+    session.put(f"hilbench/netns/{name}/state", batch)
+    session.put("hilbench/netns/bus/load", batch)
+    session.put("hilbench/netns/controller/state", encode_end(1))
+    puts += 3
+    time.sleep(0.01)
+session.close()
+print(puts)
+"""
+
+
 def test_a_recorder_in_one_namespace_records_a_run_in_another(
         namespaces: tuple[str, str, str, str], tmp_path: Path) -> None:
     ns_a, ns_b, addr_a, _ = namespaces
     endpoint = f"tcp/{addr_a}:7447"
-    # As between two hosts: no shared-memory shortcut, every byte crosses the veth pair.
-    zconf = tmp_path / "no-shm.json5"
-    zconf.write_text("{transport: {shared_memory: {enabled: false}}}")
+    # The documented two-host set-up: every process of the run and the recorder
+    # share one user-password dictionary; as between two hosts, no shared-memory
+    # shortcut, so every byte crosses the veth pair.
+    (tmp_path / "users.txt").write_text("bench:s3cret\n")
+    zconf = tmp_path / "auth.json5"
+    zconf.write_text(json.dumps({"transport": {
+        "shared_memory": {"enabled": False},
+        "auth": {"usrpwd": {"user": "bench", "password": "s3cret",
+                            "dictionary_file": str(tmp_path / "users.txt")}}}}))
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text(json.dumps({"transport": {
+        "shared_memory": {"enabled": False},
+        "auth": {"usrpwd": {"user": "bench", "password": "guess"}}}}))
     out = tmp_path / "netns.mcap"
     ready = tmp_path / "ready"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
@@ -79,12 +120,17 @@ def test_a_recorder_in_one_namespace_records_a_run_in_another(
          "--zenoh-config", str(zconf),
          "--ready-file", str(ready), "--stats", str(tmp_path / "stats.json")],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    intruders: list[subprocess.Popen[str]] = []
     try:
         deadline = time.monotonic() + 30
         while not ready.exists():
             assert recorder.poll() is None, recorder.communicate()
             assert time.monotonic() < deadline
             time.sleep(0.02)
+        intruders = [subprocess.Popen(
+            ["ip", "netns", "exec", ns_b, sys.executable, "-c", INTRUDER, endpoint, name, conf],
+            env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for name, conf in (("nocreds", ""), ("wrongpw", str(wrong)))]
         run_dir = tmp_path / "netns"
         run = subprocess.run(
             ["ip", "netns", "exec", ns_b, sys.executable, "-m", "bench.cli", "run",
@@ -92,7 +138,15 @@ def test_a_recorder_in_one_namespace_records_a_run_in_another(
              endpoint, "--zenoh-config", str(zconf)],
             env=env, cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert run.returncode == 0, run.stdout + run.stderr
+        for proc in intruders:
+            i_out, i_err = proc.communicate(timeout=60)
+            # They did try: the sessions opened and every put was made.
+            assert proc.returncode == 0 and int(i_out) > 0, i_out + i_err
     finally:
+        for proc in intruders:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
         if recorder.poll() is None:
             recorder.send_signal(signal.SIGINT)
         try:
@@ -113,3 +167,9 @@ def test_a_recorder_in_one_namespace_records_a_run_in_another(
         assert st["received"] == st["published"], key
     meta = read_metadata(out)
     assert meta["drive1"]["load_kg"] == 15.0 and meta["controller"]["name"] == "2dof-ppi"
+    # Nothing of the intruders' arrived: no channel of theirs, no packet for the
+    # recorder to refuse, the real streams' counts exactly the run's.
+    assert not any(("nocreds" in t or "wrongpw" in t) for t in counts), sorted(counts)
+    assert not stats.get("refused") and not stats.get("refused_samples")
+    assert counts["hilbench/netns/bus/load"] == stats["streams"]["hilbench/netns/bus/load"][
+        "published"]
