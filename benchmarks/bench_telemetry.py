@@ -227,6 +227,12 @@ def _put_all(ep: str, packets: list[tuple[str, list[bytes]]], samples: int) -> f
     return start
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, every thread) of the running process ``pid``."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def raw_sink(ep: str, expect: int, out: Path) -> int:
     """A bare Zenoh subscriber (the baseline): count packets, note the last one's time."""
     import threading
@@ -234,7 +240,7 @@ def raw_sink(ep: str, expect: int, out: Path) -> int:
     import zenoh
 
     session = TelemetryConfig(listen=(ep,)).open("recorder")
-    state = {"n": 0, "bytes": 0, "last": 0.0}
+    state = {"n": 0, "bytes": 0, "last": 0.0, "cpu0": time.process_time()}
     done = threading.Event()
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -245,8 +251,10 @@ def raw_sink(ep: str, expect: int, out: Path) -> int:
             done.set()
 
     sub = session.declare_subscriber("hilbench/**", on_sample)
+    state["cpu0"] = time.process_time()
     out.with_suffix(".ready").write_text("1")
     done.wait(300)
+    state["cpu"] = time.process_time() - state["cpu0"]
     sub.undeclare()
     session.close()
     out.write_text(json.dumps(state))
@@ -271,11 +279,14 @@ def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any
     sink.wait(timeout=300)
     raw = json.loads(res.read_text())
     raw_rate = total / (raw["last"] - start)
+    raw_cpu = raw["cpu"]
     # The recorder: same packets, every sample into the MCAP file.
     ep = f"tcp/127.0.0.1:{_port()}"
     out, stats_path = tmp / f"pipe{streams}.mcap", tmp / f"pipe{streams}.json"
     rec = _recorder(out, ep, stats_path)
+    cpu0 = _cpu_s(rec.pid)
     start = _put_all(ep, packets, samples)
+    rec_cpu = _cpu_s(rec.pid) - cpu0  # the recorder is idle once the last packet is in
     rec.send_signal(signal.SIGINT)
     rec.wait(timeout=300)
     st = json.loads(stats_path.read_text())
@@ -284,7 +295,11 @@ def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any
     return {"streams": streams, "samples": total, "batch": batch, "received": received,
             "lost": st["lost_samples"], "raw_zenoh_samples_per_s": raw_rate,
             "raw_packets": raw["n"], "recorder_samples_per_s": rec_rate,
-            "ratio": rec_rate / raw_rate, "mcap_bytes": out.stat().st_size}
+            "ratio": rec_rate / raw_rate, "mcap_bytes": out.stat().st_size,
+            # CPU of the whole process (every thread) per sample, from the first put
+            # to the last packet: what a loaded machine changes less than the rates.
+            "raw_cpu_ns_per_sample": raw_cpu / total * 1e9,
+            "recorder_cpu_ns_per_sample": rec_cpu / total * 1e9}
 
 
 def recorder_cpu(samples: int, batch: int, tmp: Path) -> dict[str, float]:
@@ -402,7 +417,10 @@ def main() -> int:
                       f"{e['raw_zenoh_samples_per_s']:,.0f} samples/s; recorder to MCAP "
                       f"{e['recorder_samples_per_s']:,.0f} samples/s ({e['received']} of "
                       f"{e['samples']} recorded, {e['lost']} lost); recorder / raw Zenoh = "
-                      f"{e['ratio']:.2f}")
+                      f"{e['ratio']:.2f}; process CPU per sample: raw "
+                      f"{e['raw_cpu_ns_per_sample']:.0f} ns, recorder "
+                      f"{e['recorder_cpu_ns_per_sample']:.0f} ns (= "
+                      f"{1e9 / e['recorder_cpu_ns_per_sample']:,.0f} samples per CPU second)")
         if "run" in parts:
             r = figures["runs"] = runs(args.duration, args.repeat, tmp)
             tel, plain = r["telemetry"], r["no_telemetry"]

@@ -87,7 +87,7 @@ class BatchWriter:
         self.path = Path(path)
         self._chunk_size = chunk_size
         if compression == "lz4":
-            self._compress: Callable[[bytes], bytes] = lz4.frame.compress
+            self._compress: Callable[[bytes | memoryview], bytes] = lz4.frame.compress
         elif compression == "zstd":
             import zstandard
 
@@ -211,28 +211,39 @@ class BatchWriter:
             self._close_chunk()
 
     def _messages(self, cid: int, pending: list[tuple[int, int, bytes | memoryview]],
-                  base: int) -> tuple[bytes, np.ndarray, np.ndarray]:
-        """Message records of a channel's batches; their log times and chunk offsets."""
+                  base: int) -> tuple[memoryview, np.ndarray, np.ndarray]:
+        """Message records of a channel's batches; their log times and chunk offsets.
+
+        One buffer of ``n`` rows of the record's layout: the template (opcode,
+        length, channel, CDR header) broadcast, each batch's records copied into
+        their rows, then sequence and times written as typed columns; no other copy.
+        """
         schema = self._schemas_of[cid]
         size = schema.record_size
         step = _MSG_HEAD + 4 + size
         counts = np.fromiter((p[1] for p in pending), dtype=np.int64, count=len(pending))
         firsts = np.fromiter((p[0] for p in pending), dtype=np.int64, count=len(pending))
         n = int(counts.sum())
-        records = b"".join(p[2] for p in pending)
-        out = np.empty((n, step), dtype=np.uint8)
-        out[:] = self._templates[cid]  # opcode, length, channel, CDR header
-        out[:, _MSG_HEAD + 4:] = np.frombuffer(records, dtype=np.uint8).reshape(n, size)
+        buf = np.empty(n * step, dtype=np.uint8)
+        rows = buf.reshape(n, step)
+        rows[:, :_MSG_HEAD + 4] = self._templates[cid][:_MSG_HEAD + 4]
+        body = rows[:, _MSG_HEAD + 4:]
+        pos = 0
+        for _, count, records in pending:
+            body[pos:pos + count] = np.frombuffer(records, dtype=np.uint8).reshape(count, size)
+            pos += count
         starts = np.cumsum(counts) - counts
         seq = (np.arange(n, dtype=np.int64) + np.repeat(firsts - starts, counts)) & 0xFFFFFFFF
-        out[:, 11:15] = seq.astype("<u4").view(np.uint8).reshape(n, 4)
-        log_ns = np.rint(np.frombuffer(records, dtype=schema.dtype)["t"] * 1e9
-                         ).clip(0).astype("<u8")
-        stamp = log_ns.view(np.uint8).reshape(n, 8)
-        out[:, 15:23] = stamp
-        out[:, 23:31] = stamp
+        rows[:, 11:15].view("<u4")[:, 0] = seq
+        fields = schema.dtype.fields
+        assert fields is not None  # a record's dtype is a structured one
+        t_at = _MSG_HEAD + 4 + fields["t"][1]
+        t = rows[:, t_at:t_at + 8].view("<f8")[:, 0]
+        log_ns = np.rint(t * 1e9).clip(0).astype("<u8")
+        rows[:, 15:23].view("<u8")[:, 0] = log_ns
+        rows[:, 23:31].view("<u8")[:, 0] = log_ns
         offsets = base + np.arange(n, dtype=np.uint64) * np.uint64(step)
-        return out.tobytes(), log_ns, offsets
+        return buf.data, log_ns, offsets
 
     def metadata(self, name: str, values: Mapping[str, Any]) -> None:
         """A metadata record; values that are not strings are stored as JSON."""
@@ -267,11 +278,18 @@ class BatchWriter:
         self._close_chunk()
         self._submit(write)
 
-    def flush(self) -> None:
-        """Close the open chunk and hand everything to the OS (survives SIGKILL)."""
+    def flush(self, wait: bool = True) -> None:
+        """Close the open chunk and hand everything to the OS (survives SIGKILL).
+
+        ``wait=False`` queues the flush behind the chunks the writer thread still
+        builds and returns at once (the recorder's periodic flush: its loop keeps
+        receiving meanwhile); the queue is short (a few jobs), so what has not
+        reached the OS yet is bounded too.
+        """
         self._close_chunk()
         self._submit(self._file.flush)
-        self._jobs.join()
+        if wait:
+            self._jobs.join()
         self._check()
 
     def finish(self) -> None:
@@ -334,7 +352,7 @@ class BatchWriter:
     def _write_chunk(self, pending: dict[int, list[tuple[int, int, bytes | memoryview]]]
                      ) -> None:
         """Build, compress and write one chunk and its message indexes (writer thread)."""
-        parts: list[bytes] = []
+        parts: list[memoryview] = []
         index: list[tuple[int, np.ndarray, np.ndarray]] = []
         base = 0
         for cid, batches in sorted(pending.items()):
@@ -342,7 +360,7 @@ class BatchWriter:
             parts.append(blob)
             index.append((cid, log_ns, offsets))
             base += len(blob)
-        records = b"".join(parts)
+        records: bytes | memoryview = parts[0] if len(parts) == 1 else b"".join(parts)
         start = min(int(x[1].min()) for x in index)
         end = max(int(x[1].max()) for x in index)
         compressed = self._compress(records)

@@ -276,7 +276,9 @@ class Recorder:
 
     def _flush(self) -> None:
         assert self._writer is not None
-        self._writer.flush()
+        # Not waiting for the writer thread: the loop goes on receiving while it
+        # builds and writes the chunk.
+        self._writer.flush(wait=False)
         self.flushes += 1
 
     def _refuse(self, reason: str, key: str, samples: int = 0) -> None:
