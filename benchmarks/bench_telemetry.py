@@ -335,13 +335,16 @@ def one_run(duration: float, telemetry: bool, out: Path) -> dict[str, Any]:
             str(duration)]
     if not telemetry:
         args.append("--no-telemetry")
+    w0 = time.perf_counter()
     proc = subprocess.run(args, cwd=ROOT, capture_output=True, text=True)
+    run_wall = time.perf_counter() - w0
     if proc.returncode != 0:
         raise SystemExit(f"run failed: {proc.stdout}{proc.stderr}")
     m = json.loads((out / "metrics.json").read_text())
     timing, drive = m["loop_timing"], m["drive_cpu"]
     res: dict[str, Any] = {
         "cycles": m["cycles"], "cycles_per_s": m["cycles"] / m["loop_wall_s"],
+        "loop_wall_s": m["loop_wall_s"], "run_wall_s": run_wall,
         "p50_us": timing["p50_us"], "p99_us": timing["p99_us"], "max_us": timing["max_us"],
         "ctrl_loop_cpu_us": timing["loop_thread_cpu_us"],
         "ctrl_process_cpu_us": timing["process_cpu_us"],
@@ -438,6 +441,14 @@ def main() -> int:
             for x in tel:
                 print(f"  recorded: {x['streams']} lost {x['lost']}; "
                       f"{x['samples_per_s_during_loop']:,.0f} samples/s during the loop")
+            # Runs alternate (without, with): each pair ran under about the same load,
+            # so the ratio within a pair says more than the medians on a busy machine.
+            for what in ("loop_wall_s", "run_wall_s"):
+                ratios = [t[what] / p[what] for t, p in zip(tel, plain, strict=True)]
+                r[f"pair_ratio_{what}"] = ratios  # type: ignore[assignment]
+                print(f"wall time with / without telemetry ({what}), per pair: "
+                      + ", ".join(f"{x:.2f}" for x in ratios)
+                      + f"; median {statistics.median(ratios):.2f}")
     if args.json:
         args.json.write_text(json.dumps(figures, indent=1))
     return 0
