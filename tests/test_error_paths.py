@@ -284,14 +284,13 @@ def test_a_full_disk_is_named_and_leaves_readable_files(tmp_path: Path) -> None:
     _check_what_is_left(saved)
 
 
-@pytest.mark.xfail(strict=False, reason="in a full suite run the recording left under "
-                   "RLIMIT_FSIZE has sometimes held no readable messages since the batch "
-                   "MCAP writer (a whole lz4 chunk refused at the limit); alone it passes")
 def test_a_file_size_limit_is_named_and_leaves_readable_files(tmp_path: Path) -> None:
-    # RLIMIT_FSIZE (no root needed) makes every write past 100 kB fail with EFBIG, in the
+    # RLIMIT_FSIZE (no root needed) makes every write past 200 kB fail with EFBIG, in the
     # run and in every process it starts: a portable stand-in for a full disk. (Per
-    # file: the records' columns of a 1 s run stay under 600 kB each.)
-    limit = 100_000
+    # file: the records' columns of a 1 s run stay well under it; the recording, about
+    # 800 kB, does not. Its chunks are bounded (about 40 kB compressed) however far the
+    # recorder falls behind, so the part before the limit holds whole chunks.)
+    limit = 200_000
 
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
@@ -299,8 +298,11 @@ def test_a_file_size_limit_is_named_and_leaves_readable_files(tmp_path: Path) ->
     out = tmp_path / "run"
     proc = hilbench("run", "--out", str(out), preexec_fn=cap)
     assert proc.returncode == 1, proc.stdout + proc.stderr
-    first = proc.stdout.splitlines()[0]
-    assert first.startswith("error: ") and "File too large" in first, first
+    # The run's other files fit: the recording's failure is named (how to recover it
+    # too) beside the run's own summary.
+    errors = [line for line in proc.stdout.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and "File too large" in errors[0], proc.stdout
+    assert "recording.mcap" in errors[0] and "--recover" in errors[0], errors[0]
     assert "Traceback" not in proc.stdout + proc.stderr
     _check_what_is_left(out)
 

@@ -70,6 +70,10 @@ log = logging.getLogger(__name__)
 
 #: Packets the loop takes from its inbox per turn at most (then flushes and checks).
 _TURN_PACKETS = 512
+#: Uncompressed bytes after which the recorder closes a chunk before its flush
+#: interval: a recorder that falls behind (a loaded CPU) still writes chunks of
+#: about 40 kB, so a disk that fills loses one small chunk, not seconds of data.
+CHUNK_BYTES = 128 << 10
 
 
 @dataclass(frozen=True)
@@ -179,7 +183,7 @@ class Recorder:
         cfg = self.config
         started = time.time()
         try:
-            self._writer = BatchWriter(cfg.out)
+            self._writer = BatchWriter(cfg.out, chunk_size=CHUNK_BYTES)
             self._writer.metadata("recorder", {
                 "key": cfg.key, "connect": list(cfg.net.endpoints("recorder")[0]),
                 "listen": list(cfg.net.endpoints("recorder")[1]),
