@@ -25,6 +25,8 @@ placeholder        environment                 value
 ``{ts_us}``        ``HILBENCH_TS_US``          cycle time, us
 ``{clock}``        ``HILBENCH_CLOCK``          lockstep or realtime
 ``{out}``          ``HILBENCH_OUT``            the run's output directory
+``{python}``       (none)                      the Python the bench runs on (it has
+                                               python-can): ``{python} my_master.py``
 =================  ==========================  ==================================
 
 The bench's own processes read ``HILBENCH_INTERFACE`` etc. (:mod:`bench.config`);
@@ -62,7 +64,7 @@ DEFAULT_STALL_S = 5.0
 GRACE_S = 1.0
 
 PLACEHOLDERS = ("interface", "channel", "bitrate", "data_bitrate", "fd", "node", "reference",
-                "duration", "ts_us", "clock", "out")
+                "duration", "ts_us", "clock", "out", "python")
 
 
 @dataclass(frozen=True)
@@ -124,7 +126,8 @@ def settings(bus: BusConfig, node_id: int, reference: Path, duration_s: float, t
     return {"interface": bus.interface, "channel": bus.channel, "bitrate": str(bus.bitrate),
             "data_bitrate": str(bus.data_bitrate), "fd": "1" if bus.fd else "0",
             "node": str(node_id), "reference": str(reference), "duration": f"{duration_s:g}",
-            "ts_us": f"{ts_us:g}", "clock": clock, "out": str(out_dir)}
+            "ts_us": f"{ts_us:g}", "clock": clock, "out": str(out_dir),
+            "python": sys.executable}
 
 
 def argv(command: str, values: dict[str, str]) -> list[str]:

@@ -19,6 +19,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import secrets
 import signal
 import subprocess
@@ -679,6 +680,27 @@ def bus_load(ctrl: Mapping[str, np.ndarray], bus: BusConfig, ts_s: float) -> dic
     }
 
 
+def bus_load_of_recording(path: Path, bus: BusConfig, ts_s: float, first_cycle: int
+                          ) -> dict[str, Any]:
+    """:func:`bus_load` from the bus tap's ``bus/frames`` in a recording: whoever the
+    master was, the tap saw every frame (cycle k opens with SYNC k).
+
+    ``first_cycle`` is the SYNC at which the drive enabled (the steady load counts
+    from there, as a built-in run's does). An empty dict when the recording has no
+    ``bus/frames`` (no telemetry, or a recording that is not complete).
+    """
+    from bench.recording import RecordingError, read_columns
+
+    try:
+        frames = read_columns(path, "bus/frames")
+    except (RecordingError, OSError):
+        return {}
+    frames = frames[~frames["is_error_frame"]]
+    return bus_load({"frame_cycle": frames["cycle"], "frame_id": frames["id"],
+                     "frame_len": frames["dlc"], "frame_data": frames["data"][:, :8],
+                     "enable_cycle": np.asarray(first_cycle)}, bus, ts_s)
+
+
 def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
             recording: RecorderOutcome | None = None,
             allow_loss: bool = False,
@@ -940,7 +962,9 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
     timeout = (ext.timeout_s if ext.timeout_s is not None
                else ext.start_timeout_s + 60.0 + 200.0 * s.duration_s)
     logs = {name: out_dir / f"{name}.log" for name in ("drive", "controller", "recorder")}
-    with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
+    # The tap (in the stack) closes before the processes are stopped: on Ctrl-C its
+    # streams end at once and the recorder need not wait for them to go quiet.
+    with _tees(logs) as tees, _processes() as procs, contextlib.ExitStack() as stack:
         recorder = None
         tap: RunTap | None = None
         telemetry: list[str] = []
@@ -1079,18 +1103,26 @@ def collect_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
             f"{100 * missing / cycles:.2f} % of the cycles had no command before their SYNC "
             f"(more than {100 * max_late_fraction:g} %; --max-late-pct)")
         v["valid"] = False
+    enable = enable_index(drive["state"]) if drive is not None else None
+    load: dict[str, Any] = {}
+    if recording is not None and recording.path is not None and recording.path.exists() \
+            and enable is not None:
+        # Drive sample j answers SYNC j + 1, the tap's cycle j + 1.
+        load = bus_load_of_recording(recording.path, bus, ts_s, enable + 1)
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
         "bus": asdict(bus),
         **m,
         "master": {"kind": "external", "command": ext.command, **master.to_dict()},
-        "enable_cycle": enable_index(drive["state"]) if drive is not None else None,
+        "enable_cycle": enable,
         "missing_rpdo_cycles": missing,
         "late_cycles": missing,
         "malformed_frames": sum(malformed.values()),
+        # EMCY sent per error code (hex); the drive's coalesced/dropped counts aside.
         "emergencies": {k.removeprefix("emcy_"): int(n) for k, n in stats.items()
-                        if k.startswith("emcy_")},
+                        if re.fullmatch(r"emcy_[0-9A-F]{4}", k)},
         "wire": wire,
+        "bus_load": load,
         "max_late_fraction": max_late_fraction,
         "telemetry": _telemetry_metrics(recording, None),
     }
@@ -1116,6 +1148,32 @@ def run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = No
     ``verdict``: diverged, saturated, too many late cycles, telemetry lost or
     refused) has exit code 3.
     """
+    started = time.monotonic()
+    try:
+        return _run(s, bus, out_dir, timeout_s, recording, max_late_fraction, external)
+    except KeyboardInterrupt:
+        # Everything is stopped by now (each part's cleanup ran on the way out): say in
+        # the run's directory that this run did not end, so no earlier verdict stands.
+        _interrupted(s, out_dir, time.monotonic() - started)
+        raise
+
+
+def _interrupted(s: Scenario, out_dir: Path, after_s: float) -> None:
+    recording = out_dir / "recording.mcap"
+    why = (f"the run was interrupted (Ctrl-C / SIGINT) {after_s:.1f} s after it started"
+           + (f"; {recording} holds what was recorded until then" if recording.exists()
+              else ""))
+    v = {"valid": False, "reasons": ["interrupted"], "notes": [],
+         "explanations": {"interrupted": why}}
+    if out_dir.is_dir():
+        with contextlib.suppress(RunError):
+            text = json.dumps({"scenario": asdict(s), "verdict": v}, indent=2)
+            _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
+
+
+def _run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None,
+         recording: RecordingPlan | None, max_late_fraction: float,
+         external: ExternalMaster | None) -> RunResult:
     run_name = safe_chunk(out_dir.name)
     allow_loss = recording is not None and recording.allow_loss
     bus_faults: dict[str, int] = {}

@@ -24,6 +24,7 @@ from bench.scoring import Reference
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "pd_controller.py"
 BAD = ROOT / "tests" / "data" / "bad_master.py"
+SCENARIO = ROOT / "scenarios" / "external" / "pd_example.toml"
 PY = sys.executable
 
 
@@ -55,20 +56,42 @@ def test_the_example_imports_nothing_from_hilbench() -> None:
 
 
 @pytest.mark.slow
-def test_the_example_controller_passes_and_is_scored_from_the_drive(tmp_path: Path) -> None:
-    out = tmp_path / "run"
-    code, text, m = _run(out, "--controller-cmd", f"{PY} {EXAMPLE} --node {{node}}")
-    assert code == 0, text
+def test_the_example_controller_passes_its_shipped_scenario(tmp_path: Path) -> None:
+    # What CI runs: the example under `hilbench test`, judged by the scenario's criteria.
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    junit = tmp_path / "junit.xml"
+    proc = subprocess.run([PY, "-m", "bench.cli", "test", str(SCENARIO), "--results",
+                           str(tmp_path / "runs"), "--junit", str(junit), "--quiet"],
+                          cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=900 * timing_slack())
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(junit).getroot()
+    assert root.get("tests") == "1" and root.get("failures") == "0"
+    out = next((tmp_path / "runs").glob("*pd-example"))
+    m = json.loads((out / "metrics.json").read_text())
     v = m["verdict"]
     assert v["valid"] and not v.get("failed"), v
+    assert {c["name"] for c in m["criteria"]} >= {"overshoot_pct", "settling_time_s",
+                                                   "late_cycles", "emcy", "bus_load_pct"}
+    assert all(c["passed"] for c in m["criteria"]), m["criteria"]
     assert m["master"]["kind"] == "external" and m["master"]["exit_code"] == 0
-    # The drive ran the scenario's time after enable: 0.12 s at 250 us, both ends.
-    assert m["cycles"] == 481
+    # The drive ran the scenario's time after enable: 0.5 s at 250 us, both ends.
+    assert m["cycles"] == 2001
     assert m["wire"]["stop"] == "duration" and m["wire"]["flood_cycles"] == 0
-    assert m["wire"]["rpdo_after_sync_us"]["cycles"] >= 480
-    # The PD law moves the arm towards the 2 deg target, from the drive's true angle.
-    assert 0.5 < m["target_deg"] + m["final_error_deg"] < 2.4
+    assert m["wire"]["rpdo_after_sync_us"]["cycles"] >= 2000
+    # The PD law brings the arm to the 2 deg target, from the drive's true angle.
+    assert abs(m["final_error_deg"]) < 0.02 and m["settling_time_s"] is not None
     assert m["peak_torque_applied_nm"] > 0.1
+    # Bus load from the tap's frames: per cycle SYNC, RPDO1, TPDO1 and every 4th SYNC
+    # TPDO2 (the default mapping), counted from enable to the end.
+    load = m["bus_load"]
+    assert load["frames_per_cycle"] == pytest.approx(3.25, abs=0.01)
+    assert abs(load["cycles_counted"] - m["cycles"]) <= 1
+    assert 0 < load["mean_pct"] <= load["max_pct"] < 100
+    crit = {c["name"]: c for c in m["criteria"]}
+    assert crit["bus_load_pct"]["measured"] == load["max_pct"]
     ref = Reference.read_csv(out / "reference.csv")
     assert ref.arm_deg[0] == 0.0 and ref.arm_deg[-1] == pytest.approx(2.0)
     assert (out / "run.png").stat().st_size > 0
@@ -86,13 +109,13 @@ def test_the_example_controller_passes_and_is_scored_from_the_drive(tmp_path: Pa
     assert main(["inspect", str(out / "recording.mcap"), "--metrics", str(again),
                  "--plot", str(tmp_path / "plots")]) == 0
     m2 = json.loads(again.read_text())
-    assert m2["verdict"] == m["verdict"] and m2["cycles"] == m["cycles"]
+    assert m2["verdict"]["valid"] and m2["cycles"] == m["cycles"]
     for key in ("iae_deg_s", "final_error_deg", "peak_torque_applied_nm"):
         assert m2[key] == pytest.approx(m[key], rel=1e-9), key
     assert (tmp_path / "plots" / "run.png").stat().st_size > 0
     # Against another reference (a step to 1 deg), scored as such.
     step = tmp_path / "step.csv"
-    step.write_text("time_s,arm_deg\n0,1\n0.12,1\n")
+    step.write_text("time_s,arm_deg\n0,1\n0.5,1\n")
     assert main(["inspect", str(out / "recording.mcap"), "--metrics", str(again),
                  "--reference", str(step)]) in (0, 3)
     assert json.loads(again.read_text())["target_deg"] == 1.0
@@ -320,3 +343,86 @@ def test_killing_the_run_takes_the_program_under_test_along(tmp_path: Path) -> N
         if run.poll() is None:
             run.kill()
             run.wait()
+
+
+def _children(pid: int) -> dict[int, str]:
+    """Live (not zombie) direct children of ``pid``: pid -> command line."""
+    out = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()
+        if fields[0] != "Z" and int(fields[1]) == pid:
+            out[int(entry.name)] = cmdline
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ctrl_c_stops_an_external_run_and_leaves_its_recording(tmp_path: Path) -> None:
+    import shutil
+    import signal
+
+    from mcap.reader import make_reader
+
+    out = tmp_path / "run"
+    bus_dir = Path(f"/tmp/hb-extint-{os.getpid()}")  # short: it holds Unix sockets
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "HILBENCH_BUS_DIR": str(bus_dir)}
+    with open(tmp_path / "run.log", "wb") as log:
+        # Its own process group, as a shell's foreground job: Ctrl-C reaches all of it.
+        run = subprocess.Popen([PY, "-m", "bench.cli", "run", "--duration", "120", "--out",
+                                str(out), "--controller-cmd", f"{PY} {EXAMPLE}"],
+                               env=env, stdout=log, stderr=subprocess.STDOUT,
+                               process_group=0)
+    kids: dict[int, str] = {}
+    try:
+        deadline = time.monotonic() + 120 * timing_slack()
+        while time.monotonic() < deadline:
+            kids = _children(run.pid)
+            names = " ".join(kids.values())
+            recording = out / "recording.mcap"
+            if all(n in names for n in ("drive_emulator", "pd_controller.py",
+                                        "bench.commands.record", "bench.embedded_bus")) \
+                    and recording.exists() and recording.stat().st_size > 200_000:
+                break  # the loop runs: the drive's cycles reach the file
+            assert run.poll() is None, (tmp_path / "run.log").read_text()
+            time.sleep(0.1)
+        else:
+            pytest.fail(f"the run's children did not come up: {kids}")
+        time.sleep(0.5)
+        os.killpg(run.pid, signal.SIGINT)
+        sent = time.monotonic()
+        gone: dict[int, float] = {}
+        while len(gone) < len(kids) and time.monotonic() - sent < 10:
+            gone.update({p: time.monotonic() - sent for p in kids
+                         if p not in gone and not _alive(p)})
+            time.sleep(0.01)
+        code = run.wait(60 * timing_slack())
+        left = {p: c for p, c in kids.items() if p not in gone}
+        assert not left, f"still running 10 s after Ctrl-C: {left}"
+        slow = {" ".join(kids[p].split()[1:3]): round(t, 2) for p, t in gone.items()
+                if t >= 1.0 * timing_slack()}
+        assert not slow, f"children gone only after (s): {slow}"
+    finally:
+        for p in _children(run.pid):
+            os.kill(p, signal.SIGKILL)
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+        shutil.rmtree(bus_dir, ignore_errors=True)
+    text = (tmp_path / "run.log").read_text()
+    assert code == 130, text
+    assert "interrupted" in text.splitlines()[-1]
+    # The run's directory says so: no verdict of a run that did not end.
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["verdict"]["reasons"] == ["interrupted"] and not m["verdict"]["valid"]
+    # What was recorded until then reads with mcap's own reader, the drive's cycles in it.
+    with open(out / "recording.mcap", "rb") as f:
+        drive = [msg for _, ch, msg in make_reader(f).iter_messages()
+                 if ch.topic.endswith("/drive1/state")]
+    assert len(drive) > 10

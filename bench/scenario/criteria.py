@@ -119,7 +119,11 @@ def evaluate(criteria: dict[str, Any], metrics: dict[str, Any],
                 f"{what} {measured:.6g} {unit} {'<=' if passed else '>'} limit {limit:g} "
                 f"{unit}".replace("  ", " ")))
         elif key == "emcy":
-            codes = sorted({int(e[1]) for e in metrics.get("emergencies", [])})
+            seen = metrics.get("emergencies", [])
+            # A built-in run lists (cycle, code, ...) rows; an external master's run
+            # counts them per code (hex keys, from the drive).
+            codes = sorted({int(k, 16) for k in seen} if isinstance(seen, dict)
+                           else {int(e[1]) for e in seen})
             want = [] if limit == "none" else sorted(set(limit))
             passed = codes == want
             shown = ", ".join(f"0x{c:04X}" for c in codes) or "none"
