@@ -1083,7 +1083,10 @@ def collect_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
         fail(v, "never_operational", "the master never started the drive with NMT "
              "(command 0x01 'start remote node' to node "
              f"{s.node_id}): no PDO was exchanged")
-    if "never_enabled" in v["reasons"] and "never_operational" in v["reasons"]:
+    if "never_enabled" in v["reasons"] and (
+            "never_operational" in v["reasons"]
+            or (syncs == 0 and "controller_exited" in v["reasons"])):
+        # Not a second failure: the program never got that far.
         v["reasons"].remove("never_enabled")
         v["explanations"].pop("never_enabled")
     flood = int(wire.get("flood_cycles", 0))

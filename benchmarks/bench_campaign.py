@@ -13,7 +13,10 @@ Printed: wall time of each, the speed-up over sequential and the parallel
 efficiency (speed-up / workers), with the CPU model and the load average
 before and after (the machine may be shared: say so beside any figure).
 
-Usage: python benchmarks/bench_campaign.py [--duration S] [--jobs N] [--skip-dask]
+Usage: python benchmarks/bench_campaign.py [--duration S] [--jobs N] [--loads N] [--skip-dask]
+
+``--loads 2`` (or 1) takes the first two loads (or one) of the three: 8 (or 4) cells,
+for a machine too loaded to run all twelve in the time there is.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ name = "twelve"
 [clock]
 duration = {duration}
 [matrix]
-"plant.load" = [15.0, 12.5, 10.0]
+"plant.load" = {loads}
 "controller.law" = ["2dof-ppi", "ppi", "hinf", "hinf-afb"]
 [criteria]
 late_cycles = 0
@@ -66,6 +69,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--duration", type=float, default=0.12, help="simulated s per cell")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--loads", type=int, default=3, choices=(1, 2, 3),
+                   help="how many of the loads 15, 12.5, 10 kg (4 cells each; default 3)")
     p.add_argument("--skip-dask", action="store_true")
     p.add_argument("--json", type=Path, help="also write the figures here")
     args = p.parse_args()
@@ -73,24 +78,29 @@ def main() -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
     scenario = tmp / "twelve.toml"
-    scenario.write_text(TWELVE.format(duration=args.duration))
+    scenario.write_text(TWELVE.format(duration=args.duration,
+                                      loads=[15.0, 12.5, 10.0][:args.loads]))
     cells = load(scenario).cells
-    print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; load average before: {load_avg()}")
+    print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; {len(cells)} cells; load average "
+          f"before: {load_avg()}", flush=True)
     fig: dict[str, object] = {"cpu": cpu_model(), "cores": os.cpu_count(), "cells": len(cells),
                               "duration_s": args.duration, "load_before": load_avg()}
 
     t0 = time.monotonic()
-    codes = [hilbench("run", *c.argv, "--out", str(tmp / "seq" / str(i)))
-             for i, c in enumerate(cells)]
+    codes = []
+    for i, c in enumerate(cells):
+        codes.append(hilbench("run", *c.argv, "--out", str(tmp / "seq" / str(i))))
+        print(f"  run {i + 1}/{len(cells)} done at {time.monotonic() - t0:.0f} s", flush=True)
     seq = time.monotonic() - t0
-    print(f"sequential: {len(cells)} runs in {seq:.1f} s (exit codes {sorted(set(codes))})")
+    print(f"sequential: {len(cells)} runs in {seq:.1f} s (exit codes {sorted(set(codes))}); "
+          f"load average {load_avg()}", flush=True)
 
     t0 = time.monotonic()
     code = hilbench("test", str(scenario), "-j", str(args.jobs), "--quiet", "--results",
                     str(tmp / "pool"))
     pool = time.monotonic() - t0
     print(f"local pool -j {args.jobs}: {pool:.1f} s (exit {code}); speed-up {seq / pool:.2f}, "
-          f"efficiency {seq / pool / args.jobs:.2f}")
+          f"efficiency {seq / pool / args.jobs:.2f}; load average {load_avg()}", flush=True)
     fig.update(sequential_s=seq, pool_s=pool, pool_jobs=args.jobs)
 
     if not args.skip_dask:

@@ -92,6 +92,13 @@ def test_the_example_controller_passes_its_shipped_scenario(tmp_path: Path) -> N
     assert 0 < load["mean_pct"] <= load["max_pct"] < 100
     crit = {c["name"]: c for c in m["criteria"]}
     assert crit["bus_load_pct"]["measured"] == load["max_pct"]
+    # Settling into another band, from the drive's truth (there is no controller channel).
+    from bench.scenario.criteria import evaluate
+
+    (same,) = evaluate({"band_deg": 0.0200001, "settling_time_s": 1.0}, m, out)
+    assert same["measured"] == pytest.approx(m["settling_time_s"])
+    (wide,) = evaluate({"band_deg": 0.1, "settling_time_s": 1.0}, m, out)
+    assert wide["passed"] and 0 < wide["measured"] < m["settling_time_s"]
     ref = Reference.read_csv(out / "reference.csv")
     assert ref.arm_deg[0] == 0.0 and ref.arm_deg[-1] == pytest.approx(2.0)
     assert (out / "run.png").stat().st_size > 0
@@ -162,15 +169,22 @@ def test_a_master_that_breaks_the_contract_fails_with_the_reason(
         assert m["wire"]["stop"] == "duration" and m["cycles"] == 481
         assert m["wire"]["frames_per_cycle_max"] >= 22
         assert m["emergencies"].get("8210", 0) >= 1  # the drive's answer to a short RPDO
+        from bench.scenario.criteria import evaluate
+
+        (none,) = evaluate({"emcy": "none"}, m)
+        assert not none["passed"] and 0x8210 in none["measured"]
+        assert evaluate({"emcy": sorted(int(c, 16) for c in m["emergencies"])}, m)[0]["passed"]
 
 
 def test_a_program_that_exits_at_once_fails_with_its_exit_code(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    code, text, m = _run(out, "--controller-cmd", f"{PY} -c 'import sys; sys.exit(3)'",
-                         "--no-telemetry")
+    code, text, m = _run(out, "--controller-cmd", f"{PY} -c 'import sys; sys.exit(3)'")
     assert code == 1, text
-    assert "controller_exited" in m["verdict"]["reasons"]
-    assert "exited with code 3" in m["verdict"]["explanations"]["controller_exited"]
+    # That one reason: the drive that never enabled and the recording with no cycle in
+    # it follow from it, they are no failures of their own.
+    assert m["verdict"]["reasons"] == ["controller_exited"], m["verdict"]
+    assert "exited with code 3 after 0 SYNCs" in m["verdict"]["explanations"]["controller_exited"]
+    assert m["telemetry"]["refused"] == {} and m["telemetry"]["error"] is None
 
 
 @pytest.mark.slow

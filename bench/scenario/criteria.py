@@ -109,7 +109,10 @@ def evaluate(criteria: dict[str, Any], metrics: dict[str, Any],
             if measured is None:
                 why = {"overshoot_pct": "the arm never reached the target",
                        "overshoot_deg": "the arm never reached the target",
-                       "settling_time_s": "the arm never settled into the band"}.get(
+                       "settling_time_s": "the arm never settled into the band",
+                       "bus_load_pct": "not measured (an external master's run takes it "
+                                       "from the recording's bus/frames: keep telemetry on)",
+                       }.get(
                            key, "not measured")
                 results.append(_result(key, False, limit, None, f"{what}: {why}"))
                 continue
@@ -146,14 +149,35 @@ def _controller_series(out_dir: Path | None) -> dict[str, Any] | None:
     return {k: np.asarray(cols[k]) for k in cols.dtype.names or ()}
 
 
+def _drive_series(out_dir: Path | None, metrics: dict[str, Any]) -> Any:
+    """The scored drive series of an external master's run (None without its files)."""
+    from bench.records import load_record
+    from bench.scoring import Reference, drive_series
+
+    if out_dir is None or not (out_dir / "drive.rec").exists() \
+            or not (out_dir / "reference.csv").exists():
+        return None
+    duration = (metrics.get("scenario") or {}).get("duration_s")
+    with load_record(out_dir / "drive.rec") as drive:
+        return drive_series(drive, Reference.read_csv(out_dir / "reference.csv"), duration)
+
+
 def _settling(out_dir: Path | None, metrics: dict[str, Any], band: float) -> float | None:
     import numpy as np
 
-    s = _controller_series(out_dir)
-    if s is None:
-        return None
-    t, arm = s["time_s"], s["arm_counts"] * 360.0 / 2**20
-    error = np.abs(arm - s["ref_deg"][-1])
+    if (metrics.get("master") or {}).get("kind") == "external":
+        # No controller channel: the drive's truth, as the run was scored.
+        series = _drive_series(out_dir, metrics)
+        if series is None:
+            return None
+        t, arm, ref_end = series.time_s, series.arm_deg, float(series.ref_deg[-1])
+    else:
+        s = _controller_series(out_dir)
+        if s is None:
+            return None
+        t, arm = s["time_s"], s["arm_counts"] * 360.0 / 2**20
+        ref_end = float(s["ref_deg"][-1])
+    error = np.abs(arm - ref_end)
     outside = np.nonzero(error > band)[0]
     start = float((metrics.get("scenario") or {}).get("move_start_s", 0.0))
     if len(outside) == 0:

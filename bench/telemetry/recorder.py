@@ -314,7 +314,10 @@ class Recorder:
     def _end(self, key: str, published: int) -> None:
         st = self.streams.get(key)
         if st is None:
-            self._refuse("end_of_unknown_stream", key)
+            if published:  # samples this recorder never saw
+                self._refuse("end_of_unknown_stream", key)
+            # else a stream that ended before its first sample (a drive never
+            # SYNCed): nothing was published, nothing is missing.
             return
         if published < st.next_seq:
             self._refuse("end_before_received", key)
