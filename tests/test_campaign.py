@@ -193,8 +193,8 @@ def test_a_dask_cluster_gives_the_local_verdicts_and_per_cycle_data(
 
 def test_the_shipped_scenarios_pass(tmp_path: Path) -> None:
     # The bench's own self-tests: the paper's claims as criteria and relations.
-    # The paper's cases at the top of scenarios/ (faults/ and two-link/ have tests of
-    # their own).
+    # The paper's cases at the top of scenarios/ (faults/, two-link/ and external/ have
+    # tests of their own).
     shipped = sorted(str(p) for p in (ROOT / "scenarios").glob("*.toml"))
     proc = hilbench("test", *shipped, "--results", str(tmp_path / "runs"),
                     "--junit", str(tmp_path / "junit.xml"), "--quiet")
