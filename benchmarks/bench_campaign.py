@@ -134,14 +134,20 @@ def _dask(scenario: Path, tmp: Path) -> float:
         subprocess.run([sys.executable, "-c", "import sys; from distributed import Client; "
                         "Client(sys.argv[1]).wait_for_workers(2)", address], env=env, check=True)
         t0 = time.monotonic()
-        hilbench("test", str(scenario), "--scheduler", address, "--quiet", "--results",
-                 str(tmp / "dask"))
-        return time.monotonic() - t0
+        code = hilbench("test", str(scenario), "--scheduler", address, "--quiet", "--results",
+                        str(tmp / "dask"))
+        wall = time.monotonic() - t0
+        print(f"dask campaign exit {code}", flush=True)
+        return wall
     finally:
         for p in procs:
             p.terminate()
         for p in procs:
-            p.wait()
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:  # a worker that hangs in its teardown
+                p.kill()
+                p.wait()
 
 
 if __name__ == "__main__":
