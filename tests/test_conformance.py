@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -370,3 +371,36 @@ def test_an_eds_the_canopen_library_cannot_import_is_a_warning(tmp_path: Path) -
     assert all(r.passed and not r.skipped for n, r in by_name.items()
                if n != "eds.canopen_import")
     assert result.passed
+
+
+def test_draining_a_device_that_never_goes_quiet_is_bounded() -> None:
+    # A device with a fast heartbeat (or a babbling one) never leaves the bus quiet for
+    # 20 ms: draining must still end, so that one chatty device cannot hang the suite.
+    from bench.conformance.client import Tester
+
+    channel = f"drain{os.getpid()}"
+    stop = threading.Event()
+    with can.Bus(interface="virtual", channel=channel) as ours, \
+            can.Bus(interface="virtual", channel=channel) as device:
+
+        def chatter() -> None:
+            while not stop.is_set():
+                device.send(can.Message(arbitration_id=0x701, data=b"\x05",
+                                        is_extended_id=False))
+                time.sleep(0.005)
+
+        t = threading.Thread(target=chatter)
+        t.start()
+        try:
+            tester = Tester(ours, 1)
+            t0 = time.monotonic()
+            n = tester.drain(longest_s=0.5)
+            took = time.monotonic() - t0
+        finally:
+            stop.set()
+            t.join()
+        assert 0.5 <= took < 2.0 and n > 10
+        # Quiet again, it ends at once.
+        tester.drain()
+        t0 = time.monotonic()
+        assert tester.drain() == 0 and time.monotonic() - t0 < 0.5

@@ -108,10 +108,15 @@ class Tester:
                 frames.append(rx)
         return frames
 
-    def drain(self, quiet_s: float = 0.02) -> None:
-        """Read until the bus has been quiet for ``quiet_s``."""
-        while self.recv(quiet_s) is not None:
-            pass
+    def drain(self, quiet_s: float = 0.02, longest_s: float = 2.0) -> int:
+        """Read until the bus has been quiet for ``quiet_s``, or ``longest_s`` has passed
+        (a device that keeps sending, e.g. a fast heartbeat, must not hold the suite);
+        returns the number of frames read."""
+        end = time.monotonic() + longest_s
+        n = 0
+        while time.monotonic() < end and self.recv(quiet_s) is not None:
+            n += 1
+        return n
 
     # -- NMT / SYNC ----------------------------------------------------------
 
