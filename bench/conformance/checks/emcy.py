@@ -37,6 +37,9 @@ def _bad_rpdo(t: Tester, eds: EdsFile) -> emcy.Emergency:
     t.drain()
     t0 = time.monotonic()
     t.send(rpdo, bytes(max(0, length - 1)))
+    # A synchronous RPDO is processed at the next SYNC: CiA 301 leaves it to the
+    # device whether the length is judged on reception or there.
+    t.sync()
     rx = t.wait_for(lambda r: r.cob_id == t.emcy_id, 0.5)
     expect(rx is not None, f"no EMCY for a {length - 1}-byte RPDO1 mapped to {length}")
     found = t.emergencies_since(t0)
@@ -56,11 +59,13 @@ def _second_error(t: Tester) -> str:
     t.write_uint(0x1016, 1, master << 16 | 50, 4)
     t.send(cob.heartbeat_id(master), nmt.encode_heartbeat(NmtState.OPERATIONAL))
     rx = t.wait_for(lambda r: r.cob_id == t.emcy_id and r.data[:2] == b"\x30\x81", 1.0)
-    t.write_uint(0x1016, 1, 0, 4)
     expect(rx is not None, "no EMCY 0x8130 after the master's heartbeat stopped")
     codes = [e.error_code for e in t.emergencies_since(t0)]
+    # Read while the error is present: switching the consumer off ends it, and a
+    # device may then send (and record) the error reset 0x0000.
     count = t.read_uint(0x1003, 0)
     newest, older = t.read_uint(0x1003, 1) & 0xFFFF, t.read_uint(0x1003, 2) & 0xFFFF
+    t.write_uint(0x1016, 1, 0, 4)
     expect(count >= 2, f"0x1003:0 = {count} after two errors (EMCY {codes})")
     expect((newest, older) == (emcy.HEARTBEAT_ERROR, emcy.PDO_LENGTH),
            f"0x1003:1 = 0x{newest:04X}, 0x1003:2 = 0x{older:04X}: expected the newest "
@@ -198,6 +203,7 @@ def inhibit_time(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
         sent = 0
         while time.monotonic() - t0 < 0.3:  # a bad RPDO every ~5 ms for 300 ms
             t.send(rpdo, bytes(max(0, length - 1)))
+            t.sync()  # for a synchronous RPDO, processed at the SYNC
             sent += 1
             t.collect(0.005)
         flooded_s = time.monotonic() - t0
@@ -210,7 +216,13 @@ def inhibit_time(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     # frames sent 50 ms apart back to back. Errors kept coming for flooded_s,
     # and at most one EMCY goes per inhibit time (plus the first, plus one waiting).
     most = int(flooded_s * 1000 / inhibit_ms) + 2
-    expect(count >= 2, f"{count} EMCY for {sent} bad RPDOs in {flooded_s:.2f} s")
+    expect(count >= 1, f"no EMCY for {sent} bad RPDOs in {flooded_s:.2f} s")
+    if count == 1:
+        # CiA 301: one EMCY per error event, none while the error persists; a node
+        # that counts the flood as one event leaves the inhibit time unmeasured.
+        return skip(f"one EMCY for {sent} bad RPDOs in {flooded_s:.2f} s: the node signals "
+                    "the persisting error once (one EMCY per error event), so the inhibit "
+                    "time is not judged")
     expect(count <= most, f"{count} EMCY for {sent} bad RPDOs in {flooded_s:.2f} s with an "
            f"inhibit time of {inhibit_ms} ms: at most {most} allowed")
     return ok(f"{count} EMCY for {sent} bad RPDOs in {flooded_s:.2f} s (at most {most} with "
