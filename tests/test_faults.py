@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from bench.embedded_bus import BrokerConfig, BrokerProcess
@@ -334,3 +335,19 @@ def test_the_master_stops_when_the_drive_reboots(tmp_path: Path) -> None:
     master, error = _master_run(tmp_path, FaultConfig(), 0.05, drive_faults=faults)
     assert isinstance(error, DriveRebootedError) and "policy: stop" in str(error)
     assert master.rebooted_cycle == 40
+
+
+@pytest.mark.parametrize("dropped", [1, 2])
+def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path,
+                                                                   dropped: int) -> None:
+    # SYNCs from 41 on never reach the drive, so from then on the drive counts SYNCs
+    # behind the master and sends TPDO2 (every 4 SYNCs) that much later than before.
+    rule = FaultRule(0x080, "drop", start_sync=41, length_syncs=dropped)
+    master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
+    assert error is None
+    # The dropped cycles are lost, not every fourth one to the end.
+    assert (master.lost_cycles, master.first_lost_cycle) == (dropped, 41)
+    assert (master.sync_skew, master.rephased) == (dropped, 1)
+    tpdo2 = sorted({c for c, way, cid, _ in master.record.frames
+                    if way == "rx" and cid == 0x281 and c > 41})
+    assert tpdo2[0] == 44 + dropped and set(np.diff(tpdo2)) == {4}

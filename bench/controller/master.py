@@ -294,8 +294,18 @@ class Master:
         self._booted = False
         self._sdo_tx = cob.sdo_tx_id(nid)
         self._probes_sent = self._probes_answered = 0
+        #: SYNCs the drive missed (a dropped SYNC), as learnt from when its TPDOs come:
+        #: it answers SYNC ``k`` of the master as its own ``k - sync_skew``.
+        self.sync_skew = 0
+        #: Times the master re-learnt TPDO2's phase (``sync_skew`` changed).
+        self.rephased = 0
+        self._skew_unsure = self._skew_waiting = False
         #: Called once per control cycle with the SYNC number (master-side faults).
         self.fault_hook: Callable[[int], None] | None = None
+
+    def due(self, cycle: int) -> int:
+        """The TPDOs that answer the master's SYNC ``cycle`` (see :attr:`sync_skew`)."""
+        return self.process_data.due(cycle - self.sync_skew)
 
     # -- bus helpers ---------------------------------------------------
     def _send(self, *frames: tuple[int, bytes, int]) -> None:
@@ -329,6 +339,13 @@ class Master:
         elif cid == self._tpdo2:
             self.statusword, self._torque_actual = self._tpdo2_map.unpack(data)
             self._have |= 2
+            if not self.due(self._cycle) & 2 and self.cfg.clock != Clock.REALTIME:
+                # Lockstep: frames of an older SYNC never get here (dropped before
+                # the next SYNC), so this answers this SYNC: the drive counts
+                # SYNCs differently (it missed one).
+                relearn_phase(self, self._cycle % self.process_data.tpdo2_every)
+            else:
+                self._skew_unsure = self._skew_waiting = False  # due: the phase holds
         elif cid == self._emcy:
             on_emergency(self, data)
         elif cid == self._heartbeat and self._booted and data == _BOOT_UP:
@@ -387,28 +404,35 @@ class Master:
         self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
         self._have = 0
-        due = self.process_data.due(self._cycle)
+        due = self.due(self._cycle)
+        # Awaiting TPDO2 in a new phase (see phase_shifted): wanted, not required;
+        # the probe, sent at once, tells whether it answers this SYNC.
+        waiting = self._skew_waiting
+        want = due | (2 if waiting else 0)
         bus = self.bus
         start = time.monotonic()
         limit = start + min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * timing_slack())
-        probe_at = (start + self.cfg.probe_after_s * timing_slack()
+        probe_at = (start + (0.0 if waiting else self.cfg.probe_after_s * timing_slack())
                     if self.cfg.probe_after_s is not None else math.inf)
         probing = False
-        while self._have & due != due and self.rebooted_cycle is None:
+        while self._have & want != want and self.rebooted_cycle is None:
             now = time.monotonic()
             if not probing and now >= probe_at:
                 probing = probe(self)
             left = (limit if probing else min(limit, probe_at)) - now
             msg = bus.recv(timeout=left) if left > 0 else None
-            if msg is None:
-                if probing or now >= limit:
-                    lost_cycle(self, due)
-                    return False
+            if msg is not None:
+                self._dispatch(msg)
+                if not (probing and msg.arbitration_id == self._sdo_tx
+                        and probe_answered(self)):
+                    continue
+            elif not (probing or now >= limit):
                 continue
-            self._dispatch(msg)
-            if probing and msg.arbitration_id == self._sdo_tx and probe_answered(self):
-                lost_cycle(self, due)  # the drive answered what came after the SYNC
-                return False
+            # The drive answered what came after the SYNC (msg), or it is silent.
+            if self._have & due == due or (msg is not None and phase_shifted(self, due)):
+                break
+            lost_cycle(self, due)
+            return False
         self.lost_streak = 0
         return self.rebooted_cycle is None
 
@@ -443,7 +467,7 @@ class Master:
         self._cycle += 1
         self._have = 0
         self._fresh = False
-        due = self.process_data.due(self._cycle)
+        due = self.due(self._cycle)
         deadline = sync_at + self.cfg.ts_s
         bus = self.bus
         while self._have & due != due:
@@ -764,8 +788,38 @@ class DriveFaultError(DriveError):
     """The drive reports FAULT."""
 
 
+def relearn_phase(master: Master, skew: int) -> None:
+    """Take ``skew`` as the number of SYNCs (modulo TPDO2's period) the drive missed."""
+    master._skew_unsure = master._skew_waiting = False
+    every = master.process_data.tpdo2_every
+    if skew % every == master.sync_skew:
+        return
+    master.sync_skew = skew % every
+    master.rephased += 1
+    log.warning("node %d: TPDO2 answers SYNC %d: the drive missed SYNCs; expecting it "
+                "%d SYNC(s) later than counted from now on", master.cfg.node_id,
+                master._cycle, master.sync_skew)
+
+
+def phase_shifted(master: Master, due: int) -> bool:
+    """Lockstep, the drive answered without TPDO2 but with TPDO1, after a cycle with
+    no answer at all (perhaps a lost SYNC: then the drive counts SYNCs behind the
+    master and sends TPDO2 up to its period later). Whether the cycle stands (not
+    lost): once per such loss; the TPDO2 that comes next sets the phase."""
+    if not (master._skew_unsure and not master._skew_waiting and master._have & 1
+            and due & 2 and not master._have & 2 and master.process_data.tpdo2_every > 1):
+        return False
+    master._skew_waiting = True
+    master._have |= 2  # the statusword of the last TPDO2 stays the latest one
+    return True
+
+
 def lost_cycle(master: Master, due: int) -> None:
     """Count a lockstep cycle whose TPDOs (``due`` bits) did not come; stop after the limit."""
+    if not master._have & 1:
+        # No answer at all: the SYNC itself may be the frame that was lost, and
+        # then the drive counts SYNCs one behind the master from here on.
+        master._skew_unsure, master._skew_waiting = True, False
     master.lost_cycles += 1
     master.lost_streak += 1
     if master.first_lost_cycle is None:
