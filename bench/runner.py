@@ -841,6 +841,7 @@ def _judge_faults(s: Scenario, metrics: dict[str, Any], drive: Mapping[str, np.n
                   ctrl: Mapping[str, np.ndarray], meta: dict[str, Any], stats: dict[str, Any],
                   bus_faults: dict[str, int]) -> None:
     """``fault_reactions``, the master's stop and their verdict (see :func:`collect`)."""
+    from bench.controller.master import load_process_data
     from bench.faults.reactions import RunFacts, judge
     from bench.faults.spec import parse_all
 
@@ -850,7 +851,8 @@ def _judge_faults(s: Scenario, metrics: dict[str, Any], drive: Mapping[str, np.n
     facts = RunFacts(ts_s=s.ts_us * 1e-6, seed=s.seed, node_id=s.node_id, drive=drive,
                      ctrl=ctrl, meta={**meta, "clock": s.clock,
                                       "dead_time_s": s.dead_time_us * 1e-6},
-                     drive_stats=stats, bus_faults=bus_faults, controller_exit=exit_code)
+                     drive_stats=stats, bus_faults=bus_faults, controller_exit=exit_code,
+                     tpdo2_every=load_process_data(s.node_id).tpdo2_every)
     reactions = judge(parse_all(s.faults), facts, metrics)
     metrics["fault_reactions"] = reactions
     metrics["lost_cycles"] = int(meta.get("lost_cycles", 0))

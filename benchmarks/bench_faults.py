@@ -209,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-telemetry", action="store_true", help="no recorder (faster)")
     p.add_argument("--out", type=Path, default=Path("runs/bench-faults"))
     p.add_argument("--json", type=Path, help="write every outcome here")
+    p.add_argument("--only", metavar="NAMES",
+                   help="run only these schedules of the campaign (comma-separated names "
+                   "such as s0003,s0042; same seed, same schedules)")
     p.add_argument("--summarize", type=Path, metavar="DIR",
                    help="only count the outcomes a (possibly interrupted) campaign logged "
                    "in DIR/outcomes.jsonl")
@@ -227,12 +230,20 @@ def main(argv: list[str] | None = None) -> int:
     else:
         jobs = [(f"s{i:04d}", random_schedule(rng, args.duration), args.duration)
                 for i in range(args.count)]
+    if args.only:
+        wanted = {n.strip() for n in args.only.split(",") if n.strip()}
+        unknown = wanted - {name for name, _, _ in jobs}
+        if unknown:
+            p.error(f"--only: no schedule named {', '.join(sorted(unknown))}")
+        picked = [(i, job) for i, job in enumerate(jobs) if job[0] in wanted]
+    else:
+        picked = list(enumerate(jobs))
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = [pool.submit(one, args.out, name, faults, duration, i, args.timeout,
                                not args.no_telemetry)
-                   for i, (name, faults, duration) in enumerate(jobs)]
+                   for i, (name, faults, duration) in picked]
         outcomes = []
         with (args.out / "outcomes.jsonl").open("w") as log:
             for f in tqdm(as_completed(futures), total=len(futures), desc="fault runs",

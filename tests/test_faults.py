@@ -351,3 +351,117 @@ def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path
     tpdo2 = sorted({c for c, way, cid, _ in master.record.frames
                     if way == "rx" and cid == 0x281 and c > 41})
     assert tpdo2[0] == 44 + dropped and set(np.diff(tpdo2)) == {4}
+
+
+# -- reactions judged on made-up records (what each measures, alone and mixed) --
+
+
+def _facts(cycles: int = 480, lost: tuple[int, ...] = (), stop: dict | None = None,
+           exit_code: int = 0, missed: int = 0, arm_off_deg: float = 0.0,
+           off_at: tuple[int, int] = (0, 0), clock: str = "lockstep"):
+    from bench.faults.reactions import RunFacts
+
+    enable = 12
+    n = cycles - enable
+    ff = np.linspace(0.0, 2.0, n)  # the shaped reference, which the arm follows
+    theta = np.zeros(cycles)
+    theta[enable - 1:enable - 1 + n] = np.radians(ff)
+    theta[off_at[0] - 1:off_at[1]] += np.radians(arm_off_deg)
+    late = np.zeros(n, dtype=np.int8)
+    for sync in lost:
+        late[sync - enable - 1] = 1
+    drive = {"time_s": np.arange(1, cycles + 1) * 250e-6, "theta_a": theta,
+             "tau_applied_nm": np.full(cycles, 0.5), "state": np.full(cycles, 0x27)}
+    ctrl = {"enable_cycle": np.asarray(enable), "ref_deg": ff + 0.6, "ref_ff_deg": ff,
+            "late": late, "emergencies": np.zeros((0, 3))}
+    meta = {"lost_cycles": len(lost), "first_lost_cycle": lost[0] if lost else None,
+            "stop": stop, "clock": clock}
+    return RunFacts(ts_s=250e-6, seed=1, node_id=1, drive=drive, ctrl=ctrl, meta=meta,
+                    drive_stats={"rpdo_missed": missed},
+                    bus_faults={"drop": 1, "error": 3, "bus_off_events": 1},
+                    controller_exit=exit_code, tpdo2_every=4)
+
+
+def _judged(specs: list[str], facts, end: dict | None = None) -> dict[str, dict]:
+    from bench.faults.reactions import judge
+
+    out = judge(parse_all(specs), facts, end or {"final_error_deg": 0.01, "diverged": False})
+    return {f"{r['fault'].split(':')[0]}/{r['name']}": r for r in out}
+
+
+def test_arm_holds_measures_from_the_shaped_reference_the_law_steers_along() -> None:
+    # The step reference runs 0.6 deg ahead of the shaped one during the move: no
+    # fault's doing, so a derating in mid-move that changes nothing holds.
+    r = _judged(["derate:nm=2,at=0.08,for=0.01"], _facts())
+    assert r["derate/arm_holds"]["passed"] and r["derate/arm_holds"]["measured"] < 1e-9
+    # An arm 0.8 deg off the shaped path in the window does not hold.
+    r = _judged(["derate:nm=2,at=0.08,for=0.01"], _facts(arm_off_deg=0.8, off_at=(330, 340)))
+    assert not r["derate/arm_holds"]["passed"]
+
+
+def test_lost_cycles_are_judged_in_the_window_of_the_fault_that_cost_them() -> None:
+    # A drive bus-off at SYNC 357 costs cycles 357-360; error frames on SYNC at
+    # 269-308 (retransmitted) cost none, and are not blamed for the bus-off's.
+    busoff = (357, 358, 359, 360)
+    r = _judged(["busoff:node=drive,at=0.0892,for=0.001", "error:cob=0x080,at=0.0672,for=0.01"],
+                _facts(lost=busoff))
+    assert r["error/no_lost_cycles"]["passed"]
+    assert r["busoff/master_reports_lost"]["measured"]["first_lost_cycle"] == 357
+    # The same error frames with a loss inside their window fail.
+    r = _judged(["error:cob=0x080,at=0.0672,for=0.01"], _facts(lost=(280,)))
+    assert not r["error/no_lost_cycles"]["passed"]
+
+
+def test_a_tpdo_sent_every_fourth_sync_is_first_hit_up_to_three_syncs_late() -> None:
+    # TPDO2 dropped from SYNC 274 for 40 SYNCs: its first frame in the window is at
+    # 276; one lost cycle in four never makes 20 in a row, so no stop is expected.
+    lost = tuple(range(276, 314, 4))
+    r = _judged(["drop:cob=0x281,at=0.0684,for=0.01,p=1,seed=31"], _facts(lost=lost))
+    assert r["drop/master_reports_lost"]["passed"], r["drop/master_reports_lost"]
+    assert "drop/master_stops_safely" not in r
+    # TPDO1 (every SYNC) lost first at 276 is late for a window that starts at 274.
+    r = _judged(["drop:cob=0x181,at=0.0684,for=0.001,p=1"], _facts(lost=(276, 277)))
+    assert not r["drop/master_reports_lost"]["passed"]
+
+
+def test_after_a_dropped_sync_the_master_must_be_back_in_step() -> None:
+    ok = _judged(["drop:cob=0x080,at=0.05"], _facts(lost=(200,)))
+    assert ok["drop/master_recovers"]["passed"]
+    # The signature of a master that counts SYNCs one ahead: every fourth cycle lost.
+    bad = _judged(["drop:cob=0x080,at=0.05"], _facts(lost=(200, 204, 208, 212)))
+    assert bad["drop/master_reports_lost"]["passed"]
+    assert not bad["drop/master_recovers"]["passed"]
+    assert bad["drop/master_recovers"]["measured"] == {"lost_after": 3, "first": 204}
+
+
+def test_a_fault_after_the_runs_stop_is_not_reached_and_another_faults_stop_is_no_failure(
+        ) -> None:
+    reboot = {"reason": "DriveRebootedError", "cycle": 179,
+              "message": "node 1 rebooted (boot-up at SYNC 179 ...): stopped the run"}
+    facts = _facts(stop=reboot, exit_code=1)
+    facts.meta["rebooted_cycle"] = 179
+    facts.drive["state"][178:] = 0x40
+    facts.drive["tau_applied_nm"][180:] = 0.0
+    r = _judged(["busoff:node=master,at=0.0906,for=0.01", "power-cycle:at=0.0447",
+                 "stall:ms=5,at=0.03"], facts)
+    assert r["power-cycle/master_detects_reboot"]["passed"]
+    assert r["busoff/not_reached"]["passed"] and "SYNC 179" in r["busoff/not_reached"]["measured"]
+    assert "busoff/master_reports_bus_off" not in r
+    # The stall's move did not complete because the reboot's expected stop ended it.
+    assert r["stall/stopped_by_other_fault"]["passed"] and "stall/move_completes" not in r
+    # Alone, a stall whose move does not complete fails.
+    alone = _judged(["stall:ms=5,at=0.03"], _facts(stop=reboot, exit_code=1))
+    assert not alone["stall/move_completes"]["passed"]
+
+
+def test_a_lockstep_stall_is_not_blamed_for_what_other_faults_cost() -> None:
+    r = _judged(["stall:ms=45,at=0.0434", "drop:cob=0x201,at=0.0817,for=0.004,p=0.2"],
+                _facts(missed=1))
+    assert r["stall/lockstep_unaffected"]["passed"]
+    r = _judged(["stall:ms=45,at=0.0434", "drop:cob=0x181,at=0.0587"], _facts(lost=(235,)))
+    assert r["stall/lockstep_unaffected"]["passed"]
+    # Alone, a missing RPDO or a lost cycle at the stall fails it.
+    assert not _judged(["stall:ms=45,at=0.0434"], _facts(missed=1))[
+        "stall/lockstep_unaffected"]["passed"]
+    assert not _judged(["stall:ms=45,at=0.0434"], _facts(lost=(174,)))[
+        "stall/lockstep_unaffected"]["passed"]

@@ -36,6 +36,9 @@ from protocols.cia402 import State
 #: What the drive applies at most without derating (Nm, 0x6072 default).
 PEAK_NM = 3.8
 DEFAULT_HOLD_DEG = 0.5
+#: Reactions that are a stop of the run by the master.
+STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
+                            "master_reports_bus_off"})
 
 
 @dataclass
@@ -55,6 +58,7 @@ class RunFacts:
     bus_faults : frames hit per fault action on the embedded bus
     controller_exit : the controller process's exit code
     max_lost_cycles : the master's limit of lost cycles in a row
+    tpdo2_every : TPDO2's period in SYNCs (its transmission type)
     """
 
     ts_s: float
@@ -67,6 +71,7 @@ class RunFacts:
     bus_faults: dict[str, int]
     controller_exit: int
     max_lost_cycles: int = 20
+    tpdo2_every: int = 1
 
     @property
     def enable(self) -> int:
@@ -90,8 +95,15 @@ def _window_end(w: Window, cycles: int) -> int:
 
 
 def _arm_error(f: RunFacts, first: int, last: int) -> float:
-    """Largest |true arm - reference| (deg) over SYNCs first..last (inclusive)."""
-    drive, ref = f.drive, f.ctrl["ref_deg"]
+    """Largest |true arm - shaped reference| (deg) over SYNCs first..last (inclusive).
+
+    The shaped reference (``ref_ff_deg``, the law's feed-forward ``r_arm``) is
+    the path the law steers the arm along; the step reference (``ref_deg``) is
+    ahead of it by the whole move's lag (over 0.6 deg in the middle of the
+    default move), which is no fault's doing.
+    """
+    drive = f.drive
+    ref = f.ctrl["ref_ff_deg"] if "ref_ff_deg" in f.ctrl else f.ctrl["ref_deg"]
     worst = 0.0
     for sync in range(max(first, f.enable), last + 1):
         j, k = sync - 1, sync - f.enable
@@ -128,8 +140,8 @@ def _holds(f: RunFacts, spec: FaultSpec, w: Window, cycles: int,
     end = _window_end(w, cycles)
     measured = _arm_error(f, w.start, min(end + within, cycles))
     return _crit("arm_holds", measured <= limit, limit, measured,
-                 f"largest |true arm - reference| (deg) from SYNC {w.start} to the fault's "
-                 f"end + {within}")
+                 f"largest |true arm - shaped reference| (deg) from SYNC {w.start} to the "
+                 f"fault's end + {within}")
 
 
 def _completes(f: RunFacts, spec: FaultSpec, end: dict[str, Any]) -> dict[str, Any]:
@@ -143,38 +155,97 @@ def _completes(f: RunFacts, spec: FaultSpec, end: dict[str, Any]) -> dict[str, A
                  "target")
 
 
-def _no_loss(f: RunFacts) -> dict[str, Any]:
-    lost = int(f.meta.get("lost_cycles", 0))
-    return _crit("no_lost_cycles", lost == 0, 0, lost,
-                 "retransmitted or ignored frames cost the master no cycle")
+def lost_syncs(f: RunFacts) -> list[int]:
+    """The SYNCs whose TPDOs the master lost after enable (lockstep), ascending.
+
+    The master's ``late`` entry ``k`` is the SYNC it sent after the cycle
+    paired with SYNC ``enable + k``, i.e. SYNC ``enable + k + 1``.
+    """
+    late = np.asarray(f.ctrl.get("late", ()), dtype=np.int64).reshape(-1)
+    return [f.enable + 1 + int(k) for k in np.flatnonzero(late)]
 
 
-def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int) -> list[dict[str, Any]]:
+def _lost_in(f: RunFacts, first: int, last: int) -> list[int]:
+    """Lost SYNCs in first..last (inclusive)."""
+    return [c for c in lost_syncs(f) if first <= c <= last]
+
+
+def _others_lose(specs: tuple[FaultSpec, ...], spec: FaultSpec) -> bool:
+    """Whether another fault of the schedule can cost cycles (bus faults but corrupt,
+    delay and babble, a reboot)."""
+    costly = {"drop", "error", "burst", "busoff", "power-cycle", "stall", "master-die"}
+    return any(o is not spec and o.kind in costly for o in specs)
+
+
+def _no_loss(f: RunFacts, spec: FaultSpec, w: Window, cycles: int) -> dict[str, Any]:
     within = int(spec.reaction.get("within", 1))
-    lost = int(f.meta.get("lost_cycles", 0))
-    first = f.meta.get("first_lost_cycle")
+    last = min(_window_end(w, cycles) + within, cycles)
+    lost = _lost_in(f, w.start, last)
+    return _crit("no_lost_cycles", not lost, 0, len(lost),
+                 f"cycles the master lost from SYNC {w.start} to the fault's end + {within}: "
+                 "retransmitted or ignored frames cost it none")
+
+
+def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int, every: int = 1,
+          others: bool = False) -> list[dict[str, Any]]:
+    """``every``: the hit frame's period in SYNCs. A TPDO sent every n SYNCs is first
+    hit at its first SYNC in the window, up to n - 1 after the window's start, and
+    its loss alone never makes ``max_lost_cycles`` in a row when n > 1 (the cycles
+    between bring TPDO1)."""
+    within = int(spec.reaction.get("within", 1)) + every - 1
+    cycles = len(f.drive["time_s"])
+    last = min(_window_end(w, cycles) + within, cycles + 1)
+    window_lost = _lost_in(f, w.start, last)
+    lost = len(window_lost)
+    first: int | None = window_lost[0] if window_lost else None
+    if w.start <= f.enable and first is None and f.meta.get("first_lost_cycle") is not None:
+        # Lost during the enable sequence, which has no per-cycle entries.
+        first, lost = int(f.meta["first_lost_cycle"]), int(f.meta.get("lost_cycles", 0))
     out = []
     if hits == 0:
         out.append(_crit("master_reports_lost", lost == 0, 0, lost,
-                         "no frame was hit, so no cycle may be lost"))
+                         f"no frame was hit, so no cycle from SYNC {w.start} to the fault's "
+                         f"end + {within} may be lost"))
         return out
-    reported = first is not None and w.start <= first
-    delay = None if first is None else int(first) - w.start
+    delay = None if first is None else first - w.start
     late = w.p >= 1.0 and delay is not None and delay > within
-    out.append(_crit("master_reports_lost", reported and not late and lost >= 1,
+    out.append(_crit("master_reports_lost", first is not None and not late,
                      f"first lost at SYNC {w.start}..{w.start + within}" if w.p >= 1.0
                      else f"first lost at or after SYNC {w.start}",
                      {"lost_cycles": lost, "first_lost_cycle": first, "frames_hit": hits},
-                     "the master counts the cycles whose TPDOs did not come"))
-    if f.stop.get("reason") == "TpdoLossError" or (
-            w.p >= 1.0 and (w.length is None or w.length >= f.max_lost_cycles)
-            and spec.kind in ("drop", "busoff")):
-        ok = f.stop.get("reason") == "TpdoLossError" and f.controller_exit == 1
-        out.append(_crit("master_stops_safely", ok,
-                         f"stop after {f.max_lost_cycles} lost cycles in a row",
+                     f"the master counts the cycles whose TPDOs did not come (SYNC "
+                     f"{w.start} to the fault's end + {within})"))
+    if not others and not f.stop and w.every is None and last <= cycles:
+        after = [c for c in lost_syncs(f) if c > last]
+        out.append(_crit("master_recovers", not after, 0,
+                         {"lost_after": len(after), "first": after[0] if after else None},
+                         f"cycles lost after the fault's end + {within} (SYNC {last}): the "
+                         "master is back in step with the drive"))
+    limit = f.max_lost_cycles
+    stop_cycle = f.stop.get("cycle")
+    by_loss = f.stop.get("reason") == "TpdoLossError"
+    ours = by_loss and stop_cycle is not None and w.start <= int(stop_cycle) <= last
+    # A stop for another reason before the limit could be reached leaves nothing to judge.
+    earlier = stop_cycle is not None and not by_loss and int(stop_cycle) < w.start + limit
+    if ours or (w.p >= 1.0 and (w.length is None or w.length >= limit) and not earlier
+                and every == 1
+                and spec.kind in ("drop", "busoff") and w.start + limit <= cycles + 1):
+        ok = ours and f.controller_exit == 1
+        out.append(_crit("master_stops_safely", ok, f"stop after {limit} lost cycles in a row",
                          f.stop.get("message", "did not stop"),
                          "past its limit of lost cycles the master stops the run safely"))
     return out
+
+
+def _not_reached(f: RunFacts, w: Window, cycles: int) -> str | None:
+    """Why a fault never acted (the run had stopped before its window), or None."""
+    stop_cycle = f.stop.get("cycle")
+    if stop_cycle is not None and w.start > int(stop_cycle):
+        return (f"the master stopped the run at SYNC {stop_cycle} ({f.stop.get('reason')}), "
+                f"before the fault's first SYNC {w.start}")
+    if w.start > cycles:
+        return f"the drive handled {cycles} SYNCs, the fault starts at SYNC {w.start}"
+    return None
 
 
 def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
@@ -188,16 +259,23 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
         w = spec.window(f.ts_s, f.seed)
         kind, params = spec.kind, spec.params
         here: list[dict[str, Any]] = []
+        why_not = None if kind in ("master-die", "boot-delay") else _not_reached(f, w, cycles)
+        if why_not is not None:
+            out.append({**_crit("not_reached", True, "-", why_not,
+                                "the fault's window lies after the run's end: no reaction "
+                                "to judge"), "fault": spec.text})
+            continue
         if kind in ("drop", "delay", "corrupt", "error"):
             hits = int(f.bus_faults.get(kind, 0))
             if kind == "error":
-                here += [_no_loss(f), _completes(f, spec, end)]
+                here += [_no_loss(f, spec, w, cycles), _completes(f, spec, end)]
             elif kind in ("corrupt", "delay"):
                 # A delayed TPDO comes late within its cycle (the next frame on the bus
                 # frees it) or is lost; either way the law must not be thrown.
                 here += [_holds(f, spec, w, cycles), _torque(f, spec, w, cycles)]
             elif params["cob"] in tpdos:
-                here += _lost(f, spec, w, hits)
+                every = f.tpdo2_every if params["cob"] == cob.tpdo_id(2, f.node_id) else 1
+                here += _lost(f, spec, w, hits, every, _others_lose(specs, spec))
                 here.append(_holds(f, spec, w, cycles))
             elif params["cob"] == cob.rpdo_id(1, f.node_id):
                 missed = int(f.drive_stats.get("rpdo_missed", 0))
@@ -206,9 +284,9 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
                                   missed, "the drive counts each SYNC without a new RPDO"))
                 here.append(_holds(f, spec, w, cycles))
             else:
-                here += [_no_loss(f)]
+                here += [_no_loss(f, spec, w, cycles)]
         elif kind == "burst":
-            here += [_no_loss(f), _completes(f, spec, end)]
+            here += [_no_loss(f, spec, w, cycles), _completes(f, spec, end)]
         elif kind == "busoff":
             if params.get("node", "drive") == "master":
                 ok = f.controller_exit == 4 and "bus" in f.stop.get("message", "").lower()
@@ -217,16 +295,23 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
                                   "a master that is bus-off says so and exits non-zero"))
             else:
                 hits = int(f.bus_faults.get("bus_off_events", 0))
-                here += _lost(f, spec, w, hits)
+                here += _lost(f, spec, w, hits, 1, _others_lose(specs, spec))
         elif kind == "babble":
-            here += [_no_loss(f), _completes(f, spec, end)]
+            here += [_no_loss(f, spec, w, cycles), _completes(f, spec, end)]
         elif kind == "stall":
             missed = int(f.drive_stats.get("rpdo_missed", 0))
             if f.meta.get("clock", "lockstep") == "lockstep":
-                here.append(_crit("lockstep_unaffected", missed == 0 and
-                                  int(f.meta.get("lost_cycles", 0)) == 0, 0, missed,
-                                  "in lockstep simulated time waits with the master: the "
-                                  "drive misses no RPDO"))
+                within = int(spec.reaction.get("within", 1))
+                lost = len(_lost_in(f, w.start, w.start + within))
+                # The drive counts missing RPDOs per run, not per cycle: other faults
+                # that cost frames leave only the master's count of the stall's cycles.
+                others = _others_lose(specs, spec)
+                here.append(_crit("lockstep_unaffected", lost == 0 and (others or missed == 0),
+                                  0, {"lost_cycles": lost,
+                                      "rpdo_missed": None if others else missed},
+                                  "in lockstep simulated time waits with the master: it loses "
+                                  f"no cycle at SYNC {w.start}..{w.start + within}"
+                                  + ("" if others else " and the drive misses no RPDO")))
             else:
                 here.append(_crit("drive_reports_missing_rpdo", missed >= 1, ">= 1", missed,
                                   "in real time the drive counts the cycles without RPDO"))
@@ -270,4 +355,20 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
         for c in here:
             c["fault"] = spec.text
         out += here
+    return _stops_of_others(out)
+
+
+def _stops_of_others(out: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A move that did not complete because another fault's expected stop ended the run
+    (the master stopped as that fault's reaction demands) is not this fault's failure."""
+    stoppers = [r for r in out if r["passed"] and r["name"] in STOP_REACTIONS]
+    for i, r in enumerate(out):
+        if r["name"] != "move_completes" or r["passed"]:
+            continue
+        other = next((x for x in stoppers if x["fault"] != r["fault"]), None)
+        if other is not None:
+            out[i] = {**_crit("stopped_by_other_fault", True, "-", r["measured"],
+                              f"the run was stopped by the expected reaction {other['name']} "
+                              f"to {other['fault']}; whether the move completes after this "
+                              "fault cannot be judged"), "fault": r["fault"]}
     return out
