@@ -698,7 +698,7 @@ class DriveNode:
             self._consumer_deadline_s = math.inf  # re-armed by the next heartbeat
             assert self._consumer is not None
             log.warning("heartbeat of node %d lost", self._consumer[0])
-            self._fault(emcy.HEARTBEAT_ERROR)
+            self._heartbeat_lost()
         if self.sdo.busy:
             frame = self.sdo.poll(now)
             if frame is not None:
@@ -977,6 +977,21 @@ class DriveNode:
         self._emergency(error_code)
         self.drive.fault()
         self.drive.end_reactions(self._standstill())
+
+    def _heartbeat_lost(self) -> None:
+        """The consumed heartbeat stopped: EMCY 0x8130, then what the abort connection
+        option code 0x6007 says (CiA 402): 0 nothing more, 1 the fault reaction
+        (FAULT), 2 disable voltage, 3 quick stop."""
+        option = _int(self.od.get(0x6007)) if 0x6007 in self.od else 1
+        if option == 1:
+            self._fault(emcy.HEARTBEAT_ERROR)
+            return
+        self._emergency(emcy.HEARTBEAT_ERROR)
+        if option == 2:
+            self._command(cia402.CONTROLWORD_DISABLE_VOLTAGE)
+        elif option == 3 and self.drive.state == State.OPERATION_ENABLED:
+            self.drive.quick_stop()
+            self.drive.end_reactions(self._standstill())
 
     def _clear_errors(self) -> None:
         if not self.error_register and not self.error_code:

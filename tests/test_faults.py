@@ -465,3 +465,65 @@ def test_a_lockstep_stall_is_not_blamed_for_what_other_faults_cost() -> None:
         "stall/lockstep_unaffected"]["passed"]
     assert not _judged(["stall:ms=45,at=0.0434"], _facts(lost=(174,)))[
         "stall/lockstep_unaffected"]["passed"]
+
+
+# -- the drive's heartbeat consumer and the abort connection option (0x6007) -----
+
+
+@pytest.mark.parametrize(("option", "state"), [
+    (0, "OPERATION_ENABLED"), (1, "FAULT"), (2, "SWITCH_ON_DISABLED"),
+    (3, "SWITCH_ON_DISABLED")])  # 3: quick stop, over at once at standstill (0x605A = 2)
+def test_a_lost_heartbeat_raises_8130_and_reacts_as_0x6007_says(option: int,
+                                                               state: str) -> None:
+    from drive_emulator.node import NodeClock
+    from protocols.cia402 import State
+    from tests.test_node_services import enable, make_node, read, write_ok
+
+    node = make_node(NodeClock.REALTIME)
+    assert read(node, 0x6007, signed=True) == 1  # the EDS default: the fault reaction
+    write_ok(node, 0x6007, 0, option, 2, signed=True)
+    enable(node)
+    write_ok(node, 0x1016, 1, 0x7F << 16 | 20, 4)
+    node.on_frame(0x77F, b"\x05", 1.0)  # the master's first heartbeat: monitoring starts
+    assert not [f for f in node.poll(1.019) if f[0] == cob.emcy_id(1)]
+    emcys = [f for f in node.poll(1.021) if f[0] == cob.emcy_id(1)]
+    assert [int.from_bytes(d[:2], "little") for _, d in emcys] == [0x8130]
+    assert node.sm.state == State[state]
+
+
+def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
+        tmp_path: Path) -> None:
+    import threading
+
+    from bench.controller.master import Clock, DriveFaultError, Master, MasterConfig
+    from bench.faults.master_side import master_hook
+    from drive_emulator.node import NodeClock, PlantTime
+    from drive_emulator.runner import serve
+
+    channel = f"hb{id(tmp_path) % 100000}"
+    kw = {"interface": "hilbench", "channel": channel, "runtime_dir": str(tmp_path)}
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False,
+                     clock=NodeClock.REALTIME, plant_time=PlantTime.WALL)
+    cfg = MasterConfig(boot_timeout_s=20.0, clock=Clock.REALTIME, ts_s=1e-3,
+                       heartbeat_ms=5, consumer_ms=60)
+    with BrokerProcess(BrokerConfig(channel=channel, runtime_dir=str(tmp_path))):
+        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        stop = threading.Event()
+        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop})
+        thread.start()
+        master = Master(bus, _Still(), lambda t: 0.0, cfg)
+        master.fault_hook = master_hook(parse_all(["stall:ms=400,at=0.05"]), 1e-3)
+        try:
+            with pytest.raises(DriveFaultError) as err:
+                master.run(0.5)
+        finally:
+            stop.set()
+            thread.join(timeout=10.0)
+            bus.shutdown()
+            drive_bus.shutdown()
+    # The drive consumed the master's heartbeat (0x1016:01 written before NMT START),
+    # missed it during the stall, raised EMCY 0x8130 and went to FAULT (0x6007 = 1).
+    assert node.od.get(0x1016, 1) == 0x7F << 16 | 60
+    assert "EMCY 0x8130" in str(err.value)
+    beats = [c for c, way, cid, _ in master.record.frames if way == "tx" and cid == 0x77F]
+    assert len(beats) >= 5 and set(np.diff(beats)) == {5}

@@ -106,6 +106,14 @@ class MasterConfig:
         then busy-waits for it (s; 0 = sleep only)
     scheduling : real time: SCHED_FIFO priority and CPU of the loop thread,
         applied as far as permitted when the paced loop starts
+    heartbeat_ms : the master's producer heartbeat period (its own 0x1017, ms; 0:
+        none). It beats as node ``master_node_id``, every that many ms of cycles
+        (on a SYNC: simulated time in lockstep, the wall clock in real time).
+    consumer_ms : with ``heartbeat_ms``: the drive's heartbeat consumer time for
+        the master (0x1016:01, ms; 0: three periods), written by SDO before NMT
+        START. A master that stops beating for longer makes the drive raise EMCY
+        0x8130 and react as its 0x6007 says.
+    master_node_id : the node id the master's heartbeat carries (0x700 + id)
     """
 
     node_id: int = 1
@@ -125,6 +133,9 @@ class MasterConfig:
     loss_timeout_s: float = 1.0
     probe_after_s: float | None = 0.1
     max_lost_cycles: int = 20
+    heartbeat_ms: int = 0
+    consumer_ms: int = 0
+    master_node_id: int = 0x7F
 
 
 @dataclass
@@ -302,6 +313,9 @@ class Master:
         self._skew_unsure = self._skew_waiting = False
         #: Called once per control cycle with the SYNC number (master-side faults).
         self.fault_hook: Callable[[int], None] | None = None
+        #: The master's heartbeat period in SYNCs (0: it sends none).
+        self._beat_every = (max(1, round(self.cfg.heartbeat_ms * 1e-3 / self.cfg.ts_s))
+                            if self.cfg.heartbeat_ms else 0)
 
     def due(self, cycle: int) -> int:
         """The TPDOs that answer the master's SYNC ``cycle`` (see :attr:`sync_skew`)."""
@@ -384,7 +398,49 @@ class Master:
                 NmtState.BOOT_UP
             ):
                 break
+        if self.cfg.heartbeat_ms:
+            self.configure_consumer(deadline)
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
+
+    def configure_consumer(self, deadline: float) -> None:
+        """Make the drive consume the master's heartbeat: SDO download of 0x1016:01.
+
+        Raises
+        ------
+        DriveError
+            If the drive refuses it (abort) or does not answer by ``deadline``
+            (monotonic s).
+        """
+        cfg = self.cfg
+        consumer_ms = cfg.consumer_ms or 3 * cfg.heartbeat_ms
+        value = (cfg.master_node_id << 16) | consumer_ms
+        self._send((cob.sdo_rx_id(cfg.node_id),
+                    sdo.encode_expedited_download(0x1016, 1, value.to_bytes(4, "little")),
+                    self._cycle))
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.bus.recv(timeout=left)
+            if msg is None:
+                break
+            if msg.arbitration_id != self._sdo_tx:
+                self._dispatch(msg)
+                continue
+            if self.log_frames:
+                self.record.frames.append((self._cycle, "rx", msg.arbitration_id,
+                                           bytes(msg.data)))
+            answer = sdo.decode_response(bytes(msg.data))
+            if isinstance(answer, sdo.DownloadResponse):
+                log.info("node %d consumes the master's heartbeat (node %d) with %d ms",
+                         cfg.node_id, cfg.master_node_id, consumer_ms)
+                return
+            raise DriveError(f"node {cfg.node_id} refused the heartbeat consumer 0x1016:01 = "
+                             f"0x{value:08X}: {answer}")
+        raise DriveTimeoutError(f"node {cfg.node_id}: no answer to the SDO write of 0x1016:01")
+
+    def _beat(self) -> None:
+        """The master's heartbeat, on the SYNCs that fall on its period."""
+        if self._beat_every and self._cycle % self._beat_every == 0:
+            self._send((cob.heartbeat_id(self.cfg.master_node_id),
+                        nmt.encode_heartbeat(NmtState.OPERATIONAL), self._cycle))
 
     # -- cycles ------------------------------------------------------------
     def _exchange(self, controlword: int, torque_per_mille: int) -> bool:
@@ -403,6 +459,7 @@ class Master:
         rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
         self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
+        self._beat()
         self._have = 0
         due = self.due(self._cycle)
         # Awaiting TPDO2 in a new phase (see phase_shifted): wanted, not required;
@@ -442,6 +499,12 @@ class Master:
         while (msg := self.bus.recv(timeout=0)) is not None:
             if msg.arbitration_id in stale:
                 self.stale_frames += 1
+                if msg.arbitration_id == self._tpdo2:
+                    # A FAULT the drive reports is never missed for coming late
+                    # (real time after an overrun: every frame is late).
+                    word = self._tpdo2_map.unpack(bytes(msg.data))[0]
+                    if word & cia402.SW_FAULT:
+                        self.statusword = word
                 if self.log_frames:
                     self.record.frames.append(
                         (self._cycle, "rx", msg.arbitration_id, bytes(msg.data)))
@@ -465,6 +528,7 @@ class Master:
         self._drop_stale()
         self._send((cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
+        self._beat()
         self._have = 0
         self._fresh = False
         due = self.due(self._cycle)
