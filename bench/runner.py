@@ -110,6 +110,8 @@ class Scenario:
     rt_master_cpu: int = -1
     rt_drive_cpu: int = -1
     faults: tuple[str, ...] = ()
+    master_heartbeat_ms: int = 0
+    heartbeat_consumer_ms: int = 0
 
     def profile(self) -> Reference:
         """The reference the controller follows and the run is scored against."""
@@ -304,7 +306,15 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             *(["--reference", s.reference] if s.reference else []), "--clock", s.clock,
             "--ts-us", str(s.ts_us),
             "--record", str(record), "--rt-spin-us", str(s.rt_spin_us),
-            *s.rt_args(s.rt_master_cpu), *_fault_args(s), *telemetry]
+            *s.rt_args(s.rt_master_cpu), *_fault_args(s), *_heartbeat_args(s), *telemetry]
+
+
+def _heartbeat_args(s: Scenario) -> list[str]:
+    """The master's heartbeat and the drive's consumer of it (none by default)."""
+    if not s.master_heartbeat_ms:
+        return []
+    return ["--heartbeat-ms", str(s.master_heartbeat_ms),
+            "--consumer-ms", str(s.heartbeat_consumer_ms)]
 
 
 class _Recorder:
@@ -829,7 +839,7 @@ def envelope(n: int, series: list[np.ndarray], buckets: int = 4000) -> np.ndarra
 
 #: Reactions that expect the master to stop the run.
 _STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
-                             "master_reports_bus_off"})
+                             "master_reports_bus_off", "drive_faults_on_lost_heartbeat"})
 
 
 #: The controller record's per-cycle arrays (cut to the cycles the drive handled).
@@ -850,7 +860,10 @@ def _judge_faults(s: Scenario, metrics: dict[str, Any], drive: Mapping[str, np.n
     exit_code = int(meta.get("exit_code", 0))
     facts = RunFacts(ts_s=s.ts_us * 1e-6, seed=s.seed, node_id=s.node_id, drive=drive,
                      ctrl=ctrl, meta={**meta, "clock": s.clock,
-                                      "dead_time_s": s.dead_time_us * 1e-6},
+                                      "dead_time_s": s.dead_time_us * 1e-6,
+                                      "heartbeat_consumer_ms": s.master_heartbeat_ms and (
+                                          s.heartbeat_consumer_ms
+                                          or 3 * s.master_heartbeat_ms)},
                      drive_stats=stats, bus_faults=bus_faults, controller_exit=exit_code,
                      tpdo2_every=load_process_data(s.node_id).tpdo2_every)
     reactions = judge(parse_all(s.faults), facts, metrics)

@@ -527,3 +527,22 @@ def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
     assert "EMCY 0x8130" in str(err.value)
     beats = [c for c, way, cid, _ in master.record.frames if way == "tx" and cid == 0x77F]
     assert len(beats) >= 5 and set(np.diff(beats)) == {5}
+
+
+def test_a_realtime_stall_past_the_consumer_time_expects_the_heartbeat_fault() -> None:
+    stop = {"reason": "DriveFaultError", "cycle": 485, "message": "node 1 in FAULT at cycle "
+            "484 (statusword 0x02A8, EMCY 0x8130 at SYNC 400): stopped the run"}
+    facts = _facts(stop=stop, exit_code=1, missed=300, clock="realtime")
+    facts.meta["heartbeat_consumer_ms"] = 50
+    facts.drive_stats["emcy_8130"] = 1
+    facts.ctrl["emergencies"] = np.array([[400, 0x8130, 0x11]])
+    r = _judged(["stall:ms=300,at=0.1"], facts)
+    assert r["stall/drive_faults_on_lost_heartbeat"]["passed"]
+    assert "stall/move_completes" not in r
+    # No EMCY 0x8130 at the master: the reaction did not happen.
+    facts.ctrl["emergencies"] = np.zeros((0, 3))
+    assert not _judged(["stall:ms=300,at=0.1"], facts)[
+        "stall/drive_faults_on_lost_heartbeat"]["passed"]
+    # A stall shorter than the consumer time must let the move complete.
+    short = _judged(["stall:ms=20,at=0.1"], facts)
+    assert "stall/move_completes" in short and "stall/drive_faults_on_lost_heartbeat" not in short

@@ -83,6 +83,14 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                    "p, seed; its expected reactions go into metrics.json "
                    "'fault_reactions', and one that does not happen fails the run (exit "
                    "1). Kinds: docs/faults.md")
+    p.add_argument("--master-heartbeat-ms", type=integer(ge=0, le=10_000), default=0,
+                   help="the built-in master produces a heartbeat (node 127) with this "
+                   "period and the drive consumes it (0x1016:01): a master silent for "
+                   "longer than the consumer time makes the drive raise EMCY 0x8130 and "
+                   "react as its 0x6007 says (0 = none, default)")
+    p.add_argument("--heartbeat-consumer-ms", type=integer(ge=0, le=0xFFFF), default=0,
+                   help="the drive's heartbeat consumer time for the master (ms; 0 = three "
+                   "heartbeat periods, default)")
     p.add_argument("--out", type=Path,
                    help="output directory (default: runs/<time>-<law>-<load>kg)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of a summary")
@@ -356,7 +364,8 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
             reference=args.reference,
             rt_spin_us=args.rt_spin_us, rt_priority=args.rt_priority,
             rt_master_cpu=args.rt_master_cpu, rt_drive_cpu=args.rt_drive_cpu,
-            faults=tuple(args.fault),
+            faults=tuple(args.fault), master_heartbeat_ms=args.master_heartbeat_ms,
+            heartbeat_consumer_ms=args.heartbeat_consumer_ms,
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err

@@ -86,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "docs/faults.md); bus and drive faults are ignored here")
     p.add_argument("--seed", type=integer(ge=0), default=0,
                    help="seed of the faults that give none (default: %(default)s)")
+    p.add_argument("--heartbeat-ms", type=integer(ge=0, le=10_000), default=0,
+                   help="produce a heartbeat (node 127) with this period and make the drive "
+                   "consume it (0x1016:01, written before NMT START; 0 = none, default)")
+    p.add_argument("--consumer-ms", type=integer(ge=0, le=0xFFFF), default=0,
+                   help="the drive's consumer time for that heartbeat (ms; 0 = three "
+                   "periods, default)")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -239,7 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = MasterConfig(node_id=args.node, ts_s=ts_s, clock=Clock(args.clock),
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
                            eds_path=str(args.eds) if args.eds else None,
-                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args))
+                           spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args),
+                           heartbeat_ms=args.heartbeat_ms, consumer_ms=args.consumer_ms)
         if not args.fault:
             # Without faults the lockstep bus loses nothing: no probe frames, whatever
             # the host's speed (the run's frames stay the same run to run); a drive

@@ -38,7 +38,7 @@ PEAK_NM = 3.8
 DEFAULT_HOLD_DEG = 0.5
 #: Reactions that are a stop of the run by the master.
 STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
-                            "master_reports_bus_off"})
+                            "master_reports_bus_off", "drive_faults_on_lost_heartbeat"})
 
 
 @dataclass
@@ -237,6 +237,24 @@ def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int, every: int = 1,
     return out
 
 
+def _heartbeat_lost(f: RunFacts, spec: FaultSpec, consumer_ms: float) -> dict[str, Any]:
+    """A real-time stall past the drive's heartbeat consumer time: EMCY 0x8130, FAULT
+    (0x6007 = 1, the EDS default) and the master stops naming it."""
+    code = 0x8130
+    raised = int(f.drive_stats.get(f"emcy_{code:04X}", 0))
+    em = np.asarray(f.ctrl["emergencies"]).reshape(-1, 3)
+    seen = int(np.count_nonzero(em[:, 1] == code)) if len(em) else 0
+    message = str(f.stop.get("message", ""))
+    ok = (raised >= 1 and seen >= 1 and f.stop.get("reason") == "DriveFaultError"
+          and "0x8130" in message and f.controller_exit == 1)
+    return _crit("drive_faults_on_lost_heartbeat", ok,
+                 f"EMCY 0x8130 raised and seen, the master stops naming it (stall "
+                 f"{spec.params['ms']:g} ms > consumer {consumer_ms:g} ms)",
+                 {"raised": raised, "seen": seen, "stop": message or None},
+                 "the drive's heartbeat consumer sees the master stall: EMCY 0x8130, "
+                 "FAULT per 0x6007, and the master stops with the EMCY named")
+
+
 def _not_reached(f: RunFacts, w: Window, cycles: int) -> str | None:
     """Why a fault never acted (the run had stopped before its window), or None."""
     stop_cycle = f.stop.get("cycle")
@@ -315,7 +333,12 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             else:
                 here.append(_crit("drive_reports_missing_rpdo", missed >= 1, ">= 1", missed,
                                   "in real time the drive counts the cycles without RPDO"))
-            here.append(_completes(f, spec, end))
+            consumer_ms = float(f.meta.get("heartbeat_consumer_ms") or 0)
+            if f.meta.get("clock") == "realtime" and consumer_ms and (
+                    spec.params["ms"] > consumer_ms):
+                here.append(_heartbeat_lost(f, spec, consumer_ms))
+            else:
+                here.append(_completes(f, spec, end))
         elif kind == "power-cycle":
             within = int(spec.reaction.get("within", 1))
             seen = f.meta.get("rebooted_cycle")
