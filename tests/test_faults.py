@@ -323,6 +323,8 @@ def test_the_master_stops_safely_after_its_limit_of_lost_cycles(tmp_path: Path) 
     master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
     assert isinstance(error, TpdoLossError) and "20 cycles in a row" in str(error)
     assert master.first_lost_cycle == 40 and master.lost_cycles == 20
+    # Every lost cycle is in the per-cycle record, the one that reached the limit too.
+    assert sum(master.record.late) == 20 and len(master.record.late) == len(master.record.time_s)
     # The safe stop went out: SHUTDOWN with zero torque, then NMT STOP.
     tx = [(c, d) for _, way, c, d in master.record.frames if way == "tx"]
     assert tx[-1] == (0x000, bytes([0x02, 0x01]))

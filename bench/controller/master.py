@@ -636,7 +636,11 @@ class Master:
                 on_time = self._exchange_realtime(
                     controlword, None if held else torque, t0 + tick * cfg.ts_s)
             else:
-                on_time = self._exchange(controlword, torque)
+                try:
+                    on_time = self._exchange(controlword, torque)
+                except TpdoLossError:
+                    rec.late.append(1)  # the cycle that reached the limit was lost too
+                    raise
             rec.late.append(0 if on_time else 1)
             if not on_time:
                 self.late_cycles += 1
