@@ -839,7 +839,8 @@ def envelope(n: int, series: list[np.ndarray], buckets: int = 4000) -> np.ndarra
 
 #: Reactions that expect the master to stop the run.
 _STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
-                             "master_reports_bus_off", "drive_faults_on_lost_heartbeat"})
+                             "master_reports_bus_off", "drive_faults_on_lost_heartbeat",
+                             "master_reports_disabled"})
 
 
 #: The controller record's per-cycle arrays (cut to the cycles the drive handled).

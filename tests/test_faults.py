@@ -373,7 +373,7 @@ def _facts(cycles: int = 480, lost: tuple[int, ...] = (), stop: dict | None = No
     for sync in lost:
         late[sync - enable - 1] = 1
     drive = {"time_s": np.arange(1, cycles + 1) * 250e-6, "theta_a": theta,
-             "tau_applied_nm": np.full(cycles, 0.5), "state": np.full(cycles, 0x27)}
+             "tau_applied_nm": np.full(cycles, 0.5), "state": np.full(cycles, 4)}  # ENABLED
     ctrl = {"enable_cycle": np.asarray(enable), "ref_deg": ff + 0.6, "ref_ff_deg": ff,
             "late": late, "emergencies": np.zeros((0, 3))}
     meta = {"lost_cycles": len(lost), "first_lost_cycle": lost[0] if lost else None,
@@ -442,7 +442,7 @@ def test_a_fault_after_the_runs_stop_is_not_reached_and_another_faults_stop_is_n
               "message": "node 1 rebooted (boot-up at SYNC 179 ...): stopped the run"}
     facts = _facts(stop=reboot, exit_code=1)
     facts.meta["rebooted_cycle"] = 179
-    facts.drive["state"][178:] = 0x40
+    facts.drive["state"][178:] = 1  # SWITCH ON DISABLED
     facts.drive["tau_applied_nm"][180:] = 0.0
     r = _judged(["busoff:node=master,at=0.0906,for=0.01", "power-cycle:at=0.0447",
                  "stall:ms=5,at=0.03"], facts)
@@ -548,3 +548,39 @@ def test_a_realtime_stall_past_the_consumer_time_expects_the_heartbeat_fault() -
     # A stall shorter than the consumer time must let the move complete.
     short = _judged(["stall:ms=20,at=0.1"], facts)
     assert "stall/move_completes" in short and "stall/drive_faults_on_lost_heartbeat" not in short
+
+
+def test_a_corrupted_controlword_that_disables_the_drive_stops_the_master(
+        tmp_path: Path) -> None:
+    from bench.controller.master import DriveDisabledError
+
+    # Bit 7 of the RPDO is the controlword's bit 0 (switch on): 0x000F becomes 0x000E,
+    # a shutdown the master never sent.
+    rule = FaultRule(0x201, "corrupt", bit=7, start_sync=40, length_syncs=1)
+    master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
+    assert isinstance(error, DriveDisabledError), error
+    assert "READY TO SWITCH ON" in str(error) and 41 <= master._cycle <= 48
+
+
+def test_the_corrupted_controlword_reaction_wants_the_masters_stop() -> None:
+    facts = _facts(stop={"reason": "DriveDisabledError", "cycle": 112,
+                         "message": "node 1 left OPERATION ENABLED ..."}, exit_code=1)
+    facts.drive["state"][107:] = 2  # READY TO SWITCH ON from SYNC 108
+    r = _judged(["corrupt:cob=0x201,at=0.0267"], facts)
+    assert r["corrupt/master_reports_disabled"]["passed"]
+    facts.meta["stop"], facts.controller_exit = None, 0  # the master ran on
+    assert not _judged(["corrupt:cob=0x201,at=0.0267"], facts)[
+        "corrupt/master_reports_disabled"]["passed"]
+    # A flipped bit that leaves the drive enabled asks for no stop.
+    assert "corrupt/master_reports_disabled" not in _judged(["corrupt:cob=0x201,at=0.0267"],
+                                                            _facts())
+
+
+def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs() -> None:
+    # 16 SYNCs dropped: the drive handled 16 fewer than the master sent, and a master
+    # bus-off at SYNC 314 fell inside the master's run.
+    facts = _facts(cycles=330, exit_code=4,
+                   stop={"reason": "BusOffError", "cycle": 314, "message": "... bus-off"})
+    facts.drive["time_s"] = facts.drive["time_s"][:298]
+    r = _judged(["busoff:node=master,at=0.0784,for=0.002"], facts)
+    assert "busoff/not_reached" not in r and r["busoff/master_reports_bus_off"]["passed"]

@@ -832,6 +832,9 @@ def _enable_step(state: State, previous: int) -> int:
 #   before the next SYNC (``stale_frames``), never used as fresh.
 # - EMCY: logged with its code; FAULT in the statusword stops the run with a
 #   message naming the last EMCY (:class:`DriveFaultError`).
+# - the drive leaves OPERATION ENABLED by itself during the run (a controlword
+#   the bus corrupted, a quick stop of its own): the master stops safely with
+#   the state named (:class:`DriveDisabledError`).
 # - the drive's boot-up during the run (it rebooted: its mapping and
 #   parameters are back to their defaults): policy "stop" - the master stops
 #   safely (:class:`DriveRebootedError`) rather than drive a re-initialised
@@ -850,6 +853,10 @@ class TpdoLossError(DriveTimeoutError):
 
 class DriveRebootedError(DriveError):
     """The drive booted again during the run."""
+
+
+class DriveDisabledError(DriveError):
+    """The drive left OPERATION ENABLED during the run without being told to."""
 
 
 class DriveFaultError(DriveError):
@@ -959,6 +966,12 @@ def check_cycle(master: Master) -> None:
         raise DriveFaultError(
             f"node {nid} in FAULT at cycle {master._cycle} (statusword "
             f"0x{master.statusword:04X}, {why}): stopped the run")
+    if master.record.enable_cycle >= 0 and (
+            state := cia402.state_from_statusword(master.statusword)) != State.OPERATION_ENABLED:
+        raise DriveDisabledError(
+            f"node {nid} left OPERATION ENABLED at cycle {master._cycle} (statusword "
+            f"0x{master.statusword:04X}: {state.name.replace('_', ' ')}) without a command "
+            "of the master: stopped the run")
 
 
 def stop_safely(master: Master) -> None:

@@ -38,7 +38,8 @@ PEAK_NM = 3.8
 DEFAULT_HOLD_DEG = 0.5
 #: Reactions that are a stop of the run by the master.
 STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
-                            "master_reports_bus_off", "drive_faults_on_lost_heartbeat"})
+                            "master_reports_bus_off", "drive_faults_on_lost_heartbeat",
+                            "master_reports_disabled"})
 
 
 @dataclass
@@ -255,14 +256,35 @@ def _heartbeat_lost(f: RunFacts, spec: FaultSpec, consumer_ms: float) -> dict[st
                  "FAULT per 0x6007, and the master stops with the EMCY named")
 
 
+def _disabled(f: RunFacts, spec: FaultSpec, w: Window) -> list[dict[str, Any]]:
+    """A corrupted RPDO whose controlword took the drive out of OPERATION ENABLED:
+    the master must see it in the statusword (TPDO2) and stop."""
+    states = np.asarray(f.drive["state"])
+    after = np.flatnonzero(states[max(0, w.start - 1):] != int(State.OPERATION_ENABLED))
+    if not len(after):
+        return []
+    left = w.start + int(after[0])
+    within = int(spec.reaction.get("within", 1)) + f.tpdo2_every
+    stop_cycle = f.stop.get("cycle")
+    ok = (f.stop.get("reason") == "DriveDisabledError" and stop_cycle is not None
+          and int(stop_cycle) <= left + within + 1 and f.controller_exit == 1)
+    return [_crit("master_reports_disabled", ok,
+                  f"stop by SYNC {left + within + 1} (the drive left OPERATION ENABLED at "
+                  f"SYNC {left})", f.stop.get("message", "did not stop"),
+                  "a controlword the bus corrupted disabled the drive: the master sees "
+                  "it in the statusword and stops the run safely")]
+
+
 def _not_reached(f: RunFacts, w: Window, cycles: int) -> str | None:
     """Why a fault never acted (the run had stopped before its window), or None."""
     stop_cycle = f.stop.get("cycle")
     if stop_cycle is not None and w.start > int(stop_cycle):
         return (f"the master stopped the run at SYNC {stop_cycle} ({f.stop.get('reason')}), "
                 f"before the fault's first SYNC {w.start}")
-    if w.start > cycles:
-        return f"the drive handled {cycles} SYNCs, the fault starts at SYNC {w.start}"
+    # The master's count: the drive's is short by the SYNCs it did not receive.
+    last = max(cycles, f.enable + len(f.ctrl.get("late", ())) + 1)
+    if w.start > last:
+        return f"the run's last SYNC was {last}, the fault starts at SYNC {w.start}"
     return None
 
 
@@ -291,6 +313,8 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
                 # A delayed TPDO comes late within its cycle (the next frame on the bus
                 # frees it) or is lost; either way the law must not be thrown.
                 here += [_holds(f, spec, w, cycles), _torque(f, spec, w, cycles)]
+                if kind == "corrupt" and params["cob"] == cob.rpdo_id(1, f.node_id):
+                    here += _disabled(f, spec, w)
             elif params["cob"] in tpdos:
                 every = f.tpdo2_every if params["cob"] == cob.tpdo_id(2, f.node_id) else 1
                 here += _lost(f, spec, w, hits, every, _others_lose(specs, spec))
