@@ -753,7 +753,9 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         # Cycles an injected fault cost (lost TPDOs at the master, missing RPDOs at the
         # drive: in lockstep nothing else loses them) are the fault's, judged by its
         # reactions.
-        late -= min(late, int(meta.get("lost_cycles", 0)))
+        # The cycle in which the drive's boot-up came (a reboot) is the fault's too.
+        late -= min(late, int(meta.get("lost_cycles", 0))
+                    + (meta.get("rebooted_cycle") is not None))
         judged_missing = 0
     metrics: dict[str, Any] = {
         "scenario": asdict(s),

@@ -571,9 +571,12 @@ def test_the_corrupted_controlword_reaction_wants_the_masters_stop() -> None:
     facts.meta["stop"], facts.controller_exit = None, 0  # the master ran on
     assert not _judged(["corrupt:cob=0x201,at=0.0267"], facts)[
         "corrupt/master_reports_disabled"]["passed"]
-    # A flipped bit that leaves the drive enabled asks for no stop.
+    # A flipped bit that leaves the drive enabled asks for no stop; the master's own
+    # SHUTDOWN at the end (the SYNC after its last cycle) is no reason either.
+    facts = _facts()
+    facts.drive["state"][12 + len(facts.ctrl["late"]):] = 2
     assert "corrupt/master_reports_disabled" not in _judged(["corrupt:cob=0x201,at=0.0267"],
-                                                            _facts())
+                                                            facts)
 
 
 def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs() -> None:

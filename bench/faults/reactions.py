@@ -259,7 +259,9 @@ def _heartbeat_lost(f: RunFacts, spec: FaultSpec, consumer_ms: float) -> dict[st
 def _disabled(f: RunFacts, spec: FaultSpec, w: Window) -> list[dict[str, Any]]:
     """A corrupted RPDO whose controlword took the drive out of OPERATION ENABLED:
     the master must see it in the statusword (TPDO2) and stop."""
-    states = np.asarray(f.drive["state"])
+    # Up to the master's last SYNC of the move: the one after it carries its SHUTDOWN.
+    last = f.enable + len(f.ctrl.get("late", ()))
+    states = np.asarray(f.drive["state"])[:last]
     after = np.flatnonzero(states[max(0, w.start - 1):] != int(State.OPERATION_ENABLED))
     if not len(after):
         return []
