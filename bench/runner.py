@@ -726,6 +726,7 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     if n < 2:
         why = (meta.get("stop") or {}).get("message", "no control cycles")
         raise RunError(f"the controller stopped before the run began: {why}")
+    full_ctrl = ctrl  # the master's whole timeline, for the fault reactions
     if n < len(t):
         ctrl = {k: (v[:n] if k in _PER_CYCLE else v) for k, v in ctrl.items()}
         t = ctrl["time_s"]
@@ -794,7 +795,7 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
                          "metrics": time.perf_counter() - t0}
 
     if s.faults or meta.get("stop"):
-        _judge_faults(s, metrics, drive, ctrl, meta, stats, bus_faults or {})
+        _judge_faults(s, metrics, drive, full_ctrl, meta, stats, bus_faults or {})
     if load.get("overloaded_cycles"):
         kind = f"CAN FD {bus.bitrate}/{bus.data_bitrate}" if bus.fd else f"CAN {bus.bitrate}"
         need_us = load["max_pct"] * s.ts_us / 100.0

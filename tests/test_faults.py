@@ -587,3 +587,16 @@ def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs
     facts.drive["time_s"] = facts.drive["time_s"][:298]
     r = _judged(["busoff:node=master,at=0.0784,for=0.002"], facts)
     assert "busoff/not_reached" not in r and r["busoff/master_reports_bus_off"]["passed"]
+
+
+def test_a_drive_bus_off_that_stops_the_master_is_judged_on_the_masters_timeline() -> None:
+    # The drive, bus-off from SYNC 220, handled 220 SYNCs; the master lost 220-239 and
+    # stopped safely: its reactions count on its own SYNCs, not the drive's.
+    stop = {"reason": "TpdoLossError", "cycle": 240,
+            "message": "node 1: no TPDOs for 20 cycles in a row (SYNC 220-239; limit 20)"}
+    facts = _facts(cycles=241, lost=tuple(range(220, 240)), stop=stop, exit_code=1)
+    facts.drive["time_s"] = facts.drive["time_s"][:219]
+    r = _judged(["busoff:node=drive,at=0.0551,for=0.01", "boot-delay:ms=109"], facts)
+    assert r["busoff/master_reports_lost"]["measured"]["lost_cycles"] == 20
+    assert r["busoff/master_stops_safely"]["passed"]
+    assert r["boot-delay/stopped_by_other_fault"]["passed"]

@@ -194,7 +194,7 @@ def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int, every: int = 1,
     its loss alone never makes ``max_lost_cycles`` in a row when n > 1 (the cycles
     between bring TPDO1)."""
     within = int(spec.reaction.get("within", 1)) + every - 1
-    cycles = len(f.drive["time_s"])
+    cycles = max(len(f.drive["time_s"]), f.enable + len(f.ctrl.get("late", ())))
     last = min(_window_end(w, cycles) + within, cycles + 1)
     window_lost = _lost_in(f, w.start, last)
     lost = len(window_lost)
@@ -283,8 +283,7 @@ def _not_reached(f: RunFacts, w: Window, cycles: int) -> str | None:
     if stop_cycle is not None and w.start > int(stop_cycle):
         return (f"the master stopped the run at SYNC {stop_cycle} ({f.stop.get('reason')}), "
                 f"before the fault's first SYNC {w.start}")
-    # The master's count: the drive's is short by the SYNCs it did not receive.
-    last = max(cycles, f.enable + len(f.ctrl.get("late", ())) + 1)
+    last = cycles + 1  # the master's last SYNC (its SHUTDOWN)
     if w.start > last:
         return f"the run's last SYNC was {last}, the fault starts at SYNC {w.start}"
     return None
@@ -294,7 +293,8 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
           end: dict[str, Any]) -> list[dict[str, Any]]:
     """The reactions of every fault in ``specs`` (list of criteria); ``end`` holds the
     run's move metrics (``final_error_deg``, ``diverged``)."""
-    cycles = len(f.drive["time_s"])
+    # The master's SYNCs (the drive handled fewer when it missed some).
+    cycles = max(len(f.drive["time_s"]), f.enable + len(f.ctrl.get("late", ())))
     tpdos = {cob.tpdo_id(1, f.node_id), cob.tpdo_id(2, f.node_id), cob.SYNC_ID}
     out: list[dict[str, Any]] = []
     for spec in specs:
