@@ -112,6 +112,8 @@ class Scenario:
     rt_master_cpu: int = -1
     rt_drive_cpu: int = -1
     faults: tuple[str, ...] = ()
+    master_heartbeat_ms: int = 0
+    heartbeat_consumer_ms: int = 0
 
     def profile(self) -> Reference:
         """The reference the controller follows and the run is scored against."""
@@ -306,7 +308,15 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             *(["--reference", s.reference] if s.reference else []), "--clock", s.clock,
             "--ts-us", str(s.ts_us),
             "--record", str(record), "--rt-spin-us", str(s.rt_spin_us),
-            *s.rt_args(s.rt_master_cpu), *_fault_args(s), *telemetry]
+            *s.rt_args(s.rt_master_cpu), *_fault_args(s), *_heartbeat_args(s), *telemetry]
+
+
+def _heartbeat_args(s: Scenario) -> list[str]:
+    """The master's heartbeat and the drive's consumer of it (none by default)."""
+    if not s.master_heartbeat_ms:
+        return []
+    return ["--heartbeat-ms", str(s.master_heartbeat_ms),
+            "--consumer-ms", str(s.heartbeat_consumer_ms)]
 
 
 class _Recorder:
@@ -742,6 +752,7 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     if n < 2:
         why = (meta.get("stop") or {}).get("message", "no control cycles")
         raise RunError(f"the controller stopped before the run began: {why}")
+    full_ctrl = ctrl  # the master's whole timeline, for the fault reactions
     if n < len(t):
         ctrl = {k: (v[:n] if k in _PER_CYCLE else v) for k, v in ctrl.items()}
         t = ctrl["time_s"]
@@ -769,7 +780,9 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
         # Cycles an injected fault cost (lost TPDOs at the master, missing RPDOs at the
         # drive: in lockstep nothing else loses them) are the fault's, judged by its
         # reactions.
-        late -= min(late, int(meta.get("lost_cycles", 0)))
+        # The cycle in which the drive's boot-up came (a reboot) is the fault's too.
+        late -= min(late, int(meta.get("lost_cycles", 0))
+                    + (meta.get("rebooted_cycle") is not None))
         judged_missing = 0
     metrics: dict[str, Any] = {
         "scenario": asdict(s),
@@ -808,7 +821,7 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
                          "metrics": time.perf_counter() - t0}
 
     if s.faults or meta.get("stop"):
-        _judge_faults(s, metrics, drive, ctrl, meta, stats, bus_faults or {})
+        _judge_faults(s, metrics, drive, full_ctrl, meta, stats, bus_faults or {})
     if load.get("overloaded_cycles"):
         kind = f"CAN FD {bus.bitrate}/{bus.data_bitrate}" if bus.fd else f"CAN {bus.bitrate}"
         need_us = load["max_pct"] * s.ts_us / 100.0
@@ -855,7 +868,8 @@ def envelope(n: int, series: list[np.ndarray], buckets: int = 4000) -> np.ndarra
 
 #: Reactions that expect the master to stop the run.
 _STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
-                             "master_reports_bus_off"})
+                             "master_reports_bus_off", "drive_faults_on_lost_heartbeat",
+                             "master_reports_disabled"})
 
 
 #: The controller record's per-cycle arrays (cut to the cycles the drive handled).
@@ -867,6 +881,7 @@ def _judge_faults(s: Scenario, metrics: dict[str, Any], drive: Mapping[str, np.n
                   ctrl: Mapping[str, np.ndarray], meta: dict[str, Any], stats: dict[str, Any],
                   bus_faults: dict[str, int]) -> None:
     """``fault_reactions``, the master's stop and their verdict (see :func:`collect`)."""
+    from bench.controller.master import load_process_data
     from bench.faults.reactions import RunFacts, judge
     from bench.faults.spec import parse_all
 
@@ -875,8 +890,12 @@ def _judge_faults(s: Scenario, metrics: dict[str, Any], drive: Mapping[str, np.n
     exit_code = int(meta.get("exit_code", 0))
     facts = RunFacts(ts_s=s.ts_us * 1e-6, seed=s.seed, node_id=s.node_id, drive=drive,
                      ctrl=ctrl, meta={**meta, "clock": s.clock,
-                                      "dead_time_s": s.dead_time_us * 1e-6},
-                     drive_stats=stats, bus_faults=bus_faults, controller_exit=exit_code)
+                                      "dead_time_s": s.dead_time_us * 1e-6,
+                                      "heartbeat_consumer_ms": s.master_heartbeat_ms and (
+                                          s.heartbeat_consumer_ms
+                                          or 3 * s.master_heartbeat_ms)},
+                     drive_stats=stats, bus_faults=bus_faults, controller_exit=exit_code,
+                     tpdo2_every=load_process_data(s.node_id).tpdo2_every)
     reactions = judge(parse_all(s.faults), facts, metrics)
     metrics["fault_reactions"] = reactions
     metrics["lost_cycles"] = int(meta.get("lost_cycles", 0))

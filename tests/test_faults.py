@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from bench.embedded_bus import BrokerConfig, BrokerProcess
@@ -322,6 +323,8 @@ def test_the_master_stops_safely_after_its_limit_of_lost_cycles(tmp_path: Path) 
     master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
     assert isinstance(error, TpdoLossError) and "20 cycles in a row" in str(error)
     assert master.first_lost_cycle == 40 and master.lost_cycles == 20
+    # Every lost cycle is in the per-cycle record, the one that reached the limit too.
+    assert sum(master.record.late) == 20 and len(master.record.late) == len(master.record.time_s)
     # The safe stop went out: SHUTDOWN with zero torque, then NMT STOP.
     tx = [(c, d) for _, way, c, d in master.record.frames if way == "tx"]
     assert tx[-1] == (0x000, bytes([0x02, 0x01]))
@@ -334,3 +337,266 @@ def test_the_master_stops_when_the_drive_reboots(tmp_path: Path) -> None:
     master, error = _master_run(tmp_path, FaultConfig(), 0.05, drive_faults=faults)
     assert isinstance(error, DriveRebootedError) and "policy: stop" in str(error)
     assert master.rebooted_cycle == 40
+
+
+@pytest.mark.parametrize("dropped", [1, 2])
+def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path,
+                                                                   dropped: int) -> None:
+    # SYNCs from 41 on never reach the drive, so from then on the drive counts SYNCs
+    # behind the master and sends TPDO2 (every 4 SYNCs) that much later than before.
+    rule = FaultRule(0x080, "drop", start_sync=41, length_syncs=dropped)
+    master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
+    assert error is None
+    # The dropped cycles are lost, not every fourth one to the end.
+    assert (master.lost_cycles, master.first_lost_cycle) == (dropped, 41)
+    assert (master.sync_skew, master.rephased) == (dropped, 1)
+    tpdo2 = sorted({c for c, way, cid, _ in master.record.frames
+                    if way == "rx" and cid == 0x281 and c > 41})
+    assert tpdo2[0] == 44 + dropped and set(np.diff(tpdo2)) == {4}
+
+
+# -- reactions judged on made-up records (what each measures, alone and mixed) --
+
+
+def _facts(cycles: int = 480, lost: tuple[int, ...] = (), stop: dict | None = None,
+           exit_code: int = 0, missed: int = 0, arm_off_deg: float = 0.0,
+           off_at: tuple[int, int] = (0, 0), clock: str = "lockstep"):
+    from bench.faults.reactions import RunFacts
+
+    enable = 12
+    n = cycles - enable
+    ff = np.linspace(0.0, 2.0, n)  # the shaped reference, which the arm follows
+    theta = np.zeros(cycles)
+    theta[enable - 1:enable - 1 + n] = np.radians(ff)
+    theta[off_at[0] - 1:off_at[1]] += np.radians(arm_off_deg)
+    late = np.zeros(n, dtype=np.int8)
+    for sync in lost:
+        late[sync - enable - 1] = 1
+    drive = {"time_s": np.arange(1, cycles + 1) * 250e-6, "theta_a": theta,
+             "tau_applied_nm": np.full(cycles, 0.5), "state": np.full(cycles, 4)}  # ENABLED
+    ctrl = {"enable_cycle": np.asarray(enable), "ref_deg": ff + 0.6, "ref_ff_deg": ff,
+            "late": late, "emergencies": np.zeros((0, 3))}
+    meta = {"lost_cycles": len(lost), "first_lost_cycle": lost[0] if lost else None,
+            "stop": stop, "clock": clock}
+    return RunFacts(ts_s=250e-6, seed=1, node_id=1, drive=drive, ctrl=ctrl, meta=meta,
+                    drive_stats={"rpdo_missed": missed},
+                    bus_faults={"drop": 1, "error": 3, "bus_off_events": 1},
+                    controller_exit=exit_code, tpdo2_every=4)
+
+
+def _judged(specs: list[str], facts, end: dict | None = None) -> dict[str, dict]:
+    from bench.faults.reactions import judge
+
+    out = judge(parse_all(specs), facts, end or {"final_error_deg": 0.01, "diverged": False})
+    return {f"{r['fault'].split(':')[0]}/{r['name']}": r for r in out}
+
+
+def test_arm_holds_measures_from_the_shaped_reference_the_law_steers_along() -> None:
+    # The step reference runs 0.6 deg ahead of the shaped one during the move: no
+    # fault's doing, so a derating in mid-move that changes nothing holds.
+    r = _judged(["derate:nm=2,at=0.08,for=0.01"], _facts())
+    assert r["derate/arm_holds"]["passed"] and r["derate/arm_holds"]["measured"] < 1e-9
+    # An arm 0.8 deg off the shaped path in the window does not hold.
+    r = _judged(["derate:nm=2,at=0.08,for=0.01"], _facts(arm_off_deg=0.8, off_at=(330, 340)))
+    assert not r["derate/arm_holds"]["passed"]
+
+
+def test_lost_cycles_are_judged_in_the_window_of_the_fault_that_cost_them() -> None:
+    # A drive bus-off at SYNC 357 costs cycles 357-360; error frames on SYNC at
+    # 269-308 (retransmitted) cost none, and are not blamed for the bus-off's.
+    busoff = (357, 358, 359, 360)
+    r = _judged(["busoff:node=drive,at=0.0892,for=0.001", "error:cob=0x080,at=0.0672,for=0.01"],
+                _facts(lost=busoff))
+    assert r["error/no_lost_cycles"]["passed"]
+    assert r["busoff/master_reports_lost"]["measured"]["first_lost_cycle"] == 357
+    # The same error frames with a loss inside their window fail.
+    r = _judged(["error:cob=0x080,at=0.0672,for=0.01"], _facts(lost=(280,)))
+    assert not r["error/no_lost_cycles"]["passed"]
+
+
+def test_a_tpdo_sent_every_fourth_sync_is_first_hit_up_to_three_syncs_late() -> None:
+    # TPDO2 dropped from SYNC 274 for 40 SYNCs: its first frame in the window is at
+    # 276; one lost cycle in four never makes 20 in a row, so no stop is expected.
+    lost = tuple(range(276, 314, 4))
+    r = _judged(["drop:cob=0x281,at=0.0684,for=0.01,p=1,seed=31"], _facts(lost=lost))
+    assert r["drop/master_reports_lost"]["passed"], r["drop/master_reports_lost"]
+    assert "drop/master_stops_safely" not in r
+    # TPDO1 (every SYNC) lost first at 276 is late for a window that starts at 274.
+    r = _judged(["drop:cob=0x181,at=0.0684,for=0.001,p=1"], _facts(lost=(276, 277)))
+    assert not r["drop/master_reports_lost"]["passed"]
+
+
+def test_after_a_dropped_sync_the_master_must_be_back_in_step() -> None:
+    ok = _judged(["drop:cob=0x080,at=0.05"], _facts(lost=(200,)))
+    assert ok["drop/master_recovers"]["passed"]
+    # The signature of a master that counts SYNCs one ahead: every fourth cycle lost.
+    bad = _judged(["drop:cob=0x080,at=0.05"], _facts(lost=(200, 204, 208, 212)))
+    assert bad["drop/master_reports_lost"]["passed"]
+    assert not bad["drop/master_recovers"]["passed"]
+    assert bad["drop/master_recovers"]["measured"] == {"lost_after": 3, "first": 204}
+
+
+def test_a_fault_after_the_runs_stop_is_not_reached_and_another_faults_stop_is_no_failure(
+        ) -> None:
+    reboot = {"reason": "DriveRebootedError", "cycle": 179,
+              "message": "node 1 rebooted (boot-up at SYNC 179 ...): stopped the run"}
+    facts = _facts(stop=reboot, exit_code=1)
+    facts.meta["rebooted_cycle"] = 179
+    facts.drive["state"][178:] = 1  # SWITCH ON DISABLED
+    facts.drive["tau_applied_nm"][180:] = 0.0
+    r = _judged(["busoff:node=master,at=0.0906,for=0.01", "power-cycle:at=0.0447",
+                 "stall:ms=5,at=0.03"], facts)
+    assert r["power-cycle/master_detects_reboot"]["passed"]
+    assert r["busoff/not_reached"]["passed"] and "SYNC 179" in r["busoff/not_reached"]["measured"]
+    assert "busoff/master_reports_bus_off" not in r
+    # The stall's move did not complete because the reboot's expected stop ended it.
+    assert r["stall/stopped_by_other_fault"]["passed"] and "stall/move_completes" not in r
+    # Alone, a stall whose move does not complete fails.
+    alone = _judged(["stall:ms=5,at=0.03"], _facts(stop=reboot, exit_code=1))
+    assert not alone["stall/move_completes"]["passed"]
+
+
+def test_a_lockstep_stall_is_not_blamed_for_what_other_faults_cost() -> None:
+    r = _judged(["stall:ms=45,at=0.0434", "drop:cob=0x201,at=0.0817,for=0.004,p=0.2"],
+                _facts(missed=1))
+    assert r["stall/lockstep_unaffected"]["passed"]
+    r = _judged(["stall:ms=45,at=0.0434", "drop:cob=0x181,at=0.0587"], _facts(lost=(235,)))
+    assert r["stall/lockstep_unaffected"]["passed"]
+    # Alone, a missing RPDO or a lost cycle at the stall fails it.
+    assert not _judged(["stall:ms=45,at=0.0434"], _facts(missed=1))[
+        "stall/lockstep_unaffected"]["passed"]
+    assert not _judged(["stall:ms=45,at=0.0434"], _facts(lost=(174,)))[
+        "stall/lockstep_unaffected"]["passed"]
+
+
+# -- the drive's heartbeat consumer and the abort connection option (0x6007) -----
+
+
+@pytest.mark.parametrize(("option", "state"), [
+    (0, "OPERATION_ENABLED"), (1, "FAULT"), (2, "SWITCH_ON_DISABLED"),
+    (3, "SWITCH_ON_DISABLED")])  # 3: quick stop, over at once at standstill (0x605A = 2)
+def test_a_lost_heartbeat_raises_8130_and_reacts_as_0x6007_says(option: int,
+                                                               state: str) -> None:
+    from drive_emulator.node import NodeClock
+    from protocols.cia402 import State
+    from tests.test_node_services import enable, make_node, read, write_ok
+
+    node = make_node(NodeClock.REALTIME)
+    assert read(node, 0x6007, signed=True) == 1  # the EDS default: the fault reaction
+    write_ok(node, 0x6007, 0, option, 2, signed=True)
+    enable(node)
+    write_ok(node, 0x1016, 1, 0x7F << 16 | 20, 4)
+    node.on_frame(0x77F, b"\x05", 1.0)  # the master's first heartbeat: monitoring starts
+    assert not [f for f in node.poll(1.019) if f[0] == cob.emcy_id(1)]
+    emcys = [f for f in node.poll(1.021) if f[0] == cob.emcy_id(1)]
+    assert [int.from_bytes(d[:2], "little") for _, d in emcys] == [0x8130]
+    assert node.sm.state == State[state]
+
+
+def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
+        tmp_path: Path) -> None:
+    import threading
+
+    from bench.controller.master import Clock, DriveFaultError, Master, MasterConfig
+    from bench.faults.master_side import master_hook
+    from drive_emulator.node import NodeClock, PlantTime
+    from drive_emulator.runner import serve
+
+    channel = f"hb{id(tmp_path) % 100000}"
+    kw = {"interface": "hilbench", "channel": channel, "runtime_dir": str(tmp_path)}
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False,
+                     clock=NodeClock.REALTIME, plant_time=PlantTime.WALL)
+    cfg = MasterConfig(boot_timeout_s=20.0, clock=Clock.REALTIME, ts_s=1e-3,
+                       heartbeat_ms=5, consumer_ms=60)
+    with BrokerProcess(BrokerConfig(channel=channel, runtime_dir=str(tmp_path))):
+        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        stop = threading.Event()
+        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop})
+        thread.start()
+        master = Master(bus, _Still(), lambda t: 0.0, cfg)
+        master.fault_hook = master_hook(parse_all(["stall:ms=400,at=0.05"]), 1e-3)
+        try:
+            with pytest.raises(DriveFaultError) as err:
+                master.run(0.5)
+        finally:
+            stop.set()
+            thread.join(timeout=10.0)
+            bus.shutdown()
+            drive_bus.shutdown()
+    # The drive consumed the master's heartbeat (0x1016:01 written before NMT START),
+    # missed it during the stall, raised EMCY 0x8130 and went to FAULT (0x6007 = 1).
+    assert node.od.get(0x1016, 1) == 0x7F << 16 | 60
+    assert "EMCY 0x8130" in str(err.value)
+    beats = [c for c, way, cid, _ in master.record.frames if way == "tx" and cid == 0x77F]
+    assert len(beats) >= 5 and set(np.diff(beats)) == {5}
+
+
+def test_a_realtime_stall_past_the_consumer_time_expects_the_heartbeat_fault() -> None:
+    stop = {"reason": "DriveFaultError", "cycle": 485, "message": "node 1 in FAULT at cycle "
+            "484 (statusword 0x02A8, EMCY 0x8130 at SYNC 400): stopped the run"}
+    facts = _facts(stop=stop, exit_code=1, missed=300, clock="realtime")
+    facts.meta["heartbeat_consumer_ms"] = 50
+    facts.drive_stats["emcy_8130"] = 1
+    facts.ctrl["emergencies"] = np.array([[400, 0x8130, 0x11]])
+    r = _judged(["stall:ms=300,at=0.1"], facts)
+    assert r["stall/drive_faults_on_lost_heartbeat"]["passed"]
+    assert "stall/move_completes" not in r
+    # No EMCY 0x8130 at the master: the reaction did not happen.
+    facts.ctrl["emergencies"] = np.zeros((0, 3))
+    assert not _judged(["stall:ms=300,at=0.1"], facts)[
+        "stall/drive_faults_on_lost_heartbeat"]["passed"]
+    # A stall shorter than the consumer time must let the move complete.
+    short = _judged(["stall:ms=20,at=0.1"], facts)
+    assert "stall/move_completes" in short and "stall/drive_faults_on_lost_heartbeat" not in short
+
+
+def test_a_corrupted_controlword_that_disables_the_drive_stops_the_master(
+        tmp_path: Path) -> None:
+    from bench.controller.master import DriveDisabledError
+
+    # Bit 7 of the RPDO is the controlword's bit 0 (switch on): 0x000F becomes 0x000E,
+    # a shutdown the master never sent.
+    rule = FaultRule(0x201, "corrupt", bit=7, start_sync=40, length_syncs=1)
+    master, error = _master_run(tmp_path, FaultConfig((rule,)), 0.05)
+    assert isinstance(error, DriveDisabledError), error
+    assert "READY TO SWITCH ON" in str(error) and 41 <= master._cycle <= 48
+
+
+def test_the_corrupted_controlword_reaction_wants_the_masters_stop() -> None:
+    facts = _facts(stop={"reason": "DriveDisabledError", "cycle": 112,
+                         "message": "node 1 left OPERATION ENABLED ..."}, exit_code=1)
+    facts.drive["state"][107:] = 2  # READY TO SWITCH ON from SYNC 108
+    r = _judged(["corrupt:cob=0x201,at=0.0267"], facts)
+    assert r["corrupt/master_reports_disabled"]["passed"]
+    facts.meta["stop"], facts.controller_exit = None, 0  # the master ran on
+    assert not _judged(["corrupt:cob=0x201,at=0.0267"], facts)[
+        "corrupt/master_reports_disabled"]["passed"]
+    # A flipped bit that leaves the drive enabled asks for no stop; the master's own
+    # SHUTDOWN at the end (the SYNC after its last cycle) is no reason either.
+    facts = _facts()
+    facts.drive["state"][12 + len(facts.ctrl["late"]):] = 2
+    assert "corrupt/master_reports_disabled" not in _judged(["corrupt:cob=0x201,at=0.0267"],
+                                                            facts)
+
+
+def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs() -> None:
+    # 16 SYNCs dropped: the drive handled 16 fewer than the master sent, and a master
+    # bus-off at SYNC 314 fell inside the master's run.
+    facts = _facts(cycles=330, exit_code=4,
+                   stop={"reason": "BusOffError", "cycle": 314, "message": "... bus-off"})
+    facts.drive["time_s"] = facts.drive["time_s"][:298]
+    r = _judged(["busoff:node=master,at=0.0784,for=0.002"], facts)
+    assert "busoff/not_reached" not in r and r["busoff/master_reports_bus_off"]["passed"]
+
+
+def test_a_drive_bus_off_that_stops_the_master_is_judged_on_the_masters_timeline() -> None:
+    # The drive, bus-off from SYNC 220, handled 220 SYNCs; the master lost 220-239 and
+    # stopped safely: its reactions count on its own SYNCs, not the drive's.
+    stop = {"reason": "TpdoLossError", "cycle": 240,
+            "message": "node 1: no TPDOs for 20 cycles in a row (SYNC 220-239; limit 20)"}
+    facts = _facts(cycles=241, lost=tuple(range(220, 240)), stop=stop, exit_code=1)
+    facts.drive["time_s"] = facts.drive["time_s"][:219]
+    r = _judged(["busoff:node=drive,at=0.0551,for=0.01", "boot-delay:ms=109"], facts)
+    assert r["busoff/master_reports_lost"]["measured"]["lost_cycles"] == 20
+    assert r["busoff/master_stops_safely"]["passed"]
+    assert r["boot-delay/stopped_by_other_fault"]["passed"]

@@ -106,6 +106,14 @@ class MasterConfig:
         then busy-waits for it (s; 0 = sleep only)
     scheduling : real time: SCHED_FIFO priority and CPU of the loop thread,
         applied as far as permitted when the paced loop starts
+    heartbeat_ms : the master's producer heartbeat period (its own 0x1017, ms; 0:
+        none). It beats as node ``master_node_id``, every that many ms of cycles
+        (on a SYNC: simulated time in lockstep, the wall clock in real time).
+    consumer_ms : with ``heartbeat_ms``: the drive's heartbeat consumer time for
+        the master (0x1016:01, ms; 0: three periods), written by SDO before NMT
+        START. A master that stops beating for longer makes the drive raise EMCY
+        0x8130 and react as its 0x6007 says.
+    master_node_id : the node id the master's heartbeat carries (0x700 + id)
     """
 
     node_id: int = 1
@@ -125,6 +133,9 @@ class MasterConfig:
     loss_timeout_s: float = 1.0
     probe_after_s: float | None = 0.1
     max_lost_cycles: int = 20
+    heartbeat_ms: int = 0
+    consumer_ms: int = 0
+    master_node_id: int = 0x7F
 
 
 @dataclass
@@ -294,8 +305,21 @@ class Master:
         self._booted = False
         self._sdo_tx = cob.sdo_tx_id(nid)
         self._probes_sent = self._probes_answered = 0
+        #: SYNCs the drive missed (a dropped SYNC), as learnt from when its TPDOs come:
+        #: it answers SYNC ``k`` of the master as its own ``k - sync_skew``.
+        self.sync_skew = 0
+        #: Times the master re-learnt TPDO2's phase (``sync_skew`` changed).
+        self.rephased = 0
+        self._skew_unsure = self._skew_waiting = False
         #: Called once per control cycle with the SYNC number (master-side faults).
         self.fault_hook: Callable[[int], None] | None = None
+        #: The master's heartbeat period in SYNCs (0: it sends none).
+        self._beat_every = (max(1, round(self.cfg.heartbeat_ms * 1e-3 / self.cfg.ts_s))
+                            if self.cfg.heartbeat_ms else 0)
+
+    def due(self, cycle: int) -> int:
+        """The TPDOs that answer the master's SYNC ``cycle`` (see :attr:`sync_skew`)."""
+        return self.process_data.due(cycle - self.sync_skew)
 
     # -- bus helpers ---------------------------------------------------
     def _send(self, *frames: tuple[int, bytes, int]) -> None:
@@ -329,6 +353,13 @@ class Master:
         elif cid == self._tpdo2:
             self.statusword, self._torque_actual = self._tpdo2_map.unpack(data)
             self._have |= 2
+            if not self.due(self._cycle) & 2 and self.cfg.clock != Clock.REALTIME:
+                # Lockstep: frames of an older SYNC never get here (dropped before
+                # the next SYNC), so this answers this SYNC: the drive counts
+                # SYNCs differently (it missed one).
+                relearn_phase(self, self._cycle % self.process_data.tpdo2_every)
+            else:
+                self._skew_unsure = self._skew_waiting = False  # due: the phase holds
         elif cid == self._emcy:
             on_emergency(self, data)
         elif cid == self._heartbeat and self._booted and data == _BOOT_UP:
@@ -367,7 +398,49 @@ class Master:
                 NmtState.BOOT_UP
             ):
                 break
+        if self.cfg.heartbeat_ms:
+            self.configure_consumer(deadline)
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
+
+    def configure_consumer(self, deadline: float) -> None:
+        """Make the drive consume the master's heartbeat: SDO download of 0x1016:01.
+
+        Raises
+        ------
+        DriveError
+            If the drive refuses it (abort) or does not answer by ``deadline``
+            (monotonic s).
+        """
+        cfg = self.cfg
+        consumer_ms = cfg.consumer_ms or 3 * cfg.heartbeat_ms
+        value = (cfg.master_node_id << 16) | consumer_ms
+        self._send((cob.sdo_rx_id(cfg.node_id),
+                    sdo.encode_expedited_download(0x1016, 1, value.to_bytes(4, "little")),
+                    self._cycle))
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.bus.recv(timeout=left)
+            if msg is None:
+                break
+            if msg.arbitration_id != self._sdo_tx:
+                self._dispatch(msg)
+                continue
+            if self.log_frames:
+                self.record.frames.append((self._cycle, "rx", msg.arbitration_id,
+                                           bytes(msg.data)))
+            answer = sdo.decode_response(bytes(msg.data))
+            if isinstance(answer, sdo.DownloadResponse):
+                log.info("node %d consumes the master's heartbeat (node %d) with %d ms",
+                         cfg.node_id, cfg.master_node_id, consumer_ms)
+                return
+            raise DriveError(f"node {cfg.node_id} refused the heartbeat consumer 0x1016:01 = "
+                             f"0x{value:08X}: {answer}")
+        raise DriveTimeoutError(f"node {cfg.node_id}: no answer to the SDO write of 0x1016:01")
+
+    def _beat(self) -> None:
+        """The master's heartbeat, on the SYNCs that fall on its period."""
+        if self._beat_every and self._cycle % self._beat_every == 0:
+            self._send((cob.heartbeat_id(self.cfg.master_node_id),
+                        nmt.encode_heartbeat(NmtState.OPERATIONAL), self._cycle))
 
     # -- cycles ------------------------------------------------------------
     def _exchange(self, controlword: int, torque_per_mille: int) -> bool:
@@ -386,29 +459,37 @@ class Master:
         rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
         self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
+        self._beat()
         self._have = 0
-        due = self.process_data.due(self._cycle)
+        due = self.due(self._cycle)
+        # Awaiting TPDO2 in a new phase (see phase_shifted): wanted, not required;
+        # the probe, sent at once, tells whether it answers this SYNC.
+        waiting = self._skew_waiting
+        want = due | (2 if waiting else 0)
         bus = self.bus
         start = time.monotonic()
         limit = start + min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * timing_slack())
-        probe_at = (start + self.cfg.probe_after_s * timing_slack()
+        probe_at = (start + (0.0 if waiting else self.cfg.probe_after_s * timing_slack())
                     if self.cfg.probe_after_s is not None else math.inf)
         probing = False
-        while self._have & due != due and self.rebooted_cycle is None:
+        while self._have & want != want and self.rebooted_cycle is None:
             now = time.monotonic()
             if not probing and now >= probe_at:
                 probing = probe(self)
             left = (limit if probing else min(limit, probe_at)) - now
             msg = bus.recv(timeout=left) if left > 0 else None
-            if msg is None:
-                if probing or now >= limit:
-                    lost_cycle(self, due)
-                    return False
+            if msg is not None:
+                self._dispatch(msg)
+                if not (probing and msg.arbitration_id == self._sdo_tx
+                        and probe_answered(self)):
+                    continue
+            elif not (probing or now >= limit):
                 continue
-            self._dispatch(msg)
-            if probing and msg.arbitration_id == self._sdo_tx and probe_answered(self):
-                lost_cycle(self, due)  # the drive answered what came after the SYNC
-                return False
+            # The drive answered what came after the SYNC (msg), or it is silent.
+            if self._have & due == due or (msg is not None and phase_shifted(self, due)):
+                break
+            lost_cycle(self, due)
+            return False
         self.lost_streak = 0
         return self.rebooted_cycle is None
 
@@ -418,6 +499,12 @@ class Master:
         while (msg := self.bus.recv(timeout=0)) is not None:
             if msg.arbitration_id in stale:
                 self.stale_frames += 1
+                if msg.arbitration_id == self._tpdo2:
+                    # A FAULT the drive reports is never missed for coming late
+                    # (real time after an overrun: every frame is late).
+                    word = self._tpdo2_map.unpack(bytes(msg.data))[0]
+                    if word & cia402.SW_FAULT:
+                        self.statusword = word
                 if self.log_frames:
                     self.record.frames.append(
                         (self._cycle, "rx", msg.arbitration_id, bytes(msg.data)))
@@ -441,9 +528,10 @@ class Master:
         self._drop_stale()
         self._send((cob.SYNC_ID, b"", self._cycle + 1))
         self._cycle += 1
+        self._beat()
         self._have = 0
         self._fresh = False
-        due = self.process_data.due(self._cycle)
+        due = self.due(self._cycle)
         deadline = sync_at + self.cfg.ts_s
         bus = self.bus
         while self._have & due != due:
@@ -548,7 +636,11 @@ class Master:
                 on_time = self._exchange_realtime(
                     controlword, None if held else torque, t0 + tick * cfg.ts_s)
             else:
-                on_time = self._exchange(controlword, torque)
+                try:
+                    on_time = self._exchange(controlword, torque)
+                except TpdoLossError:
+                    rec.late.append(1)  # the cycle that reached the limit was lost too
+                    raise
             rec.late.append(0 if on_time else 1)
             if not on_time:
                 self.late_cycles += 1
@@ -740,6 +832,9 @@ def _enable_step(state: State, previous: int) -> int:
 #   before the next SYNC (``stale_frames``), never used as fresh.
 # - EMCY: logged with its code; FAULT in the statusword stops the run with a
 #   message naming the last EMCY (:class:`DriveFaultError`).
+# - the drive leaves OPERATION ENABLED by itself during the run (a controlword
+#   the bus corrupted, a quick stop of its own): the master stops safely with
+#   the state named (:class:`DriveDisabledError`).
 # - the drive's boot-up during the run (it rebooted: its mapping and
 #   parameters are back to their defaults): policy "stop" - the master stops
 #   safely (:class:`DriveRebootedError`) rather than drive a re-initialised
@@ -760,12 +855,46 @@ class DriveRebootedError(DriveError):
     """The drive booted again during the run."""
 
 
+class DriveDisabledError(DriveError):
+    """The drive left OPERATION ENABLED during the run without being told to."""
+
+
 class DriveFaultError(DriveError):
     """The drive reports FAULT."""
 
 
+def relearn_phase(master: Master, skew: int) -> None:
+    """Take ``skew`` as the number of SYNCs (modulo TPDO2's period) the drive missed."""
+    master._skew_unsure = master._skew_waiting = False
+    every = master.process_data.tpdo2_every
+    if skew % every == master.sync_skew:
+        return
+    master.sync_skew = skew % every
+    master.rephased += 1
+    log.warning("node %d: TPDO2 answers SYNC %d: the drive missed SYNCs; expecting it "
+                "%d SYNC(s) later than counted from now on", master.cfg.node_id,
+                master._cycle, master.sync_skew)
+
+
+def phase_shifted(master: Master, due: int) -> bool:
+    """Lockstep, the drive answered without TPDO2 but with TPDO1, after a cycle with
+    no answer at all (perhaps a lost SYNC: then the drive counts SYNCs behind the
+    master and sends TPDO2 up to its period later). Whether the cycle stands (not
+    lost): once per such loss; the TPDO2 that comes next sets the phase."""
+    if not (master._skew_unsure and not master._skew_waiting and master._have & 1
+            and due & 2 and not master._have & 2 and master.process_data.tpdo2_every > 1):
+        return False
+    master._skew_waiting = True
+    master._have |= 2  # the statusword of the last TPDO2 stays the latest one
+    return True
+
+
 def lost_cycle(master: Master, due: int) -> None:
     """Count a lockstep cycle whose TPDOs (``due`` bits) did not come; stop after the limit."""
+    if not master._have & 1:
+        # No answer at all: the SYNC itself may be the frame that was lost, and
+        # then the drive counts SYNCs one behind the master from here on.
+        master._skew_unsure, master._skew_waiting = True, False
     master.lost_cycles += 1
     master.lost_streak += 1
     if master.first_lost_cycle is None:
@@ -837,6 +966,12 @@ def check_cycle(master: Master) -> None:
         raise DriveFaultError(
             f"node {nid} in FAULT at cycle {master._cycle} (statusword "
             f"0x{master.statusword:04X}, {why}): stopped the run")
+    if master.record.enable_cycle >= 0 and (
+            state := cia402.state_from_statusword(master.statusword)) != State.OPERATION_ENABLED:
+        raise DriveDisabledError(
+            f"node {nid} left OPERATION ENABLED at cycle {master._cycle} (statusword "
+            f"0x{master.statusword:04X}: {state.name.replace('_', ' ')}) without a command "
+            "of the master: stopped the run")
 
 
 def stop_safely(master: Master) -> None:
