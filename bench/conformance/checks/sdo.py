@@ -196,18 +196,32 @@ def abort_length_mismatch(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result
     return _expect_abort(code, wanted, "2 bytes indicated, 1 sent")
 
 
-@check("sdo.abort.length_too_high", "SDO", "abort 0x06070012: data too long")
+# Data of the wrong length for the object's type: CiA 301 has the precise codes
+# 0x06070012 (too high) / 0x06070013 (too low) and the general 0x06070010 (length of
+# service parameter does not match), which covers both; either passes, as for
+# sdo.abort.length_mismatch.
+
+
+def _length_codes(code: int | None, precise: AbortCode) -> AbortCode:
+    return AbortCode.LENGTH_MISMATCH if code == AbortCode.LENGTH_MISMATCH else precise
+
+
+@check("sdo.abort.length_too_high", "SDO",
+       "abort 0x06070012 (or 0x06070010): data too long")
 def abort_too_long(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = _tester(bus, node_id)
     code = t.abort_of(sdo.encode_expedited_download(_HEARTBEAT, 0, u(100, 4)))
-    return _expect_abort(code, AbortCode.LENGTH_TOO_HIGH, "4 bytes to UNSIGNED16 0x1017")
+    return _expect_abort(code, _length_codes(code, AbortCode.LENGTH_TOO_HIGH),
+                         "4 bytes to UNSIGNED16 0x1017")
 
 
-@check("sdo.abort.length_too_low", "SDO", "abort 0x06070013: data too short")
+@check("sdo.abort.length_too_low", "SDO",
+       "abort 0x06070013 (or 0x06070010): data too short")
 def abort_too_short(bus: can.BusABC, node_id: int, eds: EdsFile) -> Result:
     t = _tester(bus, node_id)
     code = t.abort_of(sdo.encode_expedited_download(_HEARTBEAT, 0, b"\x64"))
-    return _expect_abort(code, AbortCode.LENGTH_TOO_LOW, "1 byte to UNSIGNED16 0x1017")
+    return _expect_abort(code, _length_codes(code, AbortCode.LENGTH_TOO_LOW),
+                         "1 byte to UNSIGNED16 0x1017")
 
 
 @check("sdo.abort.invalid_value", "SDO", "abort 0x06090030: invalid value")
