@@ -482,6 +482,46 @@ def _write_output(path: Path, write: Any) -> None:
         raise RunError(f"cannot write {path}: {err.strerror or err}") from err
 
 
+@dataclass
+class _RunTelemetry:
+    """What a run's telemetry set-up started: its recorder, the tap on its bus, and the
+    flags that make the children publish."""
+
+    recorder: _Recorder | None = None
+    tap: RunTap | None = None
+    args: list[str] = field(default_factory=list)
+
+
+def _start_telemetry(s: Any, bus: BusConfig, plan: RecordingPlan | None, out_dir: Path,
+                     run_name: str, env: dict[str, str], tees: dict[str, _LogTee],
+                     procs: list[subprocess.Popen[bytes]], stack: contextlib.ExitStack,
+                     sources: tuple[str, ...] | None = None) -> _RunTelemetry:
+    """The recorder (if the plan has one) and the tap on the bus, started before the
+    drive boots; the tap closes with ``stack``, so the caller's order of exits decides
+    whether it takes the last frames (after the processes stop) or ends its streams first
+    (before)."""
+    if plan is None or not plan.telemetry:
+        return _RunTelemetry()
+    connect = list(plan.net.connect)
+    recorder = None
+    if plan.recorder:
+        recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"],
+                             sources=sources)
+        procs.append(recorder.proc)
+        connect.insert(0, recorder.endpoint)
+    # Wait for a subscriber when one is expected: the local recorder, or wherever
+    # --connect points (a remote recorder, a router). Without any endpoint the children
+    # use the default (the private zenoh-telemetry.sock of a standalone `hilbench record`).
+    expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
+    net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen, plan.net.zenoh_config)
+    options = PublishOptions(run_name, plan.batch_cycles, plan.queue_batches,
+                             10.0 if expected else 0.0)
+    # The bus channel is the bus: a listening client, on before the drive boots.
+    tap = RunTap(bus, net, options, s.ts_us * 1e-6)
+    stack.callback(tap.close)
+    return _RunTelemetry(recorder, tap, [*net.to_args(), *options.to_args()])
+
+
 def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
             recording: RecordingPlan | None = None, run_name: str | None = None,
             bus_gone: Callable[[], str | None] | None = None) -> RecorderOutcome:
@@ -510,29 +550,8 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     # The tees close after the processes stopped, with their last lines read.
     # Exit order: the processes are stopped first, then the tap takes the last frames.
     with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
-        recorder = None
-        tap: RunTap | None = None
-        telemetry: list[str] = []
-        if plan.telemetry:
-            connect = list(plan.net.connect)
-            if plan.recorder:
-                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"])
-                procs.append(recorder.proc)
-                connect.insert(0, recorder.endpoint)
-            # Wait for a subscriber when one is expected: the local recorder, or wherever
-            # --connect points (a remote recorder, a router).
-            expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
-            wait_s = 10.0 if expected else 0.0
-            # Without any endpoint the children use the default (the private
-            # zenoh-telemetry.sock of a standalone `hilbench record`).
-            net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
-                                  plan.net.zenoh_config)
-            telemetry = [*net.to_args(), *PublishOptions(
-                run_name, plan.batch_cycles, plan.queue_batches, wait_s).to_args()]
-            # The bus channel is the bus: a listening client, on before the drive boots.
-            tap = RunTap(bus, net, PublishOptions(run_name, plan.batch_cycles,
-                                                  plan.queue_batches, wait_s), s.ts_us * 1e-6)
-            stack.callback(tap.close)
+        started = _start_telemetry(s, bus, plan, out_dir, run_name, env, tees, procs, stack)
+        recorder, tap, telemetry = started.recorder, started.tap, started.args
         drive = tees["drive"].start(_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
                                     env)
         procs.append(drive)
@@ -988,24 +1007,9 @@ def execute_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
     # The tap (in the stack) closes before the processes are stopped: on Ctrl-C its
     # streams end at once and the recorder need not wait for them to go quiet.
     with _tees(logs) as tees, _processes() as procs, contextlib.ExitStack() as stack:
-        recorder = None
-        tap: RunTap | None = None
-        telemetry: list[str] = []
-        if plan.telemetry:
-            connect = list(plan.net.connect)
-            if plan.recorder:
-                recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"])
-                procs.append(recorder.proc)
-                connect.insert(0, recorder.endpoint)
-            expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
-            net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
-                                  plan.net.zenoh_config)
-            options = PublishOptions(run_name, plan.batch_cycles, plan.queue_batches,
-                                     10.0 if expected else 0.0)
-            telemetry = [*net.to_args(), *options.to_args()]
-            # The master is not the bench's: the tap is the only bus channel there is.
-            tap = RunTap(bus, net, options, s.ts_us * 1e-6)
-            stack.callback(tap.close)
+        # The master is not the bench's: the tap is the only bus channel there is.
+        started = _start_telemetry(s, bus, plan, out_dir, run_name, env, tees, procs, stack)
+        recorder, tap, telemetry = started.recorder, started.tap, started.args
         drive_args = [*_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
                       "--run-for", str(s.duration_s),
                       "--idle-timeout", str(ext.stall_timeout_s),

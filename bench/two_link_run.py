@@ -47,13 +47,12 @@ from bench.runner import (
     _child_env,
     _judge_telemetry,
     _processes,
-    _Recorder,
+    _start_telemetry,
     _tees,
     _telemetry_metrics,
     _wait_for,
 )
-from bench.telemetry.bustap import RunTap
-from bench.telemetry.config import PublishOptions, TelemetryConfig, safe_chunk
+from bench.telemetry.config import safe_chunk
 from bench.two_link_reference import STEP_AT_S
 
 #: A joint further than this from its reference at the end has diverged (deg).
@@ -147,25 +146,9 @@ def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
     name = safe_chunk(run_name or out_dir.name)
     with _bus_service(bus), _tees(logs) as tees, contextlib.ExitStack() as stack, \
             _processes() as procs:
-        recorder = None
-        tap: RunTap | None = None
-        telemetry: list[str] = []
-        if plan is not None:
-            connect = list(plan.net.connect)
-            if plan.recorder:
-                recorder = _Recorder(s, bus, plan, out_dir, name, env, tees["recorder"],
-                                     sources=("drive1", "drive2", "controller", "bus"))
-                procs.append(recorder.proc)
-                connect.insert(0, recorder.endpoint)
-            expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
-            net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen,
-                                  plan.net.zenoh_config)
-            options = PublishOptions(name, plan.batch_cycles, plan.queue_batches,
-                                     10.0 if expected else 0.0)
-            telemetry = [*net.to_args(), *options.to_args()]
-            # The bus channel is the bus: a listening client, on before the drives boot.
-            tap = RunTap(bus, net, options, s.ts_us * 1e-6)
-            stack.callback(tap.close)
+        started = _start_telemetry(s, bus, plan, out_dir, name, env, tees, procs, stack,
+                                   sources=("drive1", "drive2", "controller", "bus"))
+        recorder, tap, telemetry = started.recorder, started.tap, started.args
         pid = ["--parent-pid", str(os.getpid())]
         drive = tees["drive"].start(
             [sys.executable, *s.drive_args(bus, out_dir / "drive.npz"), *pid, *telemetry], env)

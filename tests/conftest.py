@@ -5,10 +5,16 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterator
+import zlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import can
 import pytest
+
+from bench.embedded_bus import BrokerConfig, BrokerProcess
+from drive_emulator.node import DriveNode
+from drive_emulator.runner import serve
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,3 +63,43 @@ def run_dir(tmp_path: Path) -> Path:
     """An output directory for a bench run."""
     d = tmp_path / "run"
     return d
+
+
+# -- a drive node served from a thread, for tests that break one on purpose ----------
+
+
+@pytest.fixture(scope="module")
+def channel(request: pytest.FixtureRequest) -> Iterator[str]:
+    """An embedded-bus broker of the test module's own (its name tells the modules apart)."""
+    tag = zlib.crc32(request.module.__name__.encode()) % 10000
+    name = f"served{os.getpid()}-{tag}"
+    with BrokerProcess(BrokerConfig(channel=name)):
+        yield name
+
+
+@pytest.fixture
+def serve_node(channel: str) -> Iterator[Callable[[DriveNode], can.BusABC]]:
+    """Serve a node on the channel from a thread; returns a bus for the suite."""
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    buses: list[can.BusABC] = []
+
+    def start(node: DriveNode) -> can.BusABC:
+        drive_bus = can.Bus(interface="hilbench", channel=channel)
+        buses.append(drive_bus)
+        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop},
+                                  name="drive node")
+        thread.start()
+        threads.append(thread)
+        bus = can.Bus(interface="hilbench", channel=channel)
+        buses.append(bus)
+        return bus
+
+    try:
+        yield start
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=5.0)
+        for bus in buses:
+            bus.shutdown()

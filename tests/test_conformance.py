@@ -14,7 +14,7 @@ import sys
 import threading
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -34,11 +34,9 @@ from bench.conformance import (
     to_xml,
 )
 from bench.conformance.registry import Check
-from bench.embedded_bus import BrokerConfig, BrokerProcess
 from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode, Frame, NodeClock
 from drive_emulator.plant import arm_params
-from drive_emulator.runner import serve
 from protocols.nmt import NmtState
 from protocols.od import EDS_PATH, AbortCode, Entry, Value, sdo_abort
 
@@ -74,40 +72,6 @@ def test_the_suite_passes_in_full_against_the_emulator(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------------
 # A node in this process, to break on purpose
-
-
-@pytest.fixture(scope="module")
-def channel() -> Iterator[str]:
-    name = f"confneg{os.getpid()}"
-    with BrokerProcess(BrokerConfig(channel=name)):
-        yield name
-
-
-@pytest.fixture
-def serve_node(channel: str) -> Iterator[Callable[[DriveNode], can.BusABC]]:
-    """Serve a node on the channel from a thread; returns a bus for the suite."""
-    stop = threading.Event()
-    threads: list[threading.Thread] = []
-    buses: list[can.BusABC] = []
-
-    def start(node: DriveNode) -> can.BusABC:
-        drive_bus = can.Bus(interface="hilbench", channel=channel)
-        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop},
-                                  name="drive node")
-        thread.start()
-        threads.append(thread)
-        bus = can.Bus(interface="hilbench", channel=channel)
-        buses.append(bus)
-        return bus
-
-    try:
-        yield start
-    finally:
-        stop.set()
-        for thread in threads:
-            thread.join(timeout=5.0)
-        for bus in buses:
-            bus.shutdown()
 
 
 def realtime_node() -> DriveNode:

@@ -10,19 +10,14 @@ thread on the embedded bus, with one behaviour changed.
 
 from __future__ import annotations
 
-import os
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import can
-import pytest
 
 from bench.conformance import run_suite
-from bench.embedded_bus import BrokerConfig, BrokerProcess
 from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode, Frame, NodeClock
 from drive_emulator.plant import arm_params
-from drive_emulator.runner import serve
 from protocols import cob, emcy
 
 NODE = 3
@@ -81,40 +76,6 @@ class OneEmcyPerEvent(DriveNode):
 
     def poll(self, now_s: float | None = None) -> list[Frame]:
         return self._filter(super().poll(now_s))
-
-
-@pytest.fixture(scope="module")
-def channel() -> Iterator[str]:
-    name = f"confemcy{os.getpid()}"
-    with BrokerProcess(BrokerConfig(channel=name)):
-        yield name
-
-
-@pytest.fixture
-def serve_node(channel: str) -> Iterator[Callable[[DriveNode], can.BusABC]]:
-    stop = threading.Event()
-    threads: list[threading.Thread] = []
-    buses: list[can.BusABC] = []
-
-    def start(node: DriveNode) -> can.BusABC:
-        drive_bus = can.Bus(interface="hilbench", channel=channel)
-        buses.append(drive_bus)
-        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop},
-                                  name="drive node")
-        thread.start()
-        threads.append(thread)
-        bus = can.Bus(interface="hilbench", channel=channel)
-        buses.append(bus)
-        return bus
-
-    try:
-        yield start
-    finally:
-        stop.set()
-        for thread in threads:
-            thread.join(timeout=5.0)
-        for bus in buses:
-            bus.shutdown()
 
 
 def test_an_rpdo_length_judged_at_the_next_sync_passes(

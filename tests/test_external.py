@@ -20,6 +20,7 @@ import pytest
 
 from bench.config import timing_slack
 from bench.scoring import Reference
+from tests.procs import alive, children
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "pd_controller.py"
@@ -37,13 +38,6 @@ def _run(out: Path, *args: str, timeout: float = 600.0) -> tuple[int, str, dict]
     metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
     return proc.returncode, proc.stdout + proc.stderr, metrics
 
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return state[state.rindex(")") + 2] != "Z"
 
 
 def test_the_example_imports_nothing_from_hilbench() -> None:
@@ -198,7 +192,7 @@ def test_a_master_that_hangs_mid_run_fails_is_stopped_and_leaves_its_recording(
     # Far from its 600 s sleep: the stall was noticed and the program stopped.
     assert time.monotonic() - start < 400 * timing_slack()
     pid = int((out / "master.pid").read_text())
-    assert not _alive(pid)
+    assert not alive(pid)
     # The recording up to the stall is readable: the drive's cycles until it hung.
     from mcap.reader import make_reader
 
@@ -346,34 +340,18 @@ def test_killing_the_run_takes_the_program_under_test_along(tmp_path: Path) -> N
             time.sleep(0.05)
         time.sleep(0.1)
         pid = int((out / "master.pid").read_text())
-        assert _alive(pid)
+        assert alive(pid)
         run.send_signal(signal.SIGKILL)
         run.wait()
         gone = time.monotonic() + 1.0 * timing_slack()
-        while _alive(pid) and time.monotonic() < gone:
+        while alive(pid) and time.monotonic() < gone:
             time.sleep(0.02)
-        assert not _alive(pid), "the program outlived the killed run"
+        assert not alive(pid), "the program outlived the killed run"
     finally:
         if run.poll() is None:
             run.kill()
             run.wait()
 
-
-def _children(pid: int) -> dict[int, str]:
-    """Live (not zombie) direct children of ``pid``: pid -> command line."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        if fields[0] != "Z" and int(fields[1]) == pid:
-            out[int(entry.name)] = cmdline
-    return out
 
 
 @pytest.mark.slow
@@ -397,7 +375,7 @@ def test_ctrl_c_stops_an_external_run_and_leaves_its_recording(tmp_path: Path) -
     try:
         deadline = time.monotonic() + 120 * timing_slack()
         while time.monotonic() < deadline:
-            kids = _children(run.pid)
+            kids = children(run.pid)
             names = " ".join(kids.values())
             recording = out / "recording.mcap"
             if all(n in names for n in ("drive_emulator", "pd_controller.py",
@@ -414,7 +392,7 @@ def test_ctrl_c_stops_an_external_run_and_leaves_its_recording(tmp_path: Path) -
         gone: dict[int, float] = {}
         while len(gone) < len(kids) and time.monotonic() - sent < 10:
             gone.update({p: time.monotonic() - sent for p in kids
-                         if p not in gone and not _alive(p)})
+                         if p not in gone and not alive(p)})
             time.sleep(0.01)
         code = run.wait(60 * timing_slack())
         left = {p: c for p, c in kids.items() if p not in gone}
@@ -423,7 +401,7 @@ def test_ctrl_c_stops_an_external_run_and_leaves_its_recording(tmp_path: Path) -
                 if t >= 1.0 * timing_slack()}
         assert not slow, f"children gone only after (s): {slow}"
     finally:
-        for p in _children(run.pid):
+        for p in children(run.pid):
             os.kill(p, signal.SIGKILL)
         if run.poll() is None:
             run.kill()

@@ -14,33 +14,11 @@ import pytest
 from mcap.reader import make_reader
 
 from bench.config import timing_slack
+from tests.procs import alive, children
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _children(pid: int) -> dict[int, str]:
-    """Live (not zombie) direct children of ``pid``: pid -> command line."""
-    out = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(")") + 2:].split()
-        if fields[0] != "Z" and int(fields[1]) == pid:
-            out[int(entry.name)] = cmdline
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return state[state.rindex(")") + 2] != "Z"
 
 
 @pytest.mark.slow
@@ -58,7 +36,7 @@ def test_killing_the_run_takes_every_child_along(tmp_path: Path, sig: signal.Sig
         deadline = time.monotonic() + 60 * timing_slack()
         kids: dict[int, str] = {}
         while time.monotonic() < deadline:
-            kids = _children(run.pid)
+            kids = children(run.pid)
             names = " ".join(kids.values())
             recording = out / "recording.mcap"
             if all(n in names for n in ("drive_emulator", "bench.controller",
@@ -75,15 +53,15 @@ def test_killing_the_run_takes_every_child_along(tmp_path: Path, sig: signal.Sig
         os.kill(run.pid, sig)
         killed = time.monotonic()
         run.wait(30)
-        while any(_alive(p) for p in kids) and time.monotonic() - killed < 10:
+        while any(alive(p) for p in kids) and time.monotonic() - killed < 10:
             time.sleep(0.02)
         gone_after = time.monotonic() - killed
-        left = {p: c for p, c in kids.items() if _alive(p)}
+        left = {p: c for p, c in kids.items() if alive(p)}
         assert not left, f"still running {gone_after:.1f} s after {sig.name}: {left}"
         # What the bench promises: within a second (with the slack of a loaded machine).
         assert gone_after < 1.0 * timing_slack(), f"children took {gone_after:.2f} s"
     finally:
-        for p in _children(run.pid):
+        for p in children(run.pid):
             os.kill(p, signal.SIGKILL)
         if run.poll() is None:
             run.kill()
