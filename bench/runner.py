@@ -522,6 +522,18 @@ def _start_telemetry(s: Any, bus: BusConfig, plan: RecordingPlan | None, out_dir
     return _RunTelemetry(recorder, tap, [*net.to_args(), *options.to_args()])
 
 
+def _with_recording_error(err: RunError, recorder: _Recorder | None) -> RunError:
+    """A failed run's error, with what became of its recording (stopping the recorder):
+    on a full disk the recording is the first to know. ``err`` itself when there is
+    nothing to add."""
+    if recorder is None:
+        return err
+    rec = recorder.stop()
+    if rec.error is None:
+        return err
+    return RunError(f"{err}; {rec.error}")
+
+
 def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None = None,
             recording: RecordingPlan | None = None, run_name: str | None = None,
             bus_gone: Callable[[], str | None] | None = None) -> RecorderOutcome:
@@ -565,13 +577,10 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
             if tap is not None:
                 tap.close()  # after the drive's last frame, before the recorder stops
         except RunError as err:
-            # Say what became of the recording too: on a full disk it is the first to know.
-            if recorder is None:
+            wrapped = _with_recording_error(err, recorder)
+            if wrapped is err:
                 raise
-            rec = recorder.stop()
-            if rec.error is None:
-                raise
-            raise RunError(f"{err}; {rec.error}") from err
+            raise wrapped from err
         return recorder.stop() if recorder is not None else RecorderOutcome()
 
 

@@ -51,6 +51,7 @@ from bench.runner import (
     _tees,
     _telemetry_metrics,
     _wait_for,
+    _with_recording_error,
 )
 from bench.telemetry.config import safe_chunk
 from bench.two_link_reference import STEP_AT_S
@@ -162,12 +163,10 @@ def execute(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
             if tap is not None:
                 tap.close()  # after the drives' last frame, before the recorder stops
         except RunError as err:
-            if recorder is None:
+            wrapped = _with_recording_error(err, recorder)
+            if wrapped is err:
                 raise
-            rec = recorder.stop()
-            if rec.error is None:
-                raise
-            raise RunError(f"{err}; {rec.error}") from err
+            raise wrapped from err
         return recorder.stop() if recorder is not None else None
 
 
