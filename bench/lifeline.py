@@ -62,6 +62,12 @@ def tie_to_parent() -> bool:
     except ValueError:
         return False
     tied = _set_pdeathsig(signal.SIGTERM)
+    if hasattr(signal, "SIGUSR1"):
+        # A child that hangs can be asked where (``kill -USR1``): every thread's stack
+        # goes to its stderr, which the orchestrator keeps in the run's logs.
+        import faulthandler
+
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     if os.getppid() != parent:
         # The parent died before the request took effect: nobody waits for us.
         os.kill(os.getpid(), signal.SIGTERM)

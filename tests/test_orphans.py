@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -19,6 +20,20 @@ from tests.procs import alive, children
 ROOT = Path(__file__).resolve().parents[1]
 
 
+
+
+def _where_they_hang(left: dict[int, str], out: Path) -> str:
+    """The stacks of the children still running (they dump them on SIGUSR1 into their
+    logs, bench.lifeline) and the end of every log of the run."""
+    for pid in left:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGUSR1)
+    time.sleep(1.0)
+    parts = []
+    for log in sorted(out.glob("*.log")) + sorted(out.glob("recorder.json")):
+        parts.append(f"--- {log.name}\n" + "\n".join(log.read_text(errors="replace")
+                                                     .splitlines()[-40:]))
+    return "\n".join(parts)
 
 
 @pytest.mark.slow
@@ -57,7 +72,8 @@ def test_killing_the_run_takes_every_child_along(tmp_path: Path, sig: signal.Sig
             time.sleep(0.02)
         gone_after = time.monotonic() - killed
         left = {p: c for p, c in kids.items() if alive(p)}
-        assert not left, f"still running {gone_after:.1f} s after {sig.name}: {left}"
+        assert not left, (f"still running {gone_after:.1f} s after {sig.name}: {left}\n"
+                          + _where_they_hang(left, out))
         # What the bench promises: within a second (with the slack of a loaded machine).
         assert gone_after < 1.0 * timing_slack(), f"children took {gone_after:.2f} s"
     finally:

@@ -348,3 +348,39 @@ def test_a_zenoh_teardown_that_hangs_is_bounded_and_named(caplog: pytest.LogCapt
         assert close_bounded([fails, lambda: ran.append("close")], "test", timeout_s=2.0)
     assert ran == ["close"] and "undeclare refused" in caplog.text
     never.set()
+
+
+def test_an_orphaned_recorder_with_a_backlog_finishes_its_file_at_once(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    # A recorder whose orchestrator died (no one waits for it) with a long backlog
+    # must not write for seconds: the bench promises children go within a second.
+    # It writes what it can for a moment, finishes a readable file and names the rest.
+    from bench.telemetry import recorder as rec
+    from bench.telemetry.encoding import Field, StreamSchema, encode_batch, encode_records
+
+    monkeypatch.setattr(rec, "ORPHAN_EXIT_S", 600.0)  # the hard exit would end pytest
+    schema = StreamSchema("test_msgs/msg/X", (Field("seq", "uint64"), Field("t", "float64"),
+                                              Field("x", "float64")))
+    out = tmp_path / "orphan.mcap"
+    # Not our parent: the recorder is orphaned from its first turn.
+    r = rec.Recorder(rec.RecorderConfig(out=out, key="hilbench/o/**",
+                                        net=TelemetryConfig(listen=(f"unixsock-stream/{tmp_path}/z.sock",)),
+                                        parent_pid=os.getpid()))
+    n, packets = 16, 300_000
+    t = np.arange(n) * 250e-6
+    x = {"x": np.zeros(n)}
+    for k in range(packets):
+        records = encode_records(schema, k * n, t, x)
+        r._inbox.put(("hilbench/o/src/s", encode_batch(schema, k * n, n, records)))
+    t0 = time.monotonic()
+    with caplog.at_level("WARNING"):
+        stats = r.run(threading.Event())
+    took = time.monotonic() - t0
+    assert took < 3.0, f"an orphaned recorder took {took:.1f} s to finish"
+    assert stats["orphaned"] and stats["unwritten_packets"] > 0
+    assert "left unwritten" in caplog.text
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert 0 < summary.statistics.message_count < packets * n

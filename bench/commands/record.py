@@ -154,9 +154,10 @@ def _record(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
     if not args.quiet:
         _print_stats(stats)
-    if not recorder.session_closed:
+    if not recorder.session_closed or recorder.orphaned:
         # The file and stats are written; a Zenoh teardown that hung (warned) must not
         # keep the process from exiting, and the interpreter's own exit would wait on it.
+        # Orphaned, nobody waits for an orderly exit, and the bench promises it is quick.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)

@@ -70,6 +70,12 @@ log = logging.getLogger(__name__)
 
 #: Packets the loop takes from its inbox per turn at most (then flushes and checks).
 _TURN_PACKETS = 512
+#: An orphaned recorder (its orchestrator is gone) writes what it can of its backlog
+#: for this long, finishes the file and exits: the bench promises that children go
+#: within a second of their parent. What it could not write is counted and named.
+ORPHAN_DRAIN_S = 0.3
+#: ... and if its way out hangs anyway (a teardown, a disk), it exits hard after this.
+ORPHAN_EXIT_S = 3.0
 #: Uncompressed bytes after which the recorder closes a chunk before its flush
 #: interval: a recorder that falls behind (a loaded CPU) still writes chunks of
 #: about 40 kB, so a disk that fills loses one small chunk, not seconds of data.
@@ -159,6 +165,11 @@ class Recorder:
         self.last_packet_unix_s: float | None = None
         self.error: str | None = None
         self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        #: Set once the orchestrator is found gone: the way out is bounded.
+        self.orphaned = False
+        #: Packets of the backlog an orphaned recorder left unwritten.
+        self.unwritten_packets = 0
+        self._hard_exit: threading.Timer | None = None
         self._schemas: dict[tuple[str, str], StreamSchema] = {}
         self._channels: dict[str, tuple[int, StreamSchema]] = {}
         self._attached: dict[str, bytes] = {}
@@ -226,12 +237,15 @@ class Recorder:
         finally:
             # Bounded: what has arrived is in the inbox and goes into the file below
             # even if Zenoh's teardown hangs.
-            self.session_closed = close_bounded([*steps, session.close], "recorder")
+            self.session_closed = close_bounded([*steps, session.close], "recorder",
+                                                0.5 if self.orphaned else 5.0)
         try:
             self._close()
         finally:
             if self._live is not None:
                 self._live.close()
+            if self._hard_exit is not None:  # out in time
+                self._hard_exit.cancel()
         return self.stats()
 
     def _loop(self, stop: threading.Event, started: float) -> None:
@@ -241,7 +255,7 @@ class Recorder:
         dirty = False
         while True:
             now = time.monotonic()
-            orphaned = cfg.parent_pid is not None and os.getppid() != cfg.parent_pid
+            orphaned = self._check_orphaned()
             if stop_at is None and (stop.is_set() or orphaned or (
                     cfg.duration_s is not None and time.time() - started >= cfg.duration_s)):
                 stop_at = now
@@ -277,6 +291,25 @@ class Recorder:
                 self._flush()
                 last_flush = time.monotonic()
                 dirty = False
+
+    def _check_orphaned(self) -> bool:
+        cfg = self.config
+        if not self.orphaned and cfg.parent_pid is not None and os.getppid() != cfg.parent_pid:
+            self.orphaned = True
+            log.warning("the orchestrator (pid %d) is gone: finishing the file and exiting",
+                        cfg.parent_pid)
+            # Whatever hangs on the way out, the process goes: the file is then
+            # unfinished but recoverable (``hilbench inspect --recover``).
+            self._hard_exit = threading.Timer(ORPHAN_EXIT_S, self._exit_hard)
+            self._hard_exit.daemon = True
+            self._hard_exit.start()
+        return self.orphaned
+
+    def _exit_hard(self) -> None:
+        log.error("orphaned recorder still not done after %.0f s: exiting without "
+                  "finishing %s", ORPHAN_EXIT_S, self.config.out)
+        self._write_stats()
+        os._exit(3)
 
     def _flush(self) -> None:
         assert self._writer is not None
@@ -436,6 +469,8 @@ class Recorder:
             "refused_samples": self.refused_samples,
             "flushes": self.flushes,
             "max_backlog_packets": self.max_backlog,
+            "orphaned": self.orphaned,
+            "unwritten_packets": self.unwritten_packets,
             "first_packet_unix_s": self.first_packet_unix_s,
             "last_packet_unix_s": self.last_packet_unix_s,
             "error": self.error,
@@ -449,8 +484,15 @@ class Recorder:
             return
         try:
             # What arrived before the subscriber was undeclared; after a write error
-            # (disk full) nothing more goes into the file.
+            # (disk full) nothing more goes into the file. Orphaned, only for a
+            # moment: the rest is counted and named.
+            until = time.monotonic() + ORPHAN_DRAIN_S
             while self.error is None:
+                if self._check_orphaned() and time.monotonic() > until:
+                    self.unwritten_packets = self._inbox.qsize()
+                    log.warning("orphaned: %d packets of the backlog left unwritten",
+                                self.unwritten_packets)
+                    break
                 key, payload = self._inbox.get_nowait()
                 self._process(key, payload)
         except queue.Empty:
