@@ -23,13 +23,17 @@ figure's ratio to the floor, and bench / raw (the share of the raw rate the
 bench keeps). Targets: bench >= 0.25 x floor, bench + telemetry >= 0.2 x floor.
 Also the CPU and ``uptime``: on a shared machine the figures say how loaded it was.
 
-Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K]
+(c) also gets the CPU time per cycle of the controller, the drive and the broker:
+on a loaded machine the figure that says what a change to the data path bought.
+
+Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K] [--only-bench]
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import multiprocessing as mp
 import os
 import platform
@@ -154,16 +158,45 @@ def raw_cycles_per_s(channel: str, cycles: int) -> float:
     return cycles / dt
 
 
-def bench_cycles_per_s(channel: str, cycles: int, workdir: Path, telemetry: bool) -> float:
-    """The real drive + controller processes, in control cycles per second."""
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` so far (s), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+#: CPU time per cycle (us) of (c)'s processes, one dict per measurement.
+CpuPerCycle = dict[str, float]
+
+
+def bench_cycles_per_s(channel: str, cycles: int, workdir: Path, telemetry: bool,
+                       broker_pid: int, cpu: list[CpuPerCycle] | None = None) -> float:
+    """The real drive + controller processes, in control cycles per second.
+
+    With ``cpu``, appends the CPU time per cycle of the controller's and the
+    drive's loops (their own counters) and of the broker (/proc, over the whole
+    run: start-up and shut-down included, so a little high). Unlike the rates,
+    these hardly depend on what else the machine is doing.
+    """
     # Classic CAN like the raw ping-pong and the broker above, so that the figures
     # stay comparable with earlier runs; lockstep speed does not depend on wire time.
     bus = BusConfig(channel=channel, fd=False)
     out = workdir / f"run-{time.monotonic_ns()}"
+    broker0 = _cpu_s(broker_pid)
     execute(Scenario(duration_s=cycles * TS_S), bus, out,
             recording=RecordingPlan(telemetry=telemetry, recorder=telemetry))
+    broker_s = _cpu_s(broker_pid) - broker0
     with load_record(out / "controller.rec") as ctrl:
-        return float(len(ctrl["time_s"]) / float(ctrl["loop_wall_s"]))
+        n = len(ctrl["time_s"])
+        rate = float(n / float(ctrl["loop_wall_s"]))
+    if cpu is not None:
+        ctrl_meta = json.loads(json.loads((out / "controller.rec/meta.json").read_text())
+                               ["meta_json"])
+        drive_meta = json.loads(json.loads((out / "drive.rec/meta.json").read_text())
+                                ["stats_json"])
+        cpu.append({"controller": float(ctrl_meta["loop_timing"]["loop_thread_cpu_us"]),
+                    "drive": float(drive_meta["serve_cpu"]["loop_thread_cpu_s"]) * 1e6 / n,
+                    "broker": broker_s * 1e6 / n})
+    return rate
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -171,25 +204,43 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cycles", type=int, default=20_000, help="cycles per measurement")
     p.add_argument("--repeat", type=int, default=3, help="measurements of each (median kept)")
+    p.add_argument("--only-bench", action="store_true",
+                   help="measure only (c), with its CPU per cycle (quicker; no ratios)")
     args = p.parse_args(argv)
     channel = f"benchlock{os.getpid()}"
     floor: list[float] = []
     raw: list[float] = []
     bench: list[float] = []
     tele: list[float] = []
+    cpu: list[CpuPerCycle] = []
     load_before = uptime()
-    with tempfile.TemporaryDirectory() as tmp, BrokerProcess(BrokerConfig(channel=channel)):
+    with (tempfile.TemporaryDirectory() as tmp,
+          BrokerProcess(BrokerConfig(channel=channel)) as broker):
         for _ in range(args.repeat):
             # Interleaved, so drift of the machine hits all alike.
-            floor.append(floor_cycles_per_s(args.cycles))
-            raw.append(raw_cycles_per_s(channel, args.cycles))
-            bench.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), False))
-            tele.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), True))
-    f, r = statistics.median(floor), statistics.median(raw)
-    b, t = statistics.median(bench), statistics.median(tele)
+            if not args.only_bench:
+                floor.append(floor_cycles_per_s(args.cycles))
+                raw.append(raw_cycles_per_s(channel, args.cycles))
+            bench.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), False,
+                                            broker.pid, cpu))
+            if not args.only_bench:
+                tele.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), True,
+                                               broker.pid))
     print(f"CPU: {cpu_model()}")
     print(f"load before: {load_before}")
     print(f"load after : {uptime()}")
+    for part in ("controller", "drive", "broker"):
+        each = [c[part] for c in cpu]
+        print(f"(c) CPU per cycle, {part:10s}: {statistics.median(each):6.1f} us median"
+              f" ({', '.join(f'{x:.1f}' for x in each)})")
+    total = [sum(c.values()) for c in cpu]
+    print(f"(c) CPU per cycle, all three: {statistics.median(total):6.1f} us median")
+    if args.only_bench:
+        print(f"(c) bench lockstep loop: {statistics.median(bench):8.0f} cycles/s median"
+              f" ({[round(x) for x in bench]})")
+        return 0
+    f, r = statistics.median(floor), statistics.median(raw)
+    b, t = statistics.median(bench), statistics.median(tele)
     for name, x in (("(a) floor: socketpair, 2 procs ", f), ("(b) raw python-can 4-frame    ", r),
                     ("(c) bench lockstep loop       ", b), ("(d) bench + telemetry + rec.  ", t)):
         print(f"{name}: {x:8.0f} cycles/s  ({x * TS_S:5.2f} x real time)  {x / f:5.3f} x floor")
