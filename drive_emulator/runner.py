@@ -103,6 +103,7 @@ def serve(
     code = 0
     send = bus.send
     send_batch = getattr(bus, "send_batch", None)
+    send_frames = getattr(bus, "send_frames", None)
 
     def make(arbitration_id: int, data: bytes, is_extended_id: bool) -> can.Message:
         # On a CAN FD bus the drive answers in FD frames with bit rate switch.
@@ -213,8 +214,12 @@ def serve(
             # One reading for both: the plant advances by the period the drive timed.
             frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
                                    arrived if realtime else None)
-            if len(frames) > 1 and send_batch is not None:
-                # One system call for the TPDOs of a SYNC (the embedded bus has it).
+            if send_frames is not None:
+                # One system call for the TPDOs of a SYNC, no messages built (the
+                # embedded bus has it).
+                if frames:
+                    send_frames(frames, fd)
+            elif len(frames) > 1 and send_batch is not None:
                 send_batch([make(arbitration_id=c, data=d, is_extended_id=False)
                             for c, d in frames])
             else:

@@ -265,6 +265,8 @@ class Master:
         self.log_frames = log_frames
         self.record = ControllerRecord()
         self._send_batch = getattr(bus, "send_batch", None)
+        #: The embedded bus's send of (COB-ID, payload) pairs (no can.Message built).
+        self._send_frames = getattr(bus, "send_frames", None)
         self.process_data = process_data or load_process_data(
             self.cfg.node_id, self.cfg.eds_path)
         self._rpdo1_map = self.process_data.rpdo1
@@ -328,14 +330,17 @@ class Master:
         The cycle is the one the frame is logged under (a SYNC opens a new one).
         """
         fd = self.cfg.fd
-        msgs = [can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
-                            is_fd=fd, bitrate_switch=fd) for cob_id, data, _ in frames]
-        if len(msgs) > 1 and self._send_batch is not None:
-            # One system call: the receiver wakes once for the whole burst.
-            self._send_batch(msgs)
+        if self._send_frames is not None:
+            # One system call, no messages built: the receiver wakes once per burst.
+            self._send_frames([(cob_id, data) for cob_id, data, _ in frames], fd)
         else:
-            for msg in msgs:
-                self.bus.send(msg)
+            msgs = [can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
+                                is_fd=fd, bitrate_switch=fd) for cob_id, data, _ in frames]
+            if len(msgs) > 1 and self._send_batch is not None:
+                self._send_batch(msgs)
+            else:
+                for msg in msgs:
+                    self.bus.send(msg)
         if self.log_frames:
             self.record.frames.extend((cycle, "tx", cob_id, bytes(data))
                                       for cob_id, data, cycle in frames)

@@ -11,7 +11,9 @@ bus of a channel starts the channel's broker if none is running
 last bus closed. See :mod:`bench.embedded_bus` for the design.
 
 Semantics: ``send()`` hands the frame to the broker at once (one system
-call; :meth:`EmbeddedBus.send_batch` hands over several with one). Received
+call; :meth:`EmbeddedBus.send_batch` hands over several with one, and
+:meth:`EmbeddedBus.send_frames` does so from ``(cob_id, data)`` pairs
+without building messages). Received
 messages carry the *sender's* ``time.time()`` at ``send()`` as timestamp --
 the same for every receiver, like a bus-side time stamp, and kept when a
 receiver reads late -- and ``channel`` = the channel name; ``is_rx`` is False
@@ -93,9 +95,13 @@ _FLAG_BRS = fr.FLAG_BRS
 _FLAG_ESI = fr.FLAG_ESI
 _FLAG_NOTICE = fr.FLAG_NOTICE
 _FD_LENGTHS = frozenset((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+_CLASSIC_LENGTHS = frozenset(range(9))
 _SEND_FLAGS = socket.MSG_DONTWAIT | socket.MSG_NOSIGNAL
 _DONTWAIT = socket.MSG_DONTWAIT
 _RX_CHUNK = 1 << 17
+#: From this receive timeout on (s), the kernel's is set a quarter shorter than
+#: asked, so that slightly shorter timeouts after it keep it (see ``_fill``).
+_RCVTIMEO_COARSE_S = 2e-3
 _CAN_ERR_BUSOFF = 0x40
 _Message = can.Message
 _time = time.time
@@ -352,8 +358,13 @@ class EmbeddedBus(can.BusABC):
                 self._set_rcvtimeo(0.0)
         elif timeout < 1e-6:
             flags = _DONTWAIT
-        elif self._rcvtimeo != timeout:
-            self._set_rcvtimeo(timeout)
+        elif not (rcvtimeo := self._rcvtimeo) or not timeout * 0.5 <= rcvtimeo <= timeout:
+            # A kernel timeout up to half shorter than asked is kept: a loop that
+            # waits for "what is left of the cycle" asks a little less each time,
+            # and re-setting it costs a system call per receive. When it ends
+            # early, BusABC.recv asks again with the time left, so a receive
+            # still never gives up before its timeout.
+            self._set_rcvtimeo(timeout * 0.75 if timeout >= _RCVTIMEO_COARSE_S else timeout)
         try:
             n = sock.recv_into(self._rx_view[end:], 0, flags)
         except (BlockingIOError, InterruptedError):
@@ -479,6 +490,43 @@ class EmbeddedBus(can.BusABC):
             many of the frames went out.
         """
         self._write(b"".join([self._pack(m) for m in msgs]), timeout)
+
+    def send_frames(self, frames: Sequence[tuple[int, bytes | bytearray]], fd: bool = False,
+                    timeout: float | None = None) -> None:
+        """Put standard-identifier data frames on the bus, in order, with one system call.
+
+        The same as :meth:`send_batch` with ``can.Message(arbitration_id=cob_id,
+        data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)`` for each
+        ``(cob_id, data)``, checked the same way, without building the messages:
+        for a node's hot path (a drive's TPDOs, a master's RPDO + SYNC). Not part
+        of python-can's API: call it only on an ``EmbeddedBus``.
+
+        Raises
+        ------
+        EmbeddedBusError, BusOffError, EmbeddedBusTimeoutError
+            As :meth:`send`.
+        """
+        if self._bus_off:
+            raise BusOffError(f"embedded bus {self.channel!r}: this node is bus-off")
+        if fd and not self._fd:
+            raise EmbeddedBusError(
+                f"embedded bus {self.channel!r} was opened without fd=True:"
+                " it cannot send a CAN FD frame"
+            )
+        flags = _FLAG_FD | _FLAG_BRS if fd else 0
+        lengths = _FD_LENGTHS if fd else _CLASSIC_LENGTHS
+        now, src, pack = _time(), self.client_id, _RECORD.pack
+        records = []
+        for cid, data in frames:
+            length = len(data)
+            if not 0 <= cid <= 0x7FF:
+                raise EmbeddedBusError(f"standard identifier 0x{cid:X} out of range")
+            if length not in lengths:
+                raise EmbeddedBusError(
+                    f"invalid CAN FD frame: {length} data bytes" if fd else
+                    f"a classical CAN frame carries at most 8 bytes, got {length}")
+            records.append(pack(now, cid, flags, length, src, data))
+        self._write(records[0] if len(records) == 1 else b"".join(records), timeout)
 
     def _pack(self, msg: can.Message) -> bytes:
         """Check ``msg`` against this bus and encode it as one record."""
