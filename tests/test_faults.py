@@ -276,7 +276,8 @@ class _Still:
 
 
 def _master_run(tmp_path: Path, faults: FaultConfig, duration_s: float,
-                node: DriveNode | None = None, drive_faults: DriveFaults | None = None):
+                node: DriveNode | None = None, drive_faults: DriveFaults | None = None,
+                master_config=None):
     import threading
 
     from bench.controller.master import Master, MasterConfig
@@ -288,12 +289,13 @@ def _master_run(tmp_path: Path, faults: FaultConfig, duration_s: float,
     node = node or DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False)
     with BrokerProcess(config):
         set_faults(channel, faults, str(tmp_path))
-        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        drive_bus, bus = can.Bus(**kw, node_name="drive"), can.Bus(**kw)
         stop = threading.Event()
         thread = threading.Thread(target=serve, args=(drive_bus, node),
                                   kwargs={"stop": stop, "faults": drive_faults})
         thread.start()
-        master = Master(bus, _Still(), lambda t: 0.0, MasterConfig(boot_timeout_s=20.0))
+        master = Master(bus, _Still(), lambda t: 0.0,
+                        master_config or MasterConfig(boot_timeout_s=20.0))
         error = None
         try:
             master.run(duration_s)
@@ -355,6 +357,18 @@ def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path
     assert tpdo2[0] == 44 + dropped and set(np.diff(tpdo2)) == {4}
 
 
+def test_after_a_drive_bus_off_the_master_relearns_the_phase_though_its_probe_was_lost(
+        tmp_path: Path) -> None:
+    # Bus-off for SYNC 41: the drive misses that SYNC and the master's probe of it, so
+    # the probe is never answered; the next probe's answer alone tells the phase shift.
+    event = FaultEvent("bus_off", node="drive", start_sync=41, length_syncs=1)
+    master, error = _master_run(tmp_path, FaultConfig(events=(event,)), 0.04)
+    assert error is None
+    assert (master.lost_cycles, master.first_lost_cycle) == (1, 41)
+    assert (master.sync_skew, master.rephased) == (1, 1)
+    assert master._probes_sent > master._probes_answered >= 1
+
+
 # -- reactions judged on made-up records (what each measures, alone and mixed) --
 
 
@@ -399,6 +413,17 @@ def test_arm_holds_measures_from_the_shaped_reference_the_law_steers_along() -> 
     # An arm 0.8 deg off the shaped path in the window does not hold.
     r = _judged(["derate:nm=2,at=0.08,for=0.01"], _facts(arm_off_deg=0.8, off_at=(330, 340)))
     assert not r["derate/arm_holds"]["passed"]
+
+
+def test_a_fault_open_to_the_end_is_not_blamed_for_the_arm_a_later_fault_moved() -> None:
+    # A dead time changed from SYNC 186 to the end; TPDO1 half lost at 368-407 and the
+    # held commands leave the arm 0.68 deg off at 412-440, after the drop's window.
+    facts = _facts(arm_off_deg=0.68, off_at=(412, 440))
+    specs = ["drop:cob=0x181,at=0.0919,for=0.01,p=0.5,seed=678", "dead-time:us=500,at=0.0465"]
+    r = _judged(specs, facts)["dead-time/arm_holds"]
+    assert r["passed"] and "cut at SYNC 367" in r["reason"]
+    # Alone, the dead time answers for the whole run.
+    assert not _judged(specs[1:], facts)["dead-time/arm_holds"]["passed"]
 
 
 def test_lost_cycles_are_judged_in_the_window_of_the_fault_that_cost_them() -> None:
@@ -509,7 +534,7 @@ def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
     cfg = MasterConfig(boot_timeout_s=20.0, clock=Clock.REALTIME, ts_s=1e-3,
                        heartbeat_ms=5, consumer_ms=60)
     with BrokerProcess(BrokerConfig(channel=channel, runtime_dir=str(tmp_path))):
-        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        drive_bus, bus = can.Bus(**kw, node_name="drive"), can.Bus(**kw)
         stop = threading.Event()
         thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop})
         thread.start()
@@ -577,6 +602,24 @@ def test_the_corrupted_controlword_reaction_wants_the_masters_stop() -> None:
     facts.drive["state"][12 + len(facts.ctrl["late"]):] = 2
     assert "corrupt/master_reports_disabled" not in _judged(["corrupt:cob=0x201,at=0.0267"],
                                                             facts)
+
+
+def test_a_corrupted_controlword_is_not_blamed_for_the_end_or_later_faults() -> None:
+    # The drive missed 8 SYNCs in a bus-off, so it has 8 entries fewer than the master
+    # sent SYNCs; its last entry is the master's SHUTDOWN, no disabling by the bus.
+    facts = _facts(cycles=481)
+    for key in facts.drive:
+        facts.drive[key] = facts.drive[key][:473]
+    facts.drive["state"][-1] = 2
+    r = _judged(["corrupt:cob=0x201,at=0.0317", "busoff:node=drive,at=0.0957,for=0.002"],
+                facts)
+    assert "corrupt/master_reports_disabled" not in r
+    # A reboot long after the flipped bit takes the drive out of OPERATION ENABLED:
+    # that is the reboot's doing, judged by the reboot's reactions.
+    facts = _facts()
+    facts.drive["state"][300:] = 1
+    assert "corrupt/master_reports_disabled" not in _judged(
+        ["corrupt:cob=0x201,at=0.0317", "power-cycle:at=0.075"], facts)
 
 
 def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs() -> None:

@@ -305,6 +305,9 @@ class Master:
         self._booted = False
         self._sdo_tx = cob.sdo_tx_id(nid)
         self._probes_sent = self._probes_answered = 0
+        #: The object the latest probe reads, and whether its answer came.
+        self._probe_mux: tuple[int, int] | None = None
+        self._probe_done = False
         #: SYNCs the drive missed (a dropped SYNC), as learnt from when its TPDOs come:
         #: it answers SYNC ``k`` of the master as its own ``k - sync_skew``.
         self.sync_skew = 0
@@ -365,7 +368,7 @@ class Master:
         elif cid == self._heartbeat and self._booted and data == _BOOT_UP:
             on_boot_up(self)
         elif cid == self._sdo_tx:
-            self._probes_answered += 1
+            on_sdo_answer(self, data)
 
     # -- NMT ---------------------------------------------------------------
     def boot_node(self) -> None:
@@ -910,8 +913,10 @@ def lost_cycle(master: Master, due: int) -> None:
             f"{master.cfg.max_lost_cycles}): stopped the run safely")
 
 
-#: The probe: an SDO upload of the device type (0x1000), which every CANopen node has.
-_PROBE = sdo.encode_upload_request(0x1000, 0)
+#: The probes: SDO uploads of objects every CANopen node has (device type, error
+#: register), taken in turn, so that an answer (which repeats the object) names the
+#: probe it answers.
+_PROBES = ((0x1000, 0), (0x1001, 0))
 
 
 def probe(master: Master) -> bool:
@@ -922,15 +927,30 @@ def probe(master: Master) -> bool:
     dropped SYNC or TPDO), while a drive that is merely slow (a loaded host) sends
     its TPDOs first. This keeps the count of lost cycles independent of the
     host's speed; only a drive that answers nothing waits for ``loss_timeout_s``.
+
+    Only the answer to this probe counts: an earlier probe the bus lost (the
+    drive was bus-off) or answered late is not waited for.
     """
+    index, sub = _PROBES[master._probes_sent % len(_PROBES)]
     master._probes_sent += 1
-    master._send((cob.sdo_rx_id(master.cfg.node_id), _PROBE, master._cycle))
+    master._probe_mux, master._probe_done = (index, sub), False
+    master._send((cob.sdo_rx_id(master.cfg.node_id), sdo.encode_upload_request(index, sub),
+                  master._cycle))
     return True
 
 
+def on_sdo_answer(master: Master, data: bytes) -> None:
+    """An SDO response of the drive: the latest probe's answer when it names its object
+    (an upload response or an abort, both carry the index and subindex)."""
+    if master._probe_mux is not None and len(data) >= 4 and (
+            int.from_bytes(data[1:3], "little"), data[3]) == master._probe_mux:
+        master._probes_answered += 1
+        master._probe_done = True
+
+
 def probe_answered(master: Master) -> bool:
-    """Whether the latest probe has its answer (every SDO response is counted)."""
-    return master._probes_answered >= master._probes_sent
+    """Whether the latest probe has its answer."""
+    return master._probe_done
 
 
 def on_emergency(master: Master, data: bytes) -> None:

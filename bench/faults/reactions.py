@@ -134,15 +134,38 @@ def _torque(f: RunFacts, spec: FaultSpec, w: Window, cycles: int) -> dict[str, A
                  "largest applied torque of the run (Nm)")
 
 
+#: Faults that move the arm off its path (lost or bent commands, bent counts, a
+#: changed plant): another fault's ``arm_holds`` is not judged once one of them began.
+ARM_FAULTS = frozenset({"drop", "delay", "corrupt", "busoff", "power-cycle", "master-die",
+                        "encoder-jump", "encoder-stuck", "encoder-noise", "derate",
+                        "dead-time"})
+
+
+def _next_arm_fault(specs: tuple[FaultSpec, ...], spec: FaultSpec, w: Window,
+                    f: RunFacts) -> tuple[int, str] | None:
+    """The first SYNC, after ``spec``'s start, at which another fault that moves the
+    arm begins (and that fault), or None."""
+    later = [(o.window(f.ts_s, f.seed).start, o.text) for o in specs
+             if o is not spec and o.kind in ARM_FAULTS]
+    later = [x for x in later if x[0] > w.start]
+    return min(later) if later else None
+
+
 def _holds(f: RunFacts, spec: FaultSpec, w: Window, cycles: int,
-           extra_deg: float = 0.0) -> dict[str, Any]:
+           extra_deg: float = 0.0, until: tuple[int, str] | None = None) -> dict[str, Any]:
+    """``until``: another fault that moves the arm began at this SYNC: the arm is
+    judged up to the SYNC before it (what follows is that fault's to answer for)."""
     within = int(spec.reaction.get("within", 1))
     limit = spec.reaction.get("hold_deg", DEFAULT_HOLD_DEG) + extra_deg
     end = _window_end(w, cycles)
-    measured = _arm_error(f, w.start, min(end + within, cycles))
-    return _crit("arm_holds", measured <= limit, limit, measured,
-                 f"largest |true arm - shaped reference| (deg) from SYNC {w.start} to the "
-                 f"fault's end + {within}")
+    last = min(end + within, cycles)
+    reason = (f"largest |true arm - shaped reference| (deg) from SYNC {w.start} to the "
+              f"fault's end + {within}")
+    if until is not None and until[0] - 1 < last:
+        last = until[0] - 1
+        reason += f", cut at SYNC {last}: {until[1]} began at SYNC {until[0]}"
+    measured = _arm_error(f, w.start, last)
+    return _crit("arm_holds", measured <= limit, limit, measured, reason)
 
 
 def _completes(f: RunFacts, spec: FaultSpec, end: dict[str, Any]) -> dict[str, Any]:
@@ -259,13 +282,21 @@ def _heartbeat_lost(f: RunFacts, spec: FaultSpec, consumer_ms: float) -> dict[st
 def _disabled(f: RunFacts, spec: FaultSpec, w: Window) -> list[dict[str, Any]]:
     """A corrupted RPDO whose controlword took the drive out of OPERATION ENABLED:
     the master must see it in the statusword (TPDO2) and stop."""
-    # Up to the master's last SYNC of the move: the one after it carries its SHUTDOWN.
+    # The drive's entries up to the master's last SYNC of the move: the SYNC after it
+    # carries the master's SHUTDOWN (or its safe stop), and is the drive's last entry
+    # whether or not it missed SYNCs before (then its entries are that many fewer).
     last = f.enable + len(f.ctrl.get("late", ()))
-    states = np.asarray(f.drive["state"])[:last]
-    after = np.flatnonzero(states[max(0, w.start - 1):] != int(State.OPERATION_ENABLED))
+    states = np.asarray(f.drive["state"])
+    missed = max(0, last + 1 - len(states))
+    states = states[:min(last, len(states) - 1)]
+    # The drive applies the flipped controlword at the SYNC after the frame: look
+    # there (its entry is up to ``missed`` earlier), not at what later faults did.
+    first = max(0, w.start - 1 - missed)
+    end = _window_end(w, last) + 2
+    after = np.flatnonzero(states[first:end] != int(State.OPERATION_ENABLED))
     if not len(after):
         return []
-    left = w.start + int(after[0])
+    left = first + 1 + int(after[0])
     within = int(spec.reaction.get("within", 1)) + f.tpdo2_every
     stop_cycle = f.stop.get("cycle")
     ok = (f.stop.get("reason") == "DriveDisabledError" and stop_cycle is not None
@@ -301,6 +332,7 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
         w = spec.window(f.ts_s, f.seed)
         kind, params = spec.kind, spec.params
         here: list[dict[str, Any]] = []
+        until = _next_arm_fault(specs, spec, w, f)
         why_not = None if kind in ("master-die", "boot-delay") else _not_reached(f, w, cycles)
         if why_not is not None:
             out.append({**_crit("not_reached", True, "-", why_not,
@@ -314,19 +346,19 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             elif kind in ("corrupt", "delay"):
                 # A delayed TPDO comes late within its cycle (the next frame on the bus
                 # frees it) or is lost; either way the law must not be thrown.
-                here += [_holds(f, spec, w, cycles), _torque(f, spec, w, cycles)]
+                here += [_holds(f, spec, w, cycles, until=until), _torque(f, spec, w, cycles)]
                 if kind == "corrupt" and params["cob"] == cob.rpdo_id(1, f.node_id):
                     here += _disabled(f, spec, w)
             elif params["cob"] in tpdos:
                 every = f.tpdo2_every if params["cob"] == cob.tpdo_id(2, f.node_id) else 1
                 here += _lost(f, spec, w, hits, every, _others_lose(specs, spec))
-                here.append(_holds(f, spec, w, cycles))
+                here.append(_holds(f, spec, w, cycles, until=until))
             elif params["cob"] == cob.rpdo_id(1, f.node_id):
                 missed = int(f.drive_stats.get("rpdo_missed", 0))
                 ok = (missed >= 1) == (hits >= 1) and missed <= hits
                 here.append(_crit("drive_reports_missing_rpdo", ok, {"frames_hit": hits},
                                   missed, "the drive counts each SYNC without a new RPDO"))
-                here.append(_holds(f, spec, w, cycles))
+                here.append(_holds(f, spec, w, cycles, until=until))
             else:
                 here += [_no_loss(f, spec, w, cycles)]
         elif kind == "burst":
@@ -399,7 +431,7 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             extra = 0.0
             if kind == "encoder-jump" and params.get("enc", "arm") == "arm":
                 extra = abs(params["counts"]) * 360.0 / 2**20
-            here.append(_holds(f, spec, w, cycles, extra))
+            here.append(_holds(f, spec, w, cycles, extra, until))
             here.append(_torque(f, spec, w, cycles))
         for c in here:
             c["fault"] = spec.text
