@@ -114,6 +114,7 @@ class Scenario:
     faults: tuple[str, ...] = ()
     master_heartbeat_ms: int = 0
     heartbeat_consumer_ms: int = 0
+    on_reboot: str = "stop"
 
     def profile(self) -> Reference:
         """The reference the controller follows and the run is scored against."""
@@ -308,7 +309,8 @@ def _controller_args(s: Scenario, bus: BusConfig, record: Path,
             *(["--reference", s.reference] if s.reference else []), "--clock", s.clock,
             "--ts-us", str(s.ts_us),
             "--record", str(record), "--rt-spin-us", str(s.rt_spin_us),
-            *s.rt_args(s.rt_master_cpu), *_fault_args(s), *_heartbeat_args(s), *telemetry]
+            *s.rt_args(s.rt_master_cpu), *_fault_args(s), *_heartbeat_args(s),
+            *(["--on-reboot", s.on_reboot] if s.on_reboot != "stop" else []), *telemetry]
 
 
 def _heartbeat_args(s: Scenario) -> list[str]:

@@ -341,6 +341,33 @@ def test_the_master_stops_when_the_drive_reboots(tmp_path: Path) -> None:
     assert master.rebooted_cycle == 40
 
 
+def test_after_a_reboot_the_master_reinitialises_and_enables_the_drive_again(
+        tmp_path: Path) -> None:
+    from bench.controller.master import MasterConfig
+    from protocols import cia402
+    from protocols.cia402 import State
+
+    # The master beats, so its configuration (the drive's heartbeat consumer 0x1016:01)
+    # is lost in the reboot and must be written again.
+    cfg = MasterConfig(boot_timeout_s=20.0, on_reboot="reinit", heartbeat_ms=1)
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False)
+    faults = DriveFaults(parse_all(["power-cycle:at=0.01"]), 250e-6)
+    master, error = _master_run(tmp_path, FaultConfig(), 0.04, node=node,
+                                drive_faults=faults, master_config=cfg)
+    assert error is None, error
+    (reboot,) = master.reboots
+    assert reboot["boot_up"] == 40 and reboot["enabled"] is not None
+    # SWITCH ON DISABLED -> READY -> SWITCHED ON -> ENABLED, one TPDO2 (4 SYNCs) each.
+    assert 40 < reboot["enabled"] <= 40 + 5 * 4
+    assert master.lost_cycles == 0
+    assert node.od.get(0x1016, 1) == (0x7F << 16) | 3  # configured again after the reboot
+    writes = [d for _, way, c, d in master.record.frames
+              if way == "tx" and c == 0x601 and d[:4] == bytes([0x23, 0x16, 0x10, 0x01])]
+    assert len(writes) == 2
+    # The move went on: the statusword of the last cycles is OPERATION ENABLED again.
+    assert cia402.state_from_statusword(master.record.statusword[-1]) == State.OPERATION_ENABLED
+
+
 @pytest.mark.parametrize("dropped", [1, 2])
 def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path,
                                                                    dropped: int) -> None:
@@ -620,6 +647,34 @@ def test_a_corrupted_controlword_is_not_blamed_for_the_end_or_later_faults() -> 
     facts.drive["state"][300:] = 1
     assert "corrupt/master_reports_disabled" not in _judged(
         ["corrupt:cob=0x201,at=0.0317", "power-cycle:at=0.075"], facts)
+
+
+def test_a_reboot_under_policy_reinit_wants_the_drive_enabled_again_in_time() -> None:
+    # Boot-up at SYNC 240; the drive, started again, walks SWITCH ON DISABLED ->
+    # READY -> SWITCHED ON on the master's controlwords and is enabled at SYNC 254,
+    # which the master sees in TPDO2 at 256.
+    def facts(enabled: int | None, drive_on_at: int = 254, torque_from: int = 256):
+        f = _facts()
+        f.meta.update(on_reboot="reinit", rebooted_cycle=240,
+                      reboots=[{"boot_up": 240, "enabled": enabled}])
+        f.drive["state"][239:drive_on_at - 1] = 1
+        f.drive["tau_applied_nm"][239:torque_from - 1] = 0.0
+        return f
+
+    r = _judged(["power-cycle:at=0.06"], facts(256))
+    assert all(x["passed"] for x in r.values()), r
+    assert set(r) >= {"power-cycle/master_recovers", "power-cycle/move_completes"}
+    # Enabled too late (the limit is 5 TPDO2 periods + 1 cycle), or never.
+    assert not _judged(["power-cycle:at=0.06"], facts(262))["power-cycle/master_recovers"][
+        "passed"]
+    never = _judged(["power-cycle:at=0.06"], facts(None, drive_on_at=481, torque_from=481))
+    assert not never["power-cycle/master_recovers"]["passed"]
+    # A drive that enabled itself before the master could have asked, or torque
+    # before the new enable, fails.
+    assert not _judged(["power-cycle:at=0.06"], facts(256, drive_on_at=243))[
+        "power-cycle/drive_disabled_after_reboot"]["passed"]
+    assert not _judged(["power-cycle:at=0.06"], facts(256, torque_from=250))[
+        "power-cycle/no_torque_after_reboot"]["passed"]
 
 
 def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs() -> None:

@@ -92,6 +92,11 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     p.add_argument("--heartbeat-consumer-ms", type=integer(ge=0, le=0xFFFF), default=0,
                    help="the drive's heartbeat consumer time for the master (ms; 0 = three "
                    "heartbeat periods, default)")
+    p.add_argument("--on-reboot", choices=("stop", "reinit"), default="stop",
+                   help="the built-in master, when the drive boots again during the move "
+                   "(mapping and parameters back to defaults): stop the run safely "
+                   "(default), or re-initialise it (configure, NMT START, CiA 402 enable) "
+                   "and go on")
     p.add_argument("--out", type=Path,
                    help="output directory (default: runs/<time>-<law>-<load>kg)")
     p.add_argument("--json", action="store_true", help="print metrics.json instead of a summary")
@@ -381,7 +386,7 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
             rt_spin_us=args.rt_spin_us, rt_priority=args.rt_priority,
             rt_master_cpu=args.rt_master_cpu, rt_drive_cpu=args.rt_drive_cpu,
             faults=tuple(args.fault), master_heartbeat_ms=args.master_heartbeat_ms,
-            heartbeat_consumer_ms=args.heartbeat_consumer_ms,
+            heartbeat_consumer_ms=args.heartbeat_consumer_ms, on_reboot=args.on_reboot,
         )
     except ValueError as err:
         raise ConfigError(str(err)) from err

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--consumer-ms", type=integer(ge=0, le=0xFFFF), default=0,
                    help="the drive's consumer time for that heartbeat (ms; 0 = three "
                    "periods, default)")
+    p.add_argument("--on-reboot", choices=("stop", "reinit"), default="stop",
+                   help="when the drive boots again during the move: stop the run safely "
+                   "(default), or configure, start and enable it again and go on")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     add_publish_arguments(p)
@@ -246,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
                            boot_timeout_s=args.boot_timeout, fd=bus_config.fd,
                            eds_path=str(args.eds) if args.eds else None,
                            spin_s=args.rt_spin_us * 1e-6, scheduling=rtsched.from_args(args),
-                           heartbeat_ms=args.heartbeat_ms, consumer_ms=args.consumer_ms)
+                           heartbeat_ms=args.heartbeat_ms, consumer_ms=args.consumer_ms,
+                           on_reboot=args.on_reboot)
         if not args.fault:
             # Without faults the lockstep bus loses nothing: no probe frames, whatever
             # the host's speed (the run's frames stay the same run to run); a drive
@@ -348,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
                     "lost_cycles": master.lost_cycles,
                     "first_lost_cycle": master.first_lost_cycle,
                     "rebooted_cycle": master.rebooted_cycle, "stop": stop,
+                    "on_reboot": master.cfg.on_reboot, "reboots": master.reboots,
                     "reference": describe(ref),
                     "exit_code": code, "loop_timing": {
                         **timer.summary(), "spin_us": args.rt_spin_us,

@@ -114,6 +114,11 @@ class MasterConfig:
         START. A master that stops beating for longer makes the drive raise EMCY
         0x8130 and react as its 0x6007 says.
     master_node_id : the node id the master's heartbeat carries (0x700 + id)
+    on_reboot : what the master does when the drive boots again during the move
+        (its mapping and parameters back to their defaults): ``stop`` the run
+        safely (:class:`DriveRebootedError`), or ``reinit``: configure the node
+        again as at boot, NMT START, the CiA 402 enable sequence with zero torque,
+        then the law goes on (:func:`reinit_node`)
     """
 
     node_id: int = 1
@@ -136,6 +141,7 @@ class MasterConfig:
     heartbeat_ms: int = 0
     consumer_ms: int = 0
     master_node_id: int = 0x7F
+    on_reboot: str = "stop"
 
 
 @dataclass
@@ -303,6 +309,14 @@ class Master:
         #: SYNC at which the drive's boot-up came during the run, or None.
         self.rebooted_cycle: int | None = None
         self._booted = False
+        #: A boot-up came that the master has not acted on yet.
+        self._reboot_pending = False
+        #: Policy reinit: the drive is being enabled again after a reboot.
+        self._reenabling = False
+        self._reenable_left = 0
+        #: Every reboot during the run: SYNC of its boot-up, SYNC at which the drive
+        #: was OPERATION ENABLED again (None: not, or not re-initialised).
+        self.reboots: list[dict[str, int | None]] = []
         self._sdo_tx = cob.sdo_tx_id(nid)
         self._probes_sent = self._probes_answered = 0
         #: The object the latest probe reads, and whether its answer came.
@@ -401,9 +415,15 @@ class Master:
                 NmtState.BOOT_UP
             ):
                 break
+        self.configure_node(deadline)
+        self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
+
+    def configure_node(self, deadline: float) -> None:
+        """What the master sets in the drive before NMT START (again after a reboot):
+        the heartbeat consumer when it beats. The process data are the EDS's default
+        mapping, which the drive has after every boot."""
         if self.cfg.heartbeat_ms:
             self.configure_consumer(deadline)
-        self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
 
     def configure_consumer(self, deadline: float) -> None:
         """Make the drive consume the master's heartbeat: SDO download of 0x1016:01.
@@ -475,7 +495,7 @@ class Master:
         probe_at = (start + (0.0 if waiting else self.cfg.probe_after_s * timing_slack())
                     if self.cfg.probe_after_s is not None else math.inf)
         probing = False
-        while self._have & want != want and self.rebooted_cycle is None:
+        while self._have & want != want and not self._reboot_pending:
             now = time.monotonic()
             if not probing and now >= probe_at:
                 probing = probe(self)
@@ -494,7 +514,7 @@ class Master:
             lost_cycle(self, due)
             return False
         self.lost_streak = 0
-        return self.rebooted_cycle is None
+        return not self._reboot_pending
 
     def _drop_stale(self) -> None:
         """Empty the receive queue before a SYNC: its TPDOs missed their cycle."""
@@ -611,7 +631,13 @@ class Master:
             # The samples of this SYNC pair with the reference at the same instant.
             r = ref(t)
             held = not self._fresh
-            if not held:
+            if self._reenabling:
+                # After a reboot (policy reinit): enable with zero torque, law not stepped.
+                controlword, torque, held = reenable_step(self, controlword), 0, True
+                if not self._reenabling:  # enabled again: differences restart here
+                    prev_motor, sample_cycle = self._motor, self._cycle
+                    acc.reset(self._arm)
+            elif not held:
                 # Backward difference over the cycles since the last sample
                 # (more than one after late cycles in real time).
                 dm = wrap_int32(self._motor - prev_motor)
@@ -839,9 +865,13 @@ def _enable_step(state: State, previous: int) -> int:
 #   the bus corrupted, a quick stop of its own): the master stops safely with
 #   the state named (:class:`DriveDisabledError`).
 # - the drive's boot-up during the run (it rebooted: its mapping and
-#   parameters are back to their defaults): policy "stop" - the master stops
-#   safely (:class:`DriveRebootedError`) rather than drive a re-initialised
-#   node with a law whose state belongs to the old one.
+#   parameters are back to their defaults): policy ``on_reboot``. "stop" (the
+#   default): the master stops safely (:class:`DriveRebootedError`). "reinit":
+#   it configures the node again as at boot, starts it, enables it with zero
+#   torque (CiA 402) and goes on with the law, which was not stepped meanwhile
+#   (:func:`reinit_node`, :func:`reenable_step`); a drive that does not enable
+#   within ``enable_timeout_cycles`` TPDO2 periods stops the run
+#   (:class:`DriveError`). A reboot during the first enable sequence stops it.
 # - bus-off: the bus raises on send; the process reports it and exits 4.
 #
 # Stopping safely: controlword SHUTDOWN with zero torque, then NMT STOP, as far
@@ -969,14 +999,73 @@ def on_boot_up(master: Master) -> None:
     """The drive sent its boot-up after the master started it: it rebooted."""
     if master.rebooted_cycle is None:
         master.rebooted_cycle = master._cycle
+    if not master._reboot_pending:
+        master._reboot_pending = True
+        master.reboots.append({"boot_up": master._cycle, "enabled": None})
         log.warning("node %d sent its boot-up at SYNC %d: it rebooted", master.cfg.node_id,
                     master._cycle)
+
+
+def reinit_node(master: Master) -> None:
+    """Policy reinit, after a reboot: configure the node as at boot, NMT START, and
+    enable it from the next cycle on (:func:`reenable_step`).
+
+    The drive counts SYNCs afresh from its start, so TPDO2 (every n SYNCs) comes
+    n SYNCs after it: the master's phase (``sync_skew``) follows.
+
+    Raises
+    ------
+    DriveError
+        If the drive refuses the configuration or does not answer it.
+    """
+    cfg = master.cfg
+    master._reboot_pending = False
+    master.configure_node(time.monotonic() + cfg.boot_timeout_s)
+    master._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, cfg.node_id),
+                  master._cycle))
+    master.sync_skew = master._cycle % master.process_data.tpdo2_every
+    master._skew_unsure = master._skew_waiting = False
+    master._reenabling = True
+    master._reenable_left = cfg.enable_timeout_cycles * master.process_data.tpdo2_every
+    master.statusword = 0  # what the drive said before the reboot no longer holds
+    log.warning("node %d: configured and started again after its reboot; enabling it",
+                cfg.node_id)
+
+
+def reenable_step(master: Master, controlword: int) -> int:
+    """The controlword of one cycle of the enable sequence after a reboot; ends
+    :attr:`Master._reenabling` once the drive reports OPERATION ENABLED.
+
+    Raises
+    ------
+    DriveError
+        If the drive is not enabled within ``enable_timeout_cycles`` TPDO2 periods.
+    """
+    master._reenable_left -= 1
+    if master._have & 2:
+        state = cia402.state_from_statusword(master.statusword)
+        if state == State.OPERATION_ENABLED:
+            master._reenabling = False
+            master.reboots[-1]["enabled"] = master._cycle
+            log.warning("node %d OPERATION ENABLED again at SYNC %d after its reboot",
+                        master.cfg.node_id, master._cycle)
+            return cia402.CONTROLWORD_ENABLE_OPERATION
+        controlword = _enable_step(state, controlword)
+    if master._reenable_left <= 0:
+        raise DriveError(
+            f"node {master.cfg.node_id} not enabled again after its reboot (boot-up at SYNC "
+            f"{master.reboots[-1]['boot_up']}; statusword 0x{master.statusword:04X} at SYNC "
+            f"{master._cycle}): stopped the run")
+    return controlword
 
 
 def check_cycle(master: Master) -> None:
     """After a cycle: stop on a reboot or a FAULT, with a message that says why."""
     nid = master.cfg.node_id
-    if master.rebooted_cycle is not None:
+    if master._reboot_pending:
+        if master.cfg.on_reboot == "reinit" and master.record.enable_cycle >= 0:
+            reinit_node(master)
+            return
         raise DriveRebootedError(
             f"node {nid} rebooted (boot-up at SYNC {master.rebooted_cycle}; its mapping and "
             f"parameters are back to their defaults): stopped the run (policy: stop)")
@@ -986,7 +1075,7 @@ def check_cycle(master: Master) -> None:
         raise DriveFaultError(
             f"node {nid} in FAULT at cycle {master._cycle} (statusword "
             f"0x{master.statusword:04X}, {why}): stopped the run")
-    if master.record.enable_cycle >= 0 and (
+    if master.record.enable_cycle >= 0 and not master._reenabling and (
             state := cia402.state_from_statusword(master.statusword)) != State.OPERATION_ENABLED:
         raise DriveDisabledError(
             f"node {nid} left OPERATION ENABLED at cycle {master._cycle} (statusword "

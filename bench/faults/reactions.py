@@ -308,6 +308,62 @@ def _disabled(f: RunFacts, spec: FaultSpec, w: Window) -> list[dict[str, Any]]:
                   "it in the statusword and stops the run safely")]
 
 
+def _rebooted(f: RunFacts, spec: FaultSpec, w: Window, cycles: int,
+              end: dict[str, Any]) -> list[dict[str, Any]]:
+    """A power cycle: the master sees the boot-up and, by its policy (``on_reboot``
+    in its meta), stops or re-initialises the drive and goes on."""
+    within = int(spec.reaction.get("within", 1))
+    seen = f.meta.get("rebooted_cycle")
+    reinit = f.meta.get("on_reboot", "stop") == "reinit"
+    boot = next((r for r in f.meta.get("reboots") or []
+                 if w.start <= int(r["boot_up"]) <= w.start + within), None)
+    if boot is not None:
+        seen = int(boot["boot_up"])
+    in_time = seen is not None and w.start <= seen <= w.start + within
+    out = []
+    if not reinit:
+        ok = in_time and f.stop.get("reason") == "DriveRebootedError"
+        out.append(_crit("master_detects_reboot", ok,
+                         f"boot-up seen at SYNC {w.start}..{w.start + within}, stop",
+                         {"rebooted_cycle": seen, "stop": f.stop.get("message")},
+                         "the master sees the boot-up and stops (policy: stop)"))
+        last = cycles
+    else:
+        out.append(_crit("master_detects_reboot", in_time,
+                         f"boot-up seen at SYNC {w.start}..{w.start + within}",
+                         {"rebooted_cycle": seen}, "the master sees the boot-up "
+                         "(policy: reinit)"))
+        # Start, then SWITCH ON DISABLED -> READY TO SWITCH ON -> SWITCHED ON ->
+        # OPERATION ENABLED: a statusword (TPDO2) each, its phase up to a period.
+        limit = w.start + within + 5 * f.tpdo2_every
+        enabled = None if boot is None else boot.get("enabled")
+        states = np.asarray(f.drive["state"])
+        drive_on = (enabled is not None and enabled - 1 < len(states)
+                    and int(states[enabled - 1]) == int(State.OPERATION_ENABLED))
+        ok = enabled is not None and int(enabled) <= limit and drive_on
+        out.append(_crit("master_recovers", ok, f"OPERATION ENABLED again by SYNC {limit}",
+                         {"enabled_cycle": enabled, "drive_enabled": drive_on,
+                          "stop": f.stop.get("message")},
+                         "after the reboot the master configures the drive again, starts "
+                         "it and enables it (CiA 402) with zero torque"))
+        last = int(enabled) - 1 if enabled is not None else cycles
+    # Re-initialised, the drive may be enabled once the master had a statusword after
+    # its NMT START to answer (a TPDO2 period): not before.
+    quiet = min(last, w.start + within + f.tpdo2_every) if reinit else last
+    states = f.drive["state"][max(0, w.start - 1):max(0, quiet)]
+    enabled_n = int(np.count_nonzero(states == int(State.OPERATION_ENABLED)))
+    out.append(_crit("drive_disabled_after_reboot", enabled_n == 0, 0, enabled_n,
+                     f"SYNCs in OPERATION ENABLED from SYNC {w.start} to {quiet} (defaults: "
+                     "the drive waits for a new enable)"))
+    after = _max_torque(f, w.start + 3, last)
+    out.append(_crit("no_torque_after_reboot", after == 0.0, 0.0, after,
+                     "applied torque once the dead time has passed (Nm)"
+                     + (", up to the new enable" if reinit else "")))
+    if reinit:
+        out.append(_completes(f, spec, end))
+    return out
+
+
 def _not_reached(f: RunFacts, w: Window, cycles: int) -> str | None:
     """Why a fault never acted (the run had stopped before its window), or None."""
     stop_cycle = f.stop.get("cycle")
@@ -398,22 +454,7 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             else:
                 here.append(_completes(f, spec, end))
         elif kind == "power-cycle":
-            within = int(spec.reaction.get("within", 1))
-            seen = f.meta.get("rebooted_cycle")
-            ok = (seen is not None and w.start <= seen <= w.start + within
-                  and f.stop.get("reason") == "DriveRebootedError")
-            here.append(_crit("master_detects_reboot", ok,
-                              f"boot-up seen at SYNC {w.start}..{w.start + within}, stop",
-                              {"rebooted_cycle": seen, "stop": f.stop.get("message")},
-                              "the master sees the boot-up and stops (policy: stop)"))
-            states = f.drive["state"][w.start - 1:] if w.start >= 1 else f.drive["state"]
-            enabled = int(np.count_nonzero(states == int(State.OPERATION_ENABLED)))
-            here.append(_crit("drive_disabled_after_reboot", enabled == 0, 0, enabled,
-                              "SYNCs in OPERATION ENABLED after the reboot (defaults: "
-                              "the drive waits for a new enable)"))
-            after = _max_torque(f, w.start + 3, cycles)
-            here.append(_crit("no_torque_after_reboot", after == 0.0, 0.0, after,
-                              "applied torque once the dead time has passed (Nm)"))
+            here += _rebooted(f, spec, w, cycles, end)
         elif kind == "boot-delay":
             here.append(_completes(f, spec, end))
         elif kind == "master-die":
@@ -436,12 +477,14 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
         for c in here:
             c["fault"] = spec.text
         out += here
-    return _stops_of_others(out)
+    return _stops_of_others(out, bool(f.stop))
 
 
-def _stops_of_others(out: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _stops_of_others(out: list[dict[str, Any]], stopped: bool) -> list[dict[str, Any]]:
     """A move that did not complete because another fault's expected stop ended the run
     (the master stopped as that fault's reaction demands) is not this fault's failure."""
+    if not stopped:
+        return out
     stoppers = [r for r in out if r["passed"] and r["name"] in STOP_REACTIONS]
     for i, r in enumerate(out):
         if r["name"] != "move_completes" or r["passed"]:
