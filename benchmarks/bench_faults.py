@@ -76,14 +76,26 @@ def random_schedule(rng: random.Random, duration_s: float) -> list[str]:
     return [s for s in specs if not s.startswith("master-die")] + deaths[:1]
 
 
-def scenario_faults(path: Path) -> tuple[list[str], float]:
-    """The ``[[fault]]`` tables of a scenario file as specs, and its duration."""
+def scenario_faults(path: Path) -> tuple[list[str], float, list[str]]:
+    """The ``[[fault]]`` tables of a scenario file as specs, its duration, and the
+    ``hilbench run`` flags of its other keys (``[run] on_reboot``, ...)."""
+    from bench.scenario import load
+
     data = tomllib.loads(path.read_text())
     specs = []
     for table in data.get("fault", []):
         rest = ",".join(f"{k}={v}" for k, v in table.items() if k != "kind")
         specs.append(table["kind"] + (f":{rest}" if rest else ""))
-    return specs, float(data.get("clock", {}).get("duration", 0.25))
+    argv = load(path).cells[0].argv
+    flags: list[str] = []
+    i = 0
+    while i < len(argv):  # every flag but the faults and the duration, which come apart
+        if argv[i] in ("--fault", "--duration"):
+            i += 2
+            continue
+        flags.append(argv[i])
+        i += 1
+    return specs, float(data.get("clock", {}).get("duration", 0.25)), flags
 
 
 @dataclass
@@ -130,14 +142,15 @@ def _explained(code: int, metrics: dict[str, Any] | None, text: str) -> tuple[bo
 
 
 def one(out: Path, name: str, faults: list[str], duration_s: float, seed: int,
-        timeout_s: float, telemetry: bool) -> Outcome:
+        timeout_s: float, telemetry: bool, flags: tuple[str, ...] = ()) -> Outcome:
     """Run one schedule and check it."""
     from bench.recording import channels, read_columns
 
     res = Outcome(name, faults)
     d = out / name
     args = [sys.executable, "-m", "bench.cli", "run", "--out", str(d), "--duration",
-            f"{duration_s:g}", "--seed", str(seed), *(a for f in faults for a in ("--fault", f))]
+            f"{duration_s:g}", "--seed", str(seed), *(a for f in faults for a in ("--fault", f)),
+            *flags]
     if not telemetry:
         args.append("--no-telemetry")
     t0 = time.monotonic()
@@ -222,17 +235,17 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summarize(done, None), indent=1))
         return 0
     rng = random.Random(args.seed)
-    jobs: list[tuple[str, list[str], float]] = []
+    jobs: list[tuple[str, list[str], float, tuple[str, ...]]] = []
     if args.scenarios:
         for path in sorted(args.scenarios.glob("*.toml")):
-            faults, duration = scenario_faults(path)
-            jobs.append((path.stem, faults, duration))
+            faults, duration, flags = scenario_faults(path)
+            jobs.append((path.stem, faults, duration, tuple(flags)))
     else:
-        jobs = [(f"s{i:04d}", random_schedule(rng, args.duration), args.duration)
+        jobs = [(f"s{i:04d}", random_schedule(rng, args.duration), args.duration, ())
                 for i in range(args.count)]
     if args.only:
         wanted = {n.strip() for n in args.only.split(",") if n.strip()}
-        unknown = wanted - {name for name, _, _ in jobs}
+        unknown = wanted - {job[0] for job in jobs}
         if unknown:
             p.error(f"--only: no schedule named {', '.join(sorted(unknown))}")
         picked = [(i, job) for i, job in enumerate(jobs) if job[0] in wanted]
@@ -242,8 +255,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.monotonic()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = [pool.submit(one, args.out, name, faults, duration, i, args.timeout,
-                               not args.no_telemetry)
-                   for i, (name, faults, duration) in picked]
+                               not args.no_telemetry, flags)
+                   for i, (name, faults, duration, flags) in picked]
         outcomes = []
         with (args.out / "outcomes.jsonl").open("w") as log:
             for f in tqdm(as_completed(futures), total=len(futures), desc="fault runs",

@@ -632,8 +632,9 @@ class Master:
             r = ref(t)
             held = not self._fresh
             if self._reenabling:
-                # After a reboot (policy reinit): enable with zero torque, law not stepped.
-                controlword, torque, held = reenable_step(self, controlword), 0, True
+                # After a reboot (policy reinit): enable with zero torque, law not stepped
+                # (the controlword goes out every cycle, in real time too).
+                controlword, torque, held = reenable_step(self, controlword), 0, False
                 if not self._reenabling:  # enabled again: differences restart here
                     prev_motor, sample_cycle = self._motor, self._cycle
                     acc.reset(self._arm)
