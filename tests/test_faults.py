@@ -583,6 +583,59 @@ def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
     assert len(beats) >= 5 and set(np.diff(beats)) == {5}
 
 
+def test_a_realtime_master_stops_safely_when_the_tpdos_stay_away(tmp_path: Path) -> None:
+    import threading
+
+    from bench.controller.master import Clock, Master, MasterConfig, TpdoLossError
+    from drive_emulator.node import NodeClock, PlantTime
+    from drive_emulator.runner import serve
+
+    channel = f"rl{id(tmp_path) % 100000}"
+    kw = {"interface": "hilbench", "channel": channel, "runtime_dir": str(tmp_path)}
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False,
+                     clock=NodeClock.REALTIME, plant_time=PlantTime.WALL)
+    cfg = MasterConfig(boot_timeout_s=20.0, clock=Clock.REALTIME, ts_s=1e-3,
+                       loss_timeout_s=0.2)
+    with BrokerProcess(BrokerConfig(channel=channel, runtime_dir=str(tmp_path))):
+        # TPDO1 never reaches the master from SYNC 60 on.
+        set_faults(channel, FaultConfig((FaultRule(0x181, "drop", start_sync=60),)),
+                   str(tmp_path))
+        drive_bus, bus = can.Bus(**kw, node_name="drive"), can.Bus(**kw)
+        stop = threading.Event()
+        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop})
+        thread.start()
+        master = Master(bus, _Still(), lambda t: 0.0, cfg)
+        try:
+            with pytest.raises(TpdoLossError) as err:
+                master.run(5.0)
+        finally:
+            stop.set()
+            thread.join(timeout=10.0)
+            bus.shutdown()
+            drive_bus.shutdown()
+    assert "no TPDO1 for" in str(err.value) and "limits 20 cycles and 0.2 s" in str(err.value)
+    # Stopped 0.2 s of wall time (at least 20 cycles) after the loss began, long before
+    # the run's 5000 cycles; the safe stop (SHUTDOWN, NMT STOP) went out.
+    assert 60 + 20 <= master._cycle < 3000
+    assert master.lost_streak >= 20
+    tx = [(c, d) for _, way, c, d in master.record.frames if way == "tx"]
+    assert tx[-1] == (0x000, bytes([0x02, 0x01]))
+
+
+def test_a_realtime_tpdo_loss_shorter_than_the_masters_time_limit_wants_no_stop() -> None:
+    from bench.controller.master import MasterConfig
+    from bench.faults.reactions import REALTIME_LOSS_S
+
+    assert REALTIME_LOSS_S == MasterConfig().loss_timeout_s
+    # 40 cycles without TPDO1: past the 20-cycle limit, so lockstep wants the stop;
+    # in real time 40 cycles are 10 ms, short of the 1 s the master also waits.
+    lost = tuple(range(200, 240))
+    assert "drop/master_stops_safely" in _judged(["drop:cob=0x181,at=0.05,for=0.01"],
+                                                 _facts(lost=lost))
+    assert "drop/master_stops_safely" not in _judged(["drop:cob=0x181,at=0.05,for=0.01"],
+                                                     _facts(lost=lost, clock="realtime"))
+
+
 def test_a_realtime_stall_past_the_consumer_time_expects_the_heartbeat_fault() -> None:
     stop = {"reason": "DriveFaultError", "cycle": 485, "message": "node 1 in FAULT at cycle "
             "484 (statusword 0x02A8, EMCY 0x8130 at SYNC 400): stopped the run"}

@@ -304,6 +304,9 @@ class Master:
         #: Lockstep cycles whose TPDOs did not come (lost), in all and in a row.
         self.lost_cycles = 0
         self.lost_streak = 0
+        #: Real time: wall time (perf_counter s) of the SYNC of the first cycle of the
+        #: current streak without TPDO1.
+        self._silent_since = 0.0
         #: SYNC of the first lost cycle, or None.
         self.first_lost_cycle: int | None = None
         #: SYNC at which the drive's boot-up came during the run, or None.
@@ -873,6 +876,9 @@ def _enable_step(state: State, previous: int) -> int:
 #   (:func:`reinit_node`, :func:`reenable_step`); a drive that does not enable
 #   within ``enable_timeout_cycles`` TPDO2 periods stops the run
 #   (:class:`DriveError`). A reboot during the first enable sequence stops it.
+# - real time: a cycle without TPDO1 holds the command; ``max_lost_cycles`` of
+#   them in a row spanning ``loss_timeout_s`` of wall time stop the run safely
+#   (:func:`realtime_loss`).
 # - bus-off: the bus raises on send; the process reports it and exits 4.
 #
 # Stopping safely: controlword SHUTDOWN with zero torque, then NMT STOP, as far
@@ -1063,6 +1069,8 @@ def reenable_step(master: Master, controlword: int) -> int:
 def check_cycle(master: Master) -> None:
     """After a cycle: stop on a reboot or a FAULT, with a message that says why."""
     nid = master.cfg.node_id
+    if master.cfg.clock == Clock.REALTIME and master.record.enable_cycle >= 0:
+        realtime_loss(master)
     if master._reboot_pending:
         if master.cfg.on_reboot == "reinit" and master.record.enable_cycle >= 0:
             reinit_node(master)
@@ -1082,6 +1090,34 @@ def check_cycle(master: Master) -> None:
             f"node {nid} left OPERATION ENABLED at cycle {master._cycle} (statusword "
             f"0x{master.statusword:04X}: {state.name.replace('_', ' ')}) without a command "
             "of the master: stopped the run")
+
+
+def realtime_loss(master: Master) -> None:
+    """Real time, after a cycle: count the cycles in a row without TPDO1 (the command
+    was held); stop safely once there are ``max_lost_cycles`` of them and they span
+    ``loss_timeout_s`` of wall time. The span starts at the first such cycle's SYNC,
+    so a master that stalled itself (no SYNCs, so no TPDOs) is no silent drive.
+
+    Raises
+    ------
+    TpdoLossError
+        Past both limits.
+    """
+    if master._fresh:
+        master.lost_streak = 0
+        return
+    now = time.perf_counter()
+    if master.lost_streak == 0:
+        master._silent_since = now
+    master.lost_streak += 1
+    cfg = master.cfg
+    silent = now - master._silent_since
+    if master.lost_streak >= cfg.max_lost_cycles and silent >= cfg.loss_timeout_s:
+        raise TpdoLossError(
+            f"node {cfg.node_id}: no TPDO1 for {master.lost_streak} cycles in a row and "
+            f"{silent:.2f} s (SYNC {master._cycle - master.lost_streak + 1}-{master._cycle}; "
+            f"limits {cfg.max_lost_cycles} cycles and {cfg.loss_timeout_s:g} s): stopped "
+            "the run safely")
 
 
 def stop_safely(master: Master) -> None:

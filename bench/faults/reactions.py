@@ -36,6 +36,9 @@ from protocols.cia402 import State
 #: What the drive applies at most without derating (Nm, 0x6072 default).
 PEAK_NM = 3.8
 DEFAULT_HOLD_DEG = 0.5
+#: Real time: the wall time of cycles without TPDO1 after which the built-in master
+#: stops (its ``loss_timeout_s``).
+REALTIME_LOSS_S = 1.0
 #: Reactions that are a stop of the run by the master.
 STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
                             "master_reports_bus_off", "drive_faults_on_lost_heartbeat",
@@ -246,6 +249,9 @@ def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int, every: int = 1,
                          f"cycles lost after the fault's end + {within} (SYNC {last}): the "
                          "master is back in step with the drive"))
     limit = f.max_lost_cycles
+    if f.meta.get("clock") == "realtime":
+        # Real time: the streak must also span the master's loss_timeout_s of wall time.
+        limit = max(limit, math.ceil(REALTIME_LOSS_S / f.ts_s - 1e-9))
     stop_cycle = f.stop.get("cycle")
     by_loss = f.stop.get("reason") == "TpdoLossError"
     ours = by_loss and stop_cycle is not None and w.start <= int(stop_cycle) <= last
