@@ -115,9 +115,16 @@ class Outcome:
 
 
 def _alive(marker: str) -> list[str]:
+    """Processes whose command line names the path ``marker`` or a path inside it
+    (not a sibling that merely starts with the same characters, such as
+    ``power-cycle-reinit`` for ``power-cycle``)."""
     proc = subprocess.run(["pgrep", "-af", marker], capture_output=True, text=True)
+
+    def names(line: str) -> bool:
+        words = (w for token in line.split()[1:] for w in token.split("="))
+        return any(w == marker or w.startswith(marker + "/") for w in words)
     return [line for line in proc.stdout.splitlines()
-            if "pgrep" not in line and str(os.getpid()) != line.split()[0]]
+            if "pgrep" not in line and str(os.getpid()) != line.split()[0] and names(line)]
 
 
 def _explained(code: int, metrics: dict[str, Any] | None, text: str) -> tuple[bool, str]:

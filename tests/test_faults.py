@@ -626,7 +626,7 @@ def test_a_realtime_tpdo_loss_shorter_than_the_masters_time_limit_wants_no_stop(
     from bench.controller.master import MasterConfig
     from bench.faults.reactions import REALTIME_LOSS_S
 
-    assert REALTIME_LOSS_S == MasterConfig().loss_timeout_s
+    assert MasterConfig().loss_timeout_s == REALTIME_LOSS_S
     # 40 cycles without TPDO1: past the 20-cycle limit, so lockstep wants the stop;
     # in real time 40 cycles are 10 ms, short of the 1 s the master also waits.
     lost = tuple(range(200, 240))
