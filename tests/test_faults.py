@@ -276,7 +276,8 @@ class _Still:
 
 
 def _master_run(tmp_path: Path, faults: FaultConfig, duration_s: float,
-                node: DriveNode | None = None, drive_faults: DriveFaults | None = None):
+                node: DriveNode | None = None, drive_faults: DriveFaults | None = None,
+                master_config=None):
     import threading
 
     from bench.controller.master import Master, MasterConfig
@@ -288,12 +289,13 @@ def _master_run(tmp_path: Path, faults: FaultConfig, duration_s: float,
     node = node or DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False)
     with BrokerProcess(config):
         set_faults(channel, faults, str(tmp_path))
-        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        drive_bus, bus = can.Bus(**kw, node_name="drive"), can.Bus(**kw)
         stop = threading.Event()
         thread = threading.Thread(target=serve, args=(drive_bus, node),
                                   kwargs={"stop": stop, "faults": drive_faults})
         thread.start()
-        master = Master(bus, _Still(), lambda t: 0.0, MasterConfig(boot_timeout_s=20.0))
+        master = Master(bus, _Still(), lambda t: 0.0,
+                        master_config or MasterConfig(boot_timeout_s=20.0))
         error = None
         try:
             master.run(duration_s)
@@ -339,6 +341,33 @@ def test_the_master_stops_when_the_drive_reboots(tmp_path: Path) -> None:
     assert master.rebooted_cycle == 40
 
 
+def test_after_a_reboot_the_master_reinitialises_and_enables_the_drive_again(
+        tmp_path: Path) -> None:
+    from bench.controller.master import MasterConfig
+    from protocols import cia402
+    from protocols.cia402 import State
+
+    # The master beats, so its configuration (the drive's heartbeat consumer 0x1016:01)
+    # is lost in the reboot and must be written again.
+    cfg = MasterConfig(boot_timeout_s=20.0, on_reboot="reinit", heartbeat_ms=1)
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False)
+    faults = DriveFaults(parse_all(["power-cycle:at=0.01"]), 250e-6)
+    master, error = _master_run(tmp_path, FaultConfig(), 0.04, node=node,
+                                drive_faults=faults, master_config=cfg)
+    assert error is None, error
+    (reboot,) = master.reboots
+    assert reboot["boot_up"] == 40 and reboot["enabled"] is not None
+    # SWITCH ON DISABLED -> READY -> SWITCHED ON -> ENABLED, one TPDO2 (4 SYNCs) each.
+    assert 40 < reboot["enabled"] <= 40 + 5 * 4
+    assert master.lost_cycles == 0
+    assert node.od.get(0x1016, 1) == (0x7F << 16) | 3  # configured again after the reboot
+    writes = [d for _, way, c, d in master.record.frames
+              if way == "tx" and c == 0x601 and d[:4] == bytes([0x23, 0x16, 0x10, 0x01])]
+    assert len(writes) == 2
+    # The move went on: the statusword of the last cycles is OPERATION ENABLED again.
+    assert cia402.state_from_statusword(master.record.statusword[-1]) == State.OPERATION_ENABLED
+
+
 @pytest.mark.parametrize("dropped", [1, 2])
 def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path,
                                                                    dropped: int) -> None:
@@ -353,6 +382,18 @@ def test_after_a_dropped_sync_the_master_relearns_the_tpdo2_phase(tmp_path: Path
     tpdo2 = sorted({c for c, way, cid, _ in master.record.frames
                     if way == "rx" and cid == 0x281 and c > 41})
     assert tpdo2[0] == 44 + dropped and set(np.diff(tpdo2)) == {4}
+
+
+def test_after_a_drive_bus_off_the_master_relearns_the_phase_though_its_probe_was_lost(
+        tmp_path: Path) -> None:
+    # Bus-off for SYNC 41: the drive misses that SYNC and the master's probe of it, so
+    # the probe is never answered; the next probe's answer alone tells the phase shift.
+    event = FaultEvent("bus_off", node="drive", start_sync=41, length_syncs=1)
+    master, error = _master_run(tmp_path, FaultConfig(events=(event,)), 0.04)
+    assert error is None
+    assert (master.lost_cycles, master.first_lost_cycle) == (1, 41)
+    assert (master.sync_skew, master.rephased) == (1, 1)
+    assert master._probes_sent > master._probes_answered >= 1
 
 
 # -- reactions judged on made-up records (what each measures, alone and mixed) --
@@ -399,6 +440,17 @@ def test_arm_holds_measures_from_the_shaped_reference_the_law_steers_along() -> 
     # An arm 0.8 deg off the shaped path in the window does not hold.
     r = _judged(["derate:nm=2,at=0.08,for=0.01"], _facts(arm_off_deg=0.8, off_at=(330, 340)))
     assert not r["derate/arm_holds"]["passed"]
+
+
+def test_a_fault_open_to_the_end_is_not_blamed_for_the_arm_a_later_fault_moved() -> None:
+    # A dead time changed from SYNC 186 to the end; TPDO1 half lost at 368-407 and the
+    # held commands leave the arm 0.68 deg off at 412-440, after the drop's window.
+    facts = _facts(arm_off_deg=0.68, off_at=(412, 440))
+    specs = ["drop:cob=0x181,at=0.0919,for=0.01,p=0.5,seed=678", "dead-time:us=500,at=0.0465"]
+    r = _judged(specs, facts)["dead-time/arm_holds"]
+    assert r["passed"] and "cut at SYNC 367" in r["reason"]
+    # Alone, the dead time answers for the whole run.
+    assert not _judged(specs[1:], facts)["dead-time/arm_holds"]["passed"]
 
 
 def test_lost_cycles_are_judged_in_the_window_of_the_fault_that_cost_them() -> None:
@@ -509,7 +561,7 @@ def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
     cfg = MasterConfig(boot_timeout_s=20.0, clock=Clock.REALTIME, ts_s=1e-3,
                        heartbeat_ms=5, consumer_ms=60)
     with BrokerProcess(BrokerConfig(channel=channel, runtime_dir=str(tmp_path))):
-        drive_bus, bus = can.Bus(**kw), can.Bus(**kw)
+        drive_bus, bus = can.Bus(**kw, node_name="drive"), can.Bus(**kw)
         stop = threading.Event()
         thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop})
         thread.start()
@@ -529,6 +581,59 @@ def test_a_realtime_master_stall_past_the_consumer_time_faults_the_drive(
     assert "EMCY 0x8130" in str(err.value)
     beats = [c for c, way, cid, _ in master.record.frames if way == "tx" and cid == 0x77F]
     assert len(beats) >= 5 and set(np.diff(beats)) == {5}
+
+
+def test_a_realtime_master_stops_safely_when_the_tpdos_stay_away(tmp_path: Path) -> None:
+    import threading
+
+    from bench.controller.master import Clock, Master, MasterConfig, TpdoLossError
+    from drive_emulator.node import NodeClock, PlantTime
+    from drive_emulator.runner import serve
+
+    channel = f"rl{id(tmp_path) % 100000}"
+    kw = {"interface": "hilbench", "channel": channel, "runtime_dir": str(tmp_path)}
+    node = DriveNode(1, Axis(arm_params(Load.from_kg(15.0))), record=False,
+                     clock=NodeClock.REALTIME, plant_time=PlantTime.WALL)
+    cfg = MasterConfig(boot_timeout_s=20.0, clock=Clock.REALTIME, ts_s=1e-3,
+                       loss_timeout_s=0.2)
+    with BrokerProcess(BrokerConfig(channel=channel, runtime_dir=str(tmp_path))):
+        # TPDO1 never reaches the master from SYNC 60 on.
+        set_faults(channel, FaultConfig((FaultRule(0x181, "drop", start_sync=60),)),
+                   str(tmp_path))
+        drive_bus, bus = can.Bus(**kw, node_name="drive"), can.Bus(**kw)
+        stop = threading.Event()
+        thread = threading.Thread(target=serve, args=(drive_bus, node), kwargs={"stop": stop})
+        thread.start()
+        master = Master(bus, _Still(), lambda t: 0.0, cfg)
+        try:
+            with pytest.raises(TpdoLossError) as err:
+                master.run(5.0)
+        finally:
+            stop.set()
+            thread.join(timeout=10.0)
+            bus.shutdown()
+            drive_bus.shutdown()
+    assert "no TPDO1 for" in str(err.value) and "limits 20 cycles and 0.2 s" in str(err.value)
+    # Stopped 0.2 s of wall time (at least 20 cycles) after the loss began, long before
+    # the run's 5000 cycles; the safe stop (SHUTDOWN, NMT STOP) went out.
+    assert 60 + 20 <= master._cycle < 3000
+    assert master.lost_streak >= 20
+    tx = [(c, d) for _, way, c, d in master.record.frames if way == "tx"]
+    assert tx[-1] == (0x000, bytes([0x02, 0x01]))
+
+
+def test_a_realtime_tpdo_loss_shorter_than_the_masters_time_limit_wants_no_stop() -> None:
+    from bench.controller.master import MasterConfig
+    from bench.faults.reactions import REALTIME_LOSS_S
+
+    assert MasterConfig().loss_timeout_s == REALTIME_LOSS_S
+    # 40 cycles without TPDO1: past the 20-cycle limit, so lockstep wants the stop;
+    # in real time 40 cycles are 10 ms, short of the 1 s the master also waits.
+    lost = tuple(range(200, 240))
+    assert "drop/master_stops_safely" in _judged(["drop:cob=0x181,at=0.05,for=0.01"],
+                                                 _facts(lost=lost))
+    assert "drop/master_stops_safely" not in _judged(["drop:cob=0x181,at=0.05,for=0.01"],
+                                                     _facts(lost=lost, clock="realtime"))
 
 
 def test_a_realtime_stall_past_the_consumer_time_expects_the_heartbeat_fault() -> None:
@@ -577,6 +682,52 @@ def test_the_corrupted_controlword_reaction_wants_the_masters_stop() -> None:
     facts.drive["state"][12 + len(facts.ctrl["late"]):] = 2
     assert "corrupt/master_reports_disabled" not in _judged(["corrupt:cob=0x201,at=0.0267"],
                                                             facts)
+
+
+def test_a_corrupted_controlword_is_not_blamed_for_the_end_or_later_faults() -> None:
+    # The drive missed 8 SYNCs in a bus-off, so it has 8 entries fewer than the master
+    # sent SYNCs; its last entry is the master's SHUTDOWN, no disabling by the bus.
+    facts = _facts(cycles=481)
+    for key in facts.drive:
+        facts.drive[key] = facts.drive[key][:473]
+    facts.drive["state"][-1] = 2
+    r = _judged(["corrupt:cob=0x201,at=0.0317", "busoff:node=drive,at=0.0957,for=0.002"],
+                facts)
+    assert "corrupt/master_reports_disabled" not in r
+    # A reboot long after the flipped bit takes the drive out of OPERATION ENABLED:
+    # that is the reboot's doing, judged by the reboot's reactions.
+    facts = _facts()
+    facts.drive["state"][300:] = 1
+    assert "corrupt/master_reports_disabled" not in _judged(
+        ["corrupt:cob=0x201,at=0.0317", "power-cycle:at=0.075"], facts)
+
+
+def test_a_reboot_under_policy_reinit_wants_the_drive_enabled_again_in_time() -> None:
+    # Boot-up at SYNC 240; the drive, started again, walks SWITCH ON DISABLED ->
+    # READY -> SWITCHED ON on the master's controlwords and is enabled at SYNC 254,
+    # which the master sees in TPDO2 at 256.
+    def facts(enabled: int | None, drive_on_at: int = 254, torque_from: int = 256):
+        f = _facts()
+        f.meta.update(on_reboot="reinit", rebooted_cycle=240,
+                      reboots=[{"boot_up": 240, "enabled": enabled}])
+        f.drive["state"][239:drive_on_at - 1] = 1
+        f.drive["tau_applied_nm"][239:torque_from - 1] = 0.0
+        return f
+
+    r = _judged(["power-cycle:at=0.06"], facts(256))
+    assert all(x["passed"] for x in r.values()), r
+    assert set(r) >= {"power-cycle/master_recovers", "power-cycle/move_completes"}
+    # Enabled too late (the limit is 5 TPDO2 periods + 1 cycle), or never.
+    assert not _judged(["power-cycle:at=0.06"], facts(262))["power-cycle/master_recovers"][
+        "passed"]
+    never = _judged(["power-cycle:at=0.06"], facts(None, drive_on_at=481, torque_from=481))
+    assert not never["power-cycle/master_recovers"]["passed"]
+    # A drive that enabled itself before the master could have asked, or torque
+    # before the new enable, fails.
+    assert not _judged(["power-cycle:at=0.06"], facts(256, drive_on_at=243))[
+        "power-cycle/drive_disabled_after_reboot"]["passed"]
+    assert not _judged(["power-cycle:at=0.06"], facts(256, torque_from=250))[
+        "power-cycle/no_torque_after_reboot"]["passed"]
 
 
 def test_a_fault_inside_the_masters_run_is_reached_though_the_drive_missed_syncs() -> None:

@@ -114,6 +114,11 @@ class MasterConfig:
         START. A master that stops beating for longer makes the drive raise EMCY
         0x8130 and react as its 0x6007 says.
     master_node_id : the node id the master's heartbeat carries (0x700 + id)
+    on_reboot : what the master does when the drive boots again during the move
+        (its mapping and parameters back to their defaults): ``stop`` the run
+        safely (:class:`DriveRebootedError`), or ``reinit``: configure the node
+        again as at boot, NMT START, the CiA 402 enable sequence with zero torque,
+        then the law goes on (:func:`reinit_node`)
     """
 
     node_id: int = 1
@@ -136,6 +141,7 @@ class MasterConfig:
     heartbeat_ms: int = 0
     consumer_ms: int = 0
     master_node_id: int = 0x7F
+    on_reboot: str = "stop"
 
 
 @dataclass
@@ -300,13 +306,27 @@ class Master:
         #: Lockstep cycles whose TPDOs did not come (lost), in all and in a row.
         self.lost_cycles = 0
         self.lost_streak = 0
+        #: Real time: wall time (perf_counter s) of the SYNC of the first cycle of the
+        #: current streak without TPDO1.
+        self._silent_since = 0.0
         #: SYNC of the first lost cycle, or None.
         self.first_lost_cycle: int | None = None
         #: SYNC at which the drive's boot-up came during the run, or None.
         self.rebooted_cycle: int | None = None
         self._booted = False
+        #: A boot-up came that the master has not acted on yet.
+        self._reboot_pending = False
+        #: Policy reinit: the drive is being enabled again after a reboot.
+        self._reenabling = False
+        self._reenable_left = 0
+        #: Every reboot during the run: SYNC of its boot-up, SYNC at which the drive
+        #: was OPERATION ENABLED again (None: not, or not re-initialised).
+        self.reboots: list[dict[str, int | None]] = []
         self._sdo_tx = cob.sdo_tx_id(nid)
         self._probes_sent = self._probes_answered = 0
+        #: The object the latest probe reads, and whether its answer came.
+        self._probe_mux: tuple[int, int] | None = None
+        self._probe_done = False
         #: SYNCs the drive missed (a dropped SYNC), as learnt from when its TPDOs come:
         #: it answers SYNC ``k`` of the master as its own ``k - sync_skew``.
         self.sync_skew = 0
@@ -370,7 +390,7 @@ class Master:
         elif cid == self._heartbeat and self._booted and data == _BOOT_UP:
             on_boot_up(self)
         elif cid == self._sdo_tx:
-            self._probes_answered += 1
+            on_sdo_answer(self, data)
 
     # -- NMT ---------------------------------------------------------------
     def boot_node(self) -> None:
@@ -403,9 +423,15 @@ class Master:
                 NmtState.BOOT_UP
             ):
                 break
+        self.configure_node(deadline)
+        self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
+
+    def configure_node(self, deadline: float) -> None:
+        """What the master sets in the drive before NMT START (again after a reboot):
+        the heartbeat consumer when it beats. The process data are the EDS's default
+        mapping, which the drive has after every boot."""
         if self.cfg.heartbeat_ms:
             self.configure_consumer(deadline)
-        self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, nid), self._cycle))
 
     def configure_consumer(self, deadline: float) -> None:
         """Make the drive consume the master's heartbeat: SDO download of 0x1016:01.
@@ -477,7 +503,7 @@ class Master:
         probe_at = (start + (0.0 if waiting else self.cfg.probe_after_s * timing_slack())
                     if self.cfg.probe_after_s is not None else math.inf)
         probing = False
-        while self._have & want != want and self.rebooted_cycle is None:
+        while self._have & want != want and not self._reboot_pending:
             now = time.monotonic()
             if not probing and now >= probe_at:
                 probing = probe(self)
@@ -496,7 +522,7 @@ class Master:
             lost_cycle(self, due)
             return False
         self.lost_streak = 0
-        return self.rebooted_cycle is None
+        return not self._reboot_pending
 
     def _drop_stale(self) -> None:
         """Empty the receive queue before a SYNC: its TPDOs missed their cycle."""
@@ -613,7 +639,14 @@ class Master:
             # The samples of this SYNC pair with the reference at the same instant.
             r = ref(t)
             held = not self._fresh
-            if not held:
+            if self._reenabling:
+                # After a reboot (policy reinit): enable with zero torque, law not stepped
+                # (the controlword goes out every cycle, in real time too).
+                controlword, torque, held = reenable_step(self, controlword), 0, False
+                if not self._reenabling:  # enabled again: differences restart here
+                    prev_motor, sample_cycle = self._motor, self._cycle
+                    acc.reset(self._arm)
+            elif not held:
                 # Backward difference over the cycles since the last sample
                 # (more than one after late cycles in real time).
                 dm = wrap_int32(self._motor - prev_motor)
@@ -841,9 +874,16 @@ def _enable_step(state: State, previous: int) -> int:
 #   the bus corrupted, a quick stop of its own): the master stops safely with
 #   the state named (:class:`DriveDisabledError`).
 # - the drive's boot-up during the run (it rebooted: its mapping and
-#   parameters are back to their defaults): policy "stop" - the master stops
-#   safely (:class:`DriveRebootedError`) rather than drive a re-initialised
-#   node with a law whose state belongs to the old one.
+#   parameters are back to their defaults): policy ``on_reboot``. "stop" (the
+#   default): the master stops safely (:class:`DriveRebootedError`). "reinit":
+#   it configures the node again as at boot, starts it, enables it with zero
+#   torque (CiA 402) and goes on with the law, which was not stepped meanwhile
+#   (:func:`reinit_node`, :func:`reenable_step`); a drive that does not enable
+#   within ``enable_timeout_cycles`` TPDO2 periods stops the run
+#   (:class:`DriveError`). A reboot during the first enable sequence stops it.
+# - real time: a cycle without TPDO1 holds the command; ``max_lost_cycles`` of
+#   them in a row spanning ``loss_timeout_s`` of wall time stop the run safely
+#   (:func:`realtime_loss`).
 # - bus-off: the bus raises on send; the process reports it and exits 4.
 #
 # Stopping safely: controlword SHUTDOWN with zero torque, then NMT STOP, as far
@@ -915,8 +955,10 @@ def lost_cycle(master: Master, due: int) -> None:
             f"{master.cfg.max_lost_cycles}): stopped the run safely")
 
 
-#: The probe: an SDO upload of the device type (0x1000), which every CANopen node has.
-_PROBE = sdo.encode_upload_request(0x1000, 0)
+#: The probes: SDO uploads of objects every CANopen node has (device type, error
+#: register), taken in turn, so that an answer (which repeats the object) names the
+#: probe it answers.
+_PROBES = ((0x1000, 0), (0x1001, 0))
 
 
 def probe(master: Master) -> bool:
@@ -927,15 +969,30 @@ def probe(master: Master) -> bool:
     dropped SYNC or TPDO), while a drive that is merely slow (a loaded host) sends
     its TPDOs first. This keeps the count of lost cycles independent of the
     host's speed; only a drive that answers nothing waits for ``loss_timeout_s``.
+
+    Only the answer to this probe counts: an earlier probe the bus lost (the
+    drive was bus-off) or answered late is not waited for.
     """
+    index, sub = _PROBES[master._probes_sent % len(_PROBES)]
     master._probes_sent += 1
-    master._send((cob.sdo_rx_id(master.cfg.node_id), _PROBE, master._cycle))
+    master._probe_mux, master._probe_done = (index, sub), False
+    master._send((cob.sdo_rx_id(master.cfg.node_id), sdo.encode_upload_request(index, sub),
+                  master._cycle))
     return True
 
 
+def on_sdo_answer(master: Master, data: bytes) -> None:
+    """An SDO response of the drive: the latest probe's answer when it names its object
+    (an upload response or an abort, both carry the index and subindex)."""
+    if master._probe_mux is not None and len(data) >= 4 and (
+            int.from_bytes(data[1:3], "little"), data[3]) == master._probe_mux:
+        master._probes_answered += 1
+        master._probe_done = True
+
+
 def probe_answered(master: Master) -> bool:
-    """Whether the latest probe has its answer (every SDO response is counted)."""
-    return master._probes_answered >= master._probes_sent
+    """Whether the latest probe has its answer."""
+    return master._probe_done
 
 
 def on_emergency(master: Master, data: bytes) -> None:
@@ -954,14 +1011,75 @@ def on_boot_up(master: Master) -> None:
     """The drive sent its boot-up after the master started it: it rebooted."""
     if master.rebooted_cycle is None:
         master.rebooted_cycle = master._cycle
+    if not master._reboot_pending:
+        master._reboot_pending = True
+        master.reboots.append({"boot_up": master._cycle, "enabled": None})
         log.warning("node %d sent its boot-up at SYNC %d: it rebooted", master.cfg.node_id,
                     master._cycle)
+
+
+def reinit_node(master: Master) -> None:
+    """Policy reinit, after a reboot: configure the node as at boot, NMT START, and
+    enable it from the next cycle on (:func:`reenable_step`).
+
+    The drive counts SYNCs afresh from its start, so TPDO2 (every n SYNCs) comes
+    n SYNCs after it: the master's phase (``sync_skew``) follows.
+
+    Raises
+    ------
+    DriveError
+        If the drive refuses the configuration or does not answer it.
+    """
+    cfg = master.cfg
+    master._reboot_pending = False
+    master.configure_node(time.monotonic() + cfg.boot_timeout_s)
+    master._send((cob.NMT_ID, nmt.encode_command(NmtCommand.START, cfg.node_id),
+                  master._cycle))
+    master.sync_skew = master._cycle % master.process_data.tpdo2_every
+    master._skew_unsure = master._skew_waiting = False
+    master._reenabling = True
+    master._reenable_left = cfg.enable_timeout_cycles * master.process_data.tpdo2_every
+    master.statusword = 0  # what the drive said before the reboot no longer holds
+    log.warning("node %d: configured and started again after its reboot; enabling it",
+                cfg.node_id)
+
+
+def reenable_step(master: Master, controlword: int) -> int:
+    """The controlword of one cycle of the enable sequence after a reboot; ends
+    :attr:`Master._reenabling` once the drive reports OPERATION ENABLED.
+
+    Raises
+    ------
+    DriveError
+        If the drive is not enabled within ``enable_timeout_cycles`` TPDO2 periods.
+    """
+    master._reenable_left -= 1
+    if master._have & 2:
+        state = cia402.state_from_statusword(master.statusword)
+        if state == State.OPERATION_ENABLED:
+            master._reenabling = False
+            master.reboots[-1]["enabled"] = master._cycle
+            log.warning("node %d OPERATION ENABLED again at SYNC %d after its reboot",
+                        master.cfg.node_id, master._cycle)
+            return cia402.CONTROLWORD_ENABLE_OPERATION
+        controlword = _enable_step(state, controlword)
+    if master._reenable_left <= 0:
+        raise DriveError(
+            f"node {master.cfg.node_id} not enabled again after its reboot (boot-up at SYNC "
+            f"{master.reboots[-1]['boot_up']}; statusword 0x{master.statusword:04X} at SYNC "
+            f"{master._cycle}): stopped the run")
+    return controlword
 
 
 def check_cycle(master: Master) -> None:
     """After a cycle: stop on a reboot or a FAULT, with a message that says why."""
     nid = master.cfg.node_id
-    if master.rebooted_cycle is not None:
+    if master.cfg.clock == Clock.REALTIME and master.record.enable_cycle >= 0:
+        realtime_loss(master)
+    if master._reboot_pending:
+        if master.cfg.on_reboot == "reinit" and master.record.enable_cycle >= 0:
+            reinit_node(master)
+            return
         raise DriveRebootedError(
             f"node {nid} rebooted (boot-up at SYNC {master.rebooted_cycle}; its mapping and "
             f"parameters are back to their defaults): stopped the run (policy: stop)")
@@ -971,12 +1089,40 @@ def check_cycle(master: Master) -> None:
         raise DriveFaultError(
             f"node {nid} in FAULT at cycle {master._cycle} (statusword "
             f"0x{master.statusword:04X}, {why}): stopped the run")
-    if master.record.enable_cycle >= 0 and (
+    if master.record.enable_cycle >= 0 and not master._reenabling and (
             state := cia402.state_from_statusword(master.statusword)) != State.OPERATION_ENABLED:
         raise DriveDisabledError(
             f"node {nid} left OPERATION ENABLED at cycle {master._cycle} (statusword "
             f"0x{master.statusword:04X}: {state.name.replace('_', ' ')}) without a command "
             "of the master: stopped the run")
+
+
+def realtime_loss(master: Master) -> None:
+    """Real time, after a cycle: count the cycles in a row without TPDO1 (the command
+    was held); stop safely once there are ``max_lost_cycles`` of them and they span
+    ``loss_timeout_s`` of wall time. The span starts at the first such cycle's SYNC,
+    so a master that stalled itself (no SYNCs, so no TPDOs) is no silent drive.
+
+    Raises
+    ------
+    TpdoLossError
+        Past both limits.
+    """
+    if master._fresh:
+        master.lost_streak = 0
+        return
+    now = time.perf_counter()
+    if master.lost_streak == 0:
+        master._silent_since = now
+    master.lost_streak += 1
+    cfg = master.cfg
+    silent = now - master._silent_since
+    if master.lost_streak >= cfg.max_lost_cycles and silent >= cfg.loss_timeout_s:
+        raise TpdoLossError(
+            f"node {cfg.node_id}: no TPDO1 for {master.lost_streak} cycles in a row and "
+            f"{silent:.2f} s (SYNC {master._cycle - master.lost_streak + 1}-{master._cycle}; "
+            f"limits {cfg.max_lost_cycles} cycles and {cfg.loss_timeout_s:g} s): stopped "
+            "the run safely")
 
 
 def stop_safely(master: Master) -> None:

@@ -36,6 +36,9 @@ from protocols.cia402 import State
 #: What the drive applies at most without derating (Nm, 0x6072 default).
 PEAK_NM = 3.8
 DEFAULT_HOLD_DEG = 0.5
+#: Real time: the wall time of cycles without TPDO1 after which the built-in master
+#: stops (its ``loss_timeout_s``).
+REALTIME_LOSS_S = 1.0
 #: Reactions that are a stop of the run by the master.
 STOP_REACTIONS = frozenset({"master_stops_safely", "master_detects_reboot",
                             "master_reports_bus_off", "drive_faults_on_lost_heartbeat",
@@ -134,15 +137,38 @@ def _torque(f: RunFacts, spec: FaultSpec, w: Window, cycles: int) -> dict[str, A
                  "largest applied torque of the run (Nm)")
 
 
+#: Faults that move the arm off its path (lost or bent commands, bent counts, a
+#: changed plant): another fault's ``arm_holds`` is not judged once one of them began.
+ARM_FAULTS = frozenset({"drop", "delay", "corrupt", "busoff", "power-cycle", "master-die",
+                        "encoder-jump", "encoder-stuck", "encoder-noise", "derate",
+                        "dead-time"})
+
+
+def _next_arm_fault(specs: tuple[FaultSpec, ...], spec: FaultSpec, w: Window,
+                    f: RunFacts) -> tuple[int, str] | None:
+    """The first SYNC, after ``spec``'s start, at which another fault that moves the
+    arm begins (and that fault), or None."""
+    later = [(o.window(f.ts_s, f.seed).start, o.text) for o in specs
+             if o is not spec and o.kind in ARM_FAULTS]
+    later = [x for x in later if x[0] > w.start]
+    return min(later) if later else None
+
+
 def _holds(f: RunFacts, spec: FaultSpec, w: Window, cycles: int,
-           extra_deg: float = 0.0) -> dict[str, Any]:
+           extra_deg: float = 0.0, until: tuple[int, str] | None = None) -> dict[str, Any]:
+    """``until``: another fault that moves the arm began at this SYNC: the arm is
+    judged up to the SYNC before it (what follows is that fault's to answer for)."""
     within = int(spec.reaction.get("within", 1))
     limit = spec.reaction.get("hold_deg", DEFAULT_HOLD_DEG) + extra_deg
     end = _window_end(w, cycles)
-    measured = _arm_error(f, w.start, min(end + within, cycles))
-    return _crit("arm_holds", measured <= limit, limit, measured,
-                 f"largest |true arm - shaped reference| (deg) from SYNC {w.start} to the "
-                 f"fault's end + {within}")
+    last = min(end + within, cycles)
+    reason = (f"largest |true arm - shaped reference| (deg) from SYNC {w.start} to the "
+              f"fault's end + {within}")
+    if until is not None and until[0] - 1 < last:
+        last = until[0] - 1
+        reason += f", cut at SYNC {last}: {until[1]} began at SYNC {until[0]}"
+    measured = _arm_error(f, w.start, last)
+    return _crit("arm_holds", measured <= limit, limit, measured, reason)
 
 
 def _completes(f: RunFacts, spec: FaultSpec, end: dict[str, Any]) -> dict[str, Any]:
@@ -223,6 +249,9 @@ def _lost(f: RunFacts, spec: FaultSpec, w: Window, hits: int, every: int = 1,
                          f"cycles lost after the fault's end + {within} (SYNC {last}): the "
                          "master is back in step with the drive"))
     limit = f.max_lost_cycles
+    if f.meta.get("clock") == "realtime":
+        # Real time: the streak must also span the master's loss_timeout_s of wall time.
+        limit = max(limit, math.ceil(REALTIME_LOSS_S / f.ts_s - 1e-9))
     stop_cycle = f.stop.get("cycle")
     by_loss = f.stop.get("reason") == "TpdoLossError"
     ours = by_loss and stop_cycle is not None and w.start <= int(stop_cycle) <= last
@@ -259,13 +288,21 @@ def _heartbeat_lost(f: RunFacts, spec: FaultSpec, consumer_ms: float) -> dict[st
 def _disabled(f: RunFacts, spec: FaultSpec, w: Window) -> list[dict[str, Any]]:
     """A corrupted RPDO whose controlword took the drive out of OPERATION ENABLED:
     the master must see it in the statusword (TPDO2) and stop."""
-    # Up to the master's last SYNC of the move: the one after it carries its SHUTDOWN.
+    # The drive's entries up to the master's last SYNC of the move: the SYNC after it
+    # carries the master's SHUTDOWN (or its safe stop), and is the drive's last entry
+    # whether or not it missed SYNCs before (then its entries are that many fewer).
     last = f.enable + len(f.ctrl.get("late", ()))
-    states = np.asarray(f.drive["state"])[:last]
-    after = np.flatnonzero(states[max(0, w.start - 1):] != int(State.OPERATION_ENABLED))
+    states = np.asarray(f.drive["state"])
+    missed = max(0, last + 1 - len(states))
+    states = states[:min(last, len(states) - 1)]
+    # The drive applies the flipped controlword at the SYNC after the frame: look
+    # there (its entry is up to ``missed`` earlier), not at what later faults did.
+    first = max(0, w.start - 1 - missed)
+    end = _window_end(w, last) + 2
+    after = np.flatnonzero(states[first:end] != int(State.OPERATION_ENABLED))
     if not len(after):
         return []
-    left = w.start + int(after[0])
+    left = first + 1 + int(after[0])
     within = int(spec.reaction.get("within", 1)) + f.tpdo2_every
     stop_cycle = f.stop.get("cycle")
     ok = (f.stop.get("reason") == "DriveDisabledError" and stop_cycle is not None
@@ -275,6 +312,62 @@ def _disabled(f: RunFacts, spec: FaultSpec, w: Window) -> list[dict[str, Any]]:
                   f"SYNC {left})", f.stop.get("message", "did not stop"),
                   "a controlword the bus corrupted disabled the drive: the master sees "
                   "it in the statusword and stops the run safely")]
+
+
+def _rebooted(f: RunFacts, spec: FaultSpec, w: Window, cycles: int,
+              end: dict[str, Any]) -> list[dict[str, Any]]:
+    """A power cycle: the master sees the boot-up and, by its policy (``on_reboot``
+    in its meta), stops or re-initialises the drive and goes on."""
+    within = int(spec.reaction.get("within", 1))
+    seen = f.meta.get("rebooted_cycle")
+    reinit = f.meta.get("on_reboot", "stop") == "reinit"
+    boot = next((r for r in f.meta.get("reboots") or []
+                 if w.start <= int(r["boot_up"]) <= w.start + within), None)
+    if boot is not None:
+        seen = int(boot["boot_up"])
+    in_time = seen is not None and w.start <= seen <= w.start + within
+    out = []
+    if not reinit:
+        ok = in_time and f.stop.get("reason") == "DriveRebootedError"
+        out.append(_crit("master_detects_reboot", ok,
+                         f"boot-up seen at SYNC {w.start}..{w.start + within}, stop",
+                         {"rebooted_cycle": seen, "stop": f.stop.get("message")},
+                         "the master sees the boot-up and stops (policy: stop)"))
+        last = cycles
+    else:
+        out.append(_crit("master_detects_reboot", in_time,
+                         f"boot-up seen at SYNC {w.start}..{w.start + within}",
+                         {"rebooted_cycle": seen}, "the master sees the boot-up "
+                         "(policy: reinit)"))
+        # Start, then SWITCH ON DISABLED -> READY TO SWITCH ON -> SWITCHED ON ->
+        # OPERATION ENABLED: a statusword (TPDO2) each, its phase up to a period.
+        limit = w.start + within + 5 * f.tpdo2_every
+        enabled = None if boot is None else boot.get("enabled")
+        states = np.asarray(f.drive["state"])
+        drive_on = (enabled is not None and enabled - 1 < len(states)
+                    and int(states[enabled - 1]) == int(State.OPERATION_ENABLED))
+        ok = enabled is not None and int(enabled) <= limit and drive_on
+        out.append(_crit("master_recovers", ok, f"OPERATION ENABLED again by SYNC {limit}",
+                         {"enabled_cycle": enabled, "drive_enabled": drive_on,
+                          "stop": f.stop.get("message")},
+                         "after the reboot the master configures the drive again, starts "
+                         "it and enables it (CiA 402) with zero torque"))
+        last = int(enabled) - 1 if enabled is not None else cycles
+    # Re-initialised, the drive may be enabled once the master had a statusword after
+    # its NMT START to answer (a TPDO2 period): not before.
+    quiet = min(last, w.start + within + f.tpdo2_every) if reinit else last
+    states = f.drive["state"][max(0, w.start - 1):max(0, quiet)]
+    enabled_n = int(np.count_nonzero(states == int(State.OPERATION_ENABLED)))
+    out.append(_crit("drive_disabled_after_reboot", enabled_n == 0, 0, enabled_n,
+                     f"SYNCs in OPERATION ENABLED from SYNC {w.start} to {quiet} (defaults: "
+                     "the drive waits for a new enable)"))
+    after = _max_torque(f, w.start + 3, last)
+    out.append(_crit("no_torque_after_reboot", after == 0.0, 0.0, after,
+                     "applied torque once the dead time has passed (Nm)"
+                     + (", up to the new enable" if reinit else "")))
+    if reinit:
+        out.append(_completes(f, spec, end))
+    return out
 
 
 def _not_reached(f: RunFacts, w: Window, cycles: int) -> str | None:
@@ -301,6 +394,7 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
         w = spec.window(f.ts_s, f.seed)
         kind, params = spec.kind, spec.params
         here: list[dict[str, Any]] = []
+        until = _next_arm_fault(specs, spec, w, f)
         why_not = None if kind in ("master-die", "boot-delay") else _not_reached(f, w, cycles)
         if why_not is not None:
             out.append({**_crit("not_reached", True, "-", why_not,
@@ -314,19 +408,19 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             elif kind in ("corrupt", "delay"):
                 # A delayed TPDO comes late within its cycle (the next frame on the bus
                 # frees it) or is lost; either way the law must not be thrown.
-                here += [_holds(f, spec, w, cycles), _torque(f, spec, w, cycles)]
+                here += [_holds(f, spec, w, cycles, until=until), _torque(f, spec, w, cycles)]
                 if kind == "corrupt" and params["cob"] == cob.rpdo_id(1, f.node_id):
                     here += _disabled(f, spec, w)
             elif params["cob"] in tpdos:
                 every = f.tpdo2_every if params["cob"] == cob.tpdo_id(2, f.node_id) else 1
                 here += _lost(f, spec, w, hits, every, _others_lose(specs, spec))
-                here.append(_holds(f, spec, w, cycles))
+                here.append(_holds(f, spec, w, cycles, until=until))
             elif params["cob"] == cob.rpdo_id(1, f.node_id):
                 missed = int(f.drive_stats.get("rpdo_missed", 0))
                 ok = (missed >= 1) == (hits >= 1) and missed <= hits
                 here.append(_crit("drive_reports_missing_rpdo", ok, {"frames_hit": hits},
                                   missed, "the drive counts each SYNC without a new RPDO"))
-                here.append(_holds(f, spec, w, cycles))
+                here.append(_holds(f, spec, w, cycles, until=until))
             else:
                 here += [_no_loss(f, spec, w, cycles)]
         elif kind == "burst":
@@ -366,22 +460,7 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             else:
                 here.append(_completes(f, spec, end))
         elif kind == "power-cycle":
-            within = int(spec.reaction.get("within", 1))
-            seen = f.meta.get("rebooted_cycle")
-            ok = (seen is not None and w.start <= seen <= w.start + within
-                  and f.stop.get("reason") == "DriveRebootedError")
-            here.append(_crit("master_detects_reboot", ok,
-                              f"boot-up seen at SYNC {w.start}..{w.start + within}, stop",
-                              {"rebooted_cycle": seen, "stop": f.stop.get("message")},
-                              "the master sees the boot-up and stops (policy: stop)"))
-            states = f.drive["state"][w.start - 1:] if w.start >= 1 else f.drive["state"]
-            enabled = int(np.count_nonzero(states == int(State.OPERATION_ENABLED)))
-            here.append(_crit("drive_disabled_after_reboot", enabled == 0, 0, enabled,
-                              "SYNCs in OPERATION ENABLED after the reboot (defaults: "
-                              "the drive waits for a new enable)"))
-            after = _max_torque(f, w.start + 3, cycles)
-            here.append(_crit("no_torque_after_reboot", after == 0.0, 0.0, after,
-                              "applied torque once the dead time has passed (Nm)"))
+            here += _rebooted(f, spec, w, cycles, end)
         elif kind == "boot-delay":
             here.append(_completes(f, spec, end))
         elif kind == "master-die":
@@ -399,17 +478,19 @@ def judge(specs: tuple[FaultSpec, ...], f: RunFacts,
             extra = 0.0
             if kind == "encoder-jump" and params.get("enc", "arm") == "arm":
                 extra = abs(params["counts"]) * 360.0 / 2**20
-            here.append(_holds(f, spec, w, cycles, extra))
+            here.append(_holds(f, spec, w, cycles, extra, until))
             here.append(_torque(f, spec, w, cycles))
         for c in here:
             c["fault"] = spec.text
         out += here
-    return _stops_of_others(out)
+    return _stops_of_others(out, bool(f.stop))
 
 
-def _stops_of_others(out: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _stops_of_others(out: list[dict[str, Any]], stopped: bool) -> list[dict[str, Any]]:
     """A move that did not complete because another fault's expected stop ended the run
     (the master stopped as that fault's reaction demands) is not this fault's failure."""
+    if not stopped:
+        return out
     stoppers = [r for r in out if r["passed"] and r["name"] in STOP_REACTIONS]
     for i, r in enumerate(out):
         if r["name"] != "move_completes" or r["passed"]:
