@@ -39,6 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -206,8 +207,13 @@ def _packets(streams: int, samples: int, batch: int) -> list[tuple[str, list[byt
     return out
 
 
-def _put_all(ep: str, packets: list[tuple[str, list[bytes]]], samples: int) -> float:
-    """Put every packet (streams interleaved) with the telemetry QoS; start time (Unix s)."""
+def _put_all(ep: str, packets: list[tuple[str, list[bytes]]], samples: int,
+             busy: Callable[[], bool]) -> float:
+    """Put every packet (streams interleaved) with the telemetry QoS; start time (Unix s).
+
+    The session stays open while ``busy()`` says the receiver is still at work (at
+    most two minutes): closing it drops what Zenoh still queues for a slow receiver.
+    """
     from bench.telemetry.encoding import encode_end
     from bench.telemetry.publisher import declare
 
@@ -222,9 +228,25 @@ def _put_all(ep: str, packets: list[tuple[str, list[bytes]]], samples: int) -> f
             zp.put(pk[i])
     for zp, _ in pubs:
         zp.put(encode_end(samples))
-    time.sleep(0.5)  # let the session drain before it closes
+    time.sleep(0.2)
+    until = time.monotonic() + 120
+    while busy() and time.monotonic() < until:
+        time.sleep(0.05)
     session.close()
     return start
+
+
+def _settling(pid: int, quiet_s: float = 0.3) -> Callable[[], bool]:
+    """A ``busy`` test: true until the process ``pid`` used no CPU for ``quiet_s``."""
+    last = [_cpu_s(pid), time.monotonic()]
+
+    def busy() -> bool:
+        cpu = _cpu_s(pid)
+        if cpu > last[0]:
+            last[:] = [cpu, time.monotonic()]
+        return time.monotonic() - last[1] < quiet_s
+
+    return busy
 
 
 def _cpu_s(pid: int) -> float:
@@ -275,7 +297,7 @@ def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any
         if sink.poll() is not None:
             raise SystemExit("raw sink failed to start")
         time.sleep(0.01)
-    start = _put_all(ep, packets, samples)
+    start = _put_all(ep, packets, samples, lambda: sink.poll() is None)
     sink.wait(timeout=300)
     raw = json.loads(res.read_text())
     raw_rate = total / (raw["last"] - start)
@@ -285,7 +307,7 @@ def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any
     out, stats_path = tmp / f"pipe{streams}.mcap", tmp / f"pipe{streams}.json"
     rec = _recorder(out, ep, stats_path)
     cpu0 = _cpu_s(rec.pid)
-    start = _put_all(ep, packets, samples)
+    start = _put_all(ep, packets, samples, _settling(rec.pid))
     rec_cpu = _cpu_s(rec.pid) - cpu0  # the recorder is idle once the last packet is in
     rec.send_signal(signal.SIGINT)
     rec.wait(timeout=300)

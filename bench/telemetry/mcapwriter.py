@@ -101,7 +101,7 @@ class BatchWriter:
         self._schema_records: list[bytes] = []
         self._channels: dict[str, int] = {}
         self._channel_records: list[bytes] = []
-        self._templates: dict[int, np.ndarray] = {}
+        self._rows: dict[int, tuple[np.dtype[Any], np.void, np.dtype[Any]]] = {}
         self._schemas_of: dict[int, StreamSchema] = {}
         self._counts: dict[int, int] = {}
         self._start: int | None = None
@@ -184,12 +184,18 @@ class BatchWriter:
                       + _str(MESSAGE_ENCODING) + _map({}))
         self._channel_records.append(rec)
         self._submit(partial(self._write, rec))
-        head = np.zeros(_MSG_HEAD + 4 + schema.record_size, dtype=np.uint8)
-        head[:_MSG_HEAD] = np.frombuffer(_OPLEN.pack(OP_MESSAGE, _MSG_HEAD - 9 + 4
-                                                     + schema.record_size)
-                                         + _U16.pack(cid) + bytes(20), dtype=np.uint8)
-        head[_MSG_HEAD:_MSG_HEAD + 4] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
-        self._templates[cid] = head
+        size = schema.record_size
+        head = _OPLEN.pack(OP_MESSAGE, _MSG_HEAD - 9 + 4 + size) + _U16.pack(cid) + bytes(20)
+        fields = schema.dtype.fields
+        assert fields is not None  # a record's dtype is a structured one
+        # A Message record as two opaque parts (the fixed head with the CDR header,
+        # the record), and the same bytes as the typed columns written per batch.
+        self._rows[cid] = (np.dtype([("head", f"V{_MSG_HEAD + 4}"), ("body", f"V{size}")]),
+                           np.void(head + CDR_LE_HEADER),
+                           np.dtype({"names": ["seq", "log", "pub", "t"],
+                                     "formats": ["<u4", "<u8", "<u8", "<f8"],
+                                     "offsets": [11, 15, 23, _MSG_HEAD + 4 + fields["t"][1]],
+                                     "itemsize": _MSG_HEAD + 4 + size}))
         self._schemas_of[cid] = schema
         self._counts[cid] = 0
         return cid
@@ -214,36 +220,31 @@ class BatchWriter:
                   base: int) -> tuple[memoryview, np.ndarray, np.ndarray]:
         """Message records of a channel's batches; their log times and chunk offsets.
 
-        One buffer of ``n`` rows of the record's layout: the template (opcode,
+        One array of ``n`` rows of the record's layout: the fixed head (opcode,
         length, channel, CDR header) broadcast, each batch's records copied into
-        their rows, then sequence and times written as typed columns; no other copy.
+        their rows as whole items, then sequence and times written as typed
+        columns of the same memory; no other copy.
         """
-        schema = self._schemas_of[cid]
-        size = schema.record_size
-        step = _MSG_HEAD + 4 + size
+        rows_dtype, head, columns = self._rows[cid]
         counts = np.fromiter((p[1] for p in pending), dtype=np.int64, count=len(pending))
         firsts = np.fromiter((p[0] for p in pending), dtype=np.int64, count=len(pending))
         n = int(counts.sum())
-        buf = np.empty(n * step, dtype=np.uint8)
-        rows = buf.reshape(n, step)
-        rows[:, :_MSG_HEAD + 4] = self._templates[cid][:_MSG_HEAD + 4]
-        body = rows[:, _MSG_HEAD + 4:]
+        rows = np.empty(n, dtype=rows_dtype)
+        rows["head"] = head
+        body = rows["body"]
         pos = 0
         for _, count, records in pending:
-            body[pos:pos + count] = np.frombuffer(records, dtype=np.uint8).reshape(count, size)
+            body[pos:pos + count] = np.frombuffer(records, dtype=body.dtype, count=count)
             pos += count
+        cols = rows.view(columns)
         starts = np.cumsum(counts) - counts
-        seq = (np.arange(n, dtype=np.int64) + np.repeat(firsts - starts, counts)) & 0xFFFFFFFF
-        rows[:, 11:15].view("<u4")[:, 0] = seq
-        fields = schema.dtype.fields
-        assert fields is not None  # a record's dtype is a structured one
-        t_at = _MSG_HEAD + 4 + fields["t"][1]
-        t = rows[:, t_at:t_at + 8].view("<f8")[:, 0]
-        log_ns = np.rint(t * 1e9).clip(0).astype("<u8")
-        rows[:, 15:23].view("<u8")[:, 0] = log_ns
-        rows[:, 23:31].view("<u8")[:, 0] = log_ns
-        offsets = base + np.arange(n, dtype=np.uint64) * np.uint64(step)
-        return buf.data, log_ns, offsets
+        cols["seq"] = (np.arange(n, dtype=np.int64) + np.repeat(firsts - starts, counts)
+                       ) & 0xFFFFFFFF
+        log_ns = np.rint(cols["t"] * 1e9).clip(0).astype("<u8")
+        cols["log"] = log_ns
+        cols["pub"] = log_ns
+        offsets = base + np.arange(n, dtype=np.uint64) * np.uint64(rows_dtype.itemsize)
+        return rows.view(np.uint8).data, log_ns, offsets
 
     def metadata(self, name: str, values: Mapping[str, Any]) -> None:
         """A metadata record; values that are not strings are stored as JSON."""

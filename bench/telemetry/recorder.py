@@ -78,8 +78,10 @@ ORPHAN_DRAIN_S = 0.3
 ORPHAN_EXIT_S = 3.0
 #: Uncompressed bytes after which the recorder closes a chunk before its flush
 #: interval: a recorder that falls behind (a loaded CPU) still writes chunks of
-#: about 40 kB, so a disk that fills loses one small chunk, not seconds of data.
-CHUNK_BYTES = 128 << 10
+#: about 65 kB (lz4 makes about 4:1 of these records), so a disk that fills loses
+#: one small chunk, not seconds of data. Each chunk has a fixed cost (a few dozen
+#: numpy calls per channel in the writer thread): below this size it shows.
+CHUNK_BYTES = 256 << 10
 
 
 @dataclass(frozen=True)
@@ -172,6 +174,9 @@ class Recorder:
         self._hard_exit: threading.Timer | None = None
         self._schemas: dict[tuple[str, str], StreamSchema] = {}
         self._channels: dict[str, tuple[int, StreamSchema]] = {}
+        #: Per stream taken: what its next batches are checked and written with.
+        self._fast: dict[str, tuple[bytes, bytes, int, int, int, StreamSchema,
+                                    StreamStats]] = {}
         self._attached: dict[str, bytes] = {}
         self._writer: BatchWriter | None = None
         self._live: LiveView | None = None
@@ -332,6 +337,18 @@ class Recorder:
         return parts[2]
 
     def _process(self, key: str, payload: bytes) -> None:
+        fast = self._fast.get(key)
+        if fast is not None:
+            # A batch of a stream already taken, the same schema (its header's fixed
+            # bytes, the name and the text, are equal): the checks of the first batch
+            # hold, only the sequence numbers and the length are new.
+            head, tail, end, size, chan, schema, st = fast
+            if payload[:12] == head and payload[24:end] == tail:
+                first, count = _SEQ_COUNT.unpack_from(payload, 12)
+                records = memoryview(payload)[end:]
+                if count and len(records) == count * size:
+                    self._take(key, st, first, count, chan, schema, records)
+                    return
         try:
             pkt = decode_packet(payload)
         except (ValueError, UnicodeDecodeError):
@@ -346,8 +363,12 @@ class Recorder:
             self._refuse("unknown_source", key, samples)
             return
         if pkt.kind == KIND_BATCH:
-            self._batch(key, pkt.first_seq, pkt.count, pkt.schema_name, pkt.schema_text,
-                        pkt.records)
+            if self._batch(key, pkt.first_seq, pkt.count, pkt.schema_name, pkt.schema_text,
+                           pkt.records):
+                end = len(payload) - len(pkt.records)
+                chan, schema = self._channels[key]
+                self._fast[key] = (bytes(payload[:12]), bytes(payload[24:end]), end,
+                                   schema.record_size, chan, schema, self.streams[key])
         elif pkt.kind == KIND_END:
             self._end(key, pkt.first_seq)
         elif pkt.kind == KIND_CONFIG and pkt.config is not None:
@@ -373,7 +394,8 @@ class Recorder:
         st.ended = True
 
     def _batch(self, key: str, first: int, count: int, name: str, text: str,
-               records: memoryview) -> None:
+               records: memoryview) -> bool:
+        """A batch decoded in full; True if it was taken."""
         assert self._writer is not None
         schema = self._schemas.get((name, text))
         if schema is None:
@@ -381,17 +403,27 @@ class Recorder:
                 schema = StreamSchema.parse(name, text)
             except ValueError:
                 self.bad_packets += 1
-                return
+                return False
             self._schemas[(name, text)] = schema
         if count == 0 or len(records) != count * schema.record_size:
             self.bad_packets += count != 0
-            return
+            return False
         pinned = self._stream_schema.setdefault(key, (name, text))
         if pinned != (name, text):
             self._refuse("schema_mismatch", key, count)
-            return
+            return False
         st = self.streams.setdefault(key, StreamStats())
         st.schema = name
+        chan = self._channels.get(key)
+        if chan is None:
+            chan = (self._writer.channel(key, schema), schema)
+            self._channels[key] = chan
+        self._take(key, st, first, count, chan[0], schema, records)
+        return True
+
+    def _take(self, key: str, st: StreamStats, first: int, count: int, chan: int,
+              schema: StreamSchema, records: memoryview) -> None:
+        """A batch that passed the checks: count its sequence numbers, write it."""
         if first < st.next_seq:
             if first != 0:
                 st.duplicates += count
@@ -409,17 +441,14 @@ class Recorder:
         if st.published is not None and st.next_seq > st.published:
             st.published = None
             st.ended = False
-        chan = self._channels.get(key)
-        if chan is None:
-            chan = (self._writer.channel(key, schema), schema)
-            self._channels[key] = chan
-        self._writer.write_batch(chan[0], schema, first, count, records)
+        assert self._writer is not None
+        self._writer.write_batch(chan, schema, first, count, records)
         if self._live is not None:
             self._live.offer(key, schema, records, count)
-        t = records_time(schema, records, count)
+        size = schema.record_size
         if st.first_t is None:
-            st.first_t = t[0]
-        st.last_t = t[1]
+            st.first_t = _T.unpack_from(records, 8)[0]
+        st.last_t = _T.unpack_from(records, (count - 1) * size + 8)[0]
 
     def _config(self, key: str, source: str, config: dict[str, Any]) -> None:
         assert self._writer is not None
@@ -527,10 +556,7 @@ class Recorder:
                 log.error("cannot write %s: %s", path, err)
 
 
-def records_time(schema: StreamSchema, records: memoryview, count: int) -> tuple[float, float]:
-    """(first, last) ``t`` of a batch (s); ``t`` is the second field of every schema."""
-    size = schema.record_size
-    return (_T.unpack_from(records, 8)[0], _T.unpack_from(records, (count - 1) * size + 8)[0])
-
-
+#: A record's ``t`` (the second field of every schema, at byte 8).
 _T = struct.Struct("<d")
+#: A batch header's ``first_seq`` and ``count`` (at byte 12, see :mod:`bench.telemetry.encoding`).
+_SEQ_COUNT = struct.Struct("<QI")
