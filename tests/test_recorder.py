@@ -384,3 +384,51 @@ def test_an_orphaned_recorder_with_a_backlog_finishes_its_file_at_once(
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
     assert 0 < summary.statistics.message_count < packets * n
+
+
+def test_batches_after_a_stream_s_first_are_counted_and_written_as_the_first(
+        tmp_path: Path) -> None:
+    # The recorder's loop without the network: a stream's later batches take the short
+    # way (their header compared with the first one's), and gaps, duplicates, a
+    # restart, a truncated batch and a changed schema are still told apart.
+    from bench.telemetry.encoding import (
+        BUS_LOAD_SCHEMA,
+        CAN_FRAME_SCHEMA,
+        encode_batch,
+        encode_records,
+    )
+    from bench.telemetry.mcapwriter import BatchWriter
+    from bench.telemetry.recorder import Recorder, RecorderConfig
+
+    def batch(first: int, n: int) -> bytes:
+        k = np.arange(first, first + n)
+        return encode_batch(BUS_LOAD_SCHEMA, first, n, encode_records(
+            BUS_LOAD_SCHEMA, first, k * 250e-6 + 1.0, {"cycle": k, "frames": k % 7}))
+
+    out = tmp_path / "fast.mcap"
+    key = "hilbench/r/bus/load"
+    rec = Recorder(RecorderConfig(out=out))
+    rec._writer = BatchWriter(out)
+    for first in range(0, 640, 64):
+        rec._process(key, batch(first, 64))
+    rec._process(key, batch(576, 64))  # again: duplicates
+    rec._process(key, batch(704, 64))  # 64 missing
+    rec._process(key, batch(768, 64)[:-1])  # truncated
+    rec._process(key, encode_batch(CAN_FRAME_SCHEMA, 768, 1,
+                                   bytes(CAN_FRAME_SCHEMA.record_size)))
+    rec._process(key, batch(0, 32))  # the publisher started over
+    rec._writer.finish()
+    st = rec.stats()
+    s = st["streams"][key]
+    assert (s["received"], s["duplicates"], s["gaps"], s["missing"], s["restarts"]) == (
+        640 + 64 + 32, 64, 1, 64, 1)
+    assert st["bad_packets"] == 1 and st["refused"] == {"schema_mismatch": 1}
+    assert s["first_t"] == pytest.approx(1.0) and s["last_t"] == pytest.approx(1.0 + 31 * 250e-6)
+    with open(out, "rb") as f:
+        reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
+        rows = [(m.sequence, m.log_time, d.cycle, d.frames)
+                for _, _, m, d in reader.iter_decoded_messages(log_time_order=False)]
+    expected = [*range(640), *range(704, 768), *range(32)]
+    assert [r[0] for r in rows] == expected
+    assert [r[2] for r in rows] == expected and [r[3] for r in rows] == [k % 7 for k in expected]
+    assert [r[1] for r in rows] == [round((k * 250e-6 + 1.0) * 1e9) for k in expected]
