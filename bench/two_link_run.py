@@ -22,7 +22,11 @@ Metrics (``metrics.json``)
 - ``peak_current_a``, ``peak_command_v`` per joint, the bus load per cycle,
   ``cycles_per_s`` of the loop (wall clock), and the ``verdict`` (``valid``,
   ``reasons``: ``diverged`` when an angle ends more than 10 deg off the
-  reference or leaves the finite numbers).
+  reference or leaves the finite numbers; ``late_cycles`` in real time).
+- ``clock``; ``late_cycles``, ``missing_rpdo_cycles``, ``held_cycles``,
+  ``stale_frames``, ``max_late_fraction``, ``sync_period`` (the master's SYNC
+  send period's deviation from Ts, us) and ``sim_per_wall``: the real-time
+  accounting, as for the single axis (all zero in lockstep).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ import numpy as np
 
 from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK
 from bench.config import BusConfig
+from bench.metrics import MAX_LATE_FRACTION
 from bench.runner import (
     RecorderOutcome,
     RecordingPlan,
@@ -81,6 +86,9 @@ class TwoLinkScenario:
     params_file : the arm's parameter file (default: the bundled one)
     reference_filter : "on", "off", or "auto" (on for the step, off for the sine): the
         controller's reference filter (:mod:`bench.design.h2`)
+    clock : "lockstep" or "realtime" (SYNC every Ts on the wall clock; late cycles
+        counted, see :func:`metrics`)
+    spin_us : real time: the master busy-waits this long before each SYNC
     """
 
     law: str = "h2"
@@ -91,6 +99,8 @@ class TwoLinkScenario:
     m2_step: tuple[float, float] | None = None
     params_file: str | None = None
     reference_filter: str = "auto"
+    clock: str = "lockstep"
+    spin_us: float = 200.0
 
     @property
     def filtered(self) -> bool:
@@ -103,6 +113,8 @@ class TwoLinkScenario:
         """The drive emulator's arguments."""
         args = ["-m", "drive_emulator", "--robot", "two-link", *bus.to_args(),
                 "--ts-us", f"{self.ts_us:g}", "--record", str(record)]
+        if self.clock == "realtime":
+            args += ["--clock", "realtime"]
         if self.m2_step is not None:
             args += ["--m2-step", f"{self.m2_step[0]:.17g}:{self.m2_step[1]:.17g}"]
         if self.params_file is not None:
@@ -115,6 +127,8 @@ class TwoLinkScenario:
                 "--reference", self.reference, "--duration", f"{self.duration_s:.17g}",
                 "--ts-us", f"{self.ts_us:g}", "--record", str(record),
                 "--reference-filter", "on" if self.filtered else "off"]
+        if self.clock == "realtime":
+            args += ["--clock", "realtime", "--spin-us", f"{self.spin_us:g}"]
         if self.controller_file is not None:
             args += ["--controller", self.controller_file]
         return args
@@ -288,15 +302,22 @@ def bus_load(ts_s: float, bus: BusConfig, tpdo2_every: int = 4,
             "frames_per_cycle": 5 + 2 / tpdo2_every}
 
 
-def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any]) -> dict[str, Any]:
-    """``metrics.json`` of a run (see the module docstring)."""
+def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any],
+            max_late_fraction: float = MAX_LATE_FRACTION) -> dict[str, Any]:
+    """``metrics.json`` of a run (see the module docstring).
+
+    Real time, as for the single axis: a cycle is late when the master did not
+    get all the TPDOs due before the next SYNC (``late_cycles``) or a drive got
+    no command for it (``missing_rpdo_cycles``, the larger of the two nodes');
+    the larger share above ``max_late_fraction`` makes the verdict
+    ``late_cycles`` (not valid)."""
     t = data["t_s"]
     q_deg = np.degrees(data["q_rad"])
     ref_deg = np.degrees(data["ref_rad"])
     err = ref_deg - q_deg
     m: dict[str, Any] = {"robot": "two-link", "law": s.law, "reference": s.reference,
                          "reference_filter": bool(data["meta"].get("reference_filter", False)),
-                         "cycles": len(t), "ts_us": s.ts_us}
+                         "cycles": len(t), "ts_us": s.ts_us, "clock": s.clock}
     notes: list[str] = []
     text: dict[str, str] = {}
     if s.reference == "step" and not np.any(t >= STEP_AT_S - 1e-12):
@@ -328,6 +349,20 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any]) -> dict[st
         reasons.append("diverged")
         text["diverged"] = (f"a joint ends {float(np.nanmax(final)):.3g} deg from its reference "
                             f"(more than {DIVERGED_DEG:g})")
+    meta, stats = data["meta"], data.get("stats", {})
+    late = int(meta.get("late_cycles", 0))
+    missing = max((int(v.get("rpdo_missed", 0)) for v in stats.values()
+                   if isinstance(v, dict)), default=0)
+    m.update({"late_cycles": late, "missing_rpdo_cycles": missing,
+              "held_cycles": int(meta.get("held_cycles", 0)),
+              "stale_frames": int(meta.get("stale_frames", 0)),
+              "max_late_fraction": max_late_fraction,
+              "sync_period": meta.get("sync_period", {}) if s.clock == "realtime" else {},
+              "sim_per_wall": len(t) * s.ts_us * 1e-6 / wall if wall > 0 else None})
+    if s.clock == "realtime" and len(t) and max(late, missing) / len(t) > max_late_fraction:
+        reasons.append("late_cycles")
+        text["late_cycles"] = (f"{max(late, missing)} of {len(t)} cycles late "
+                               f"(more than {100 * max_late_fraction:g} %; --max-late-pct)")
     if m["bus_load"]["max_pct"] > 100:
         reasons.append("bus_overload")
         text["bus_overload"] = f"the cycle's frames need {m['bus_load']['max_pct']:.0f} % of it"
@@ -363,15 +398,16 @@ def plot(s: TwoLinkScenario, data: dict[str, Any], path: Path) -> None:
         a.legend(loc="best", fontsize=8)
     if s.reference == "step":
         ax[1].set_ylim(-3, 3)
-    fig.suptitle(f"two-link arm, {s.law}, {s.reference} reference, over CAN in lockstep")
+    clock = "in lockstep" if s.clock == "lockstep" else "in real time"
+    fig.suptitle(f"two-link arm, {s.law}, {s.reference} reference, over CAN {clock}")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
 def run(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
-        timeout_s: float | None = None, recording: RecordingPlan | None = None
-        ) -> tuple[dict[str, Any], int]:
+        timeout_s: float | None = None, recording: RecordingPlan | None = None,
+        max_late_fraction: float = MAX_LATE_FRACTION) -> tuple[dict[str, Any], int]:
     """Execute, score and plot; returns (metrics, exit code). With a recording, its
     counts and gaps go under ``telemetry``; lost or refused samples make the verdict
     ``telemetry_incomplete`` (not valid) unless the plan allows loss.
@@ -384,7 +420,7 @@ def run(s: TwoLinkScenario, bus: BusConfig, out_dir: Path,
     start = time.monotonic()
     outcome = execute(s, bus, out_dir, timeout_s, recording)
     data = aligned(out_dir)
-    m = metrics(s, bus, data)
+    m = metrics(s, bus, data, max_late_fraction)
     if outcome is not None:
         assert recording is not None
         m["telemetry"] = _telemetry_metrics(outcome, None)
@@ -405,6 +441,10 @@ def summary(m: dict[str, Any]) -> str:
     lines = [f"two-link, {m['law']}, {m['reference']}: {m['cycles']} cycles, "
              f"{m['cycles_per_s'] or 0:.0f} cycles/s, bus load {m['bus_load']['mean_pct']:.1f} % "
              f"(max {m['bus_load']['max_pct']:.1f} %)"]
+    if m.get("clock") == "realtime":
+        lines.append(f"real time: late {m['late_cycles']}, missing RPDO "
+                     f"{m['missing_rpdo_cycles']}, held {m['held_cycles']}, stale frames "
+                     f"{m['stale_frames']} of {m['cycles']} cycles")
     if "step" in m:
         st = m["step"]
         lines.append("step 30 -> 60 deg: overshoot " + ", ".join(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 from pathlib import Path
@@ -123,6 +124,34 @@ def test_bench_run_matches_the_offline_loop_and_repeats(tmp_path: Path) -> None:
     assert (tmp_path / "plots" / "run.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
+def test_realtime_run_counts_its_late_cycles(tmp_path: Path) -> None:
+    """`--clock realtime`: SYNC on the wall clock, the late-cycle accounting in
+    metrics.json, and an exit code that says whether the run is valid. The host's
+    load decides how many cycles are late, so the test holds whatever it is: the
+    counts are consistent and the verdict and exit code follow from them."""
+    out = tmp_path / "rt"
+    code = cli.main(["run", "--robot", "two-link", "--clock", "realtime", "--duration", "0.2",
+                     "--no-telemetry", "--interface", "hilbench",
+                     "--channel", f"tlrt{os.getpid()}", "--out", str(out)])
+    m = json.loads((out / "metrics.json").read_text())
+    n = m["cycles"]
+    assert m["clock"] == "realtime" and n == 200
+    assert 0 <= m["held_cycles"] <= m["late_cycles"] <= n
+    # A held cycle sends no RPDO: the drives count it missing at their next SYNC.
+    assert m["missing_rpdo_cycles"] >= m["held_cycles"] - 1
+    assert m["sync_period"]["count"] == n - 1
+    assert m["sim_per_wall"] > 0
+    late = max(m["late_cycles"], m["missing_rpdo_cycles"]) / n > m["max_late_fraction"]
+    assert ("late_cycles" in m["verdict"]["reasons"]) == late
+    assert code == (0 if m["verdict"]["valid"] else 3)
+    # The drives' plant advanced one cycle per SYNC they handled.
+    with np.load(out / "drive.npz") as d:
+        t = d["drive1_time_s"]
+        assert t[-1] == pytest.approx(len(t) * 1e-3)
+        np.testing.assert_array_equal(d["drive1_time_s"], d["drive2_time_s"])
+
+
 def test_both_nodes_pass_conformance_checks() -> None:
     from bench.conformance import run_suite
     from bench.conformance.emulator import emulator
@@ -147,7 +176,6 @@ def test_both_nodes_pass_conformance_checks() -> None:
     (["run", "--robot", "two-link", "--law", "ppi"], "--law h2 or pid2"),
     (["run", "--law", "h2"], "add --robot two-link"),
     (["run", "--robot", "two-link", "--m2-step", "soon"], "--m2-step"),
-    (["run", "--robot", "two-link", "--clock", "realtime"], "lockstep only"),
     (["conformance", "--robot", "two-link", "--node", "3"], "nodes 1 and 2"),
 ])
 def test_bad_two_link_arguments_exit_2(argv: list[str], message: str, tmp_path: Path,

@@ -331,8 +331,6 @@ def _run_two_link(args: argparse.Namespace, scenario_file: dict[str, Any] | None
                 m2[0] >= 0 and m2[1] > 0 and all(map(math.isfinite, m2))):
             raise ConfigError(f"--m2-step {args.m2_step!r}: expected AT_S:KG with AT_S >= 0, "
                               f"KG > 0")
-    if args.clock != "lockstep":
-        raise ConfigError("--robot two-link runs in lockstep only")
     if args.reference is not None:
         raise ConfigError("--robot two-link takes --joint-reference step or sine, not "
                           "--reference")
@@ -341,6 +339,7 @@ def _run_two_link(args: argparse.Namespace, scenario_file: dict[str, Any] | None
                                controller_file=controller, reference=args.joint_reference,
                                duration_s=args.duration, ts_us=ts_us, m2_step=m2,
                                reference_filter=args.reference_filter,
+                               clock=args.clock, spin_us=args.rt_spin_us,
                                params_file=(str(args.arm_params.resolve()) if args.arm_params
                                             else None))
     bus = _bus(args)
@@ -348,7 +347,8 @@ def _run_two_link(args: argparse.Namespace, scenario_file: dict[str, Any] | None
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-two-link-{law}"
     writable_dir(out, "output directory")
     try:
-        metrics, code = run(scenario, bus, out, recording=plan)
+        metrics, code = run(scenario, bus, out, recording=plan,
+                            max_late_fraction=args.max_late_pct / 100.0)
     except RunError as err:
         print(f"error: {err}")
         print(f"logs: {out}/drive.log, {out}/controller.log")

@@ -1,4 +1,4 @@
-"""The two-link arm's CANopen master: nodes 1 and 2, one MIMO law, lockstep.
+"""The two-link arm's CANopen master: nodes 1 and 2, one MIMO law, lockstep or real time.
 
 ``python -m bench.controller.two_link``. Knows only the wire and the EDS:
 NMT reset and boot-up of both nodes, the voltage mode (0x6060 = -1) by SDO,
@@ -8,6 +8,17 @@ TPDO1 (motor and joint encoder) and, when due, TPDO2 (statusword + 0x6077).
 The law sees the joint encoders (2^20 counts/rev) and gives the voltages;
 the reference's time starts at the first cycle both nodes are OPERATION
 ENABLED.
+
+In real time (``--clock realtime``) SYNC k leaves at ``t0 + k Ts`` on the wall
+clock and cycle k ends at the instant of SYNC k+1, as for the single axis
+(:mod:`bench.controller.master`): the TPDOs of a SYNC are those that arrive
+before the next SYNC is due; a cycle in which not all the due TPDOs of both
+nodes came is late (``late_cycles``); frames still queued when the next SYNC
+is due are dropped and counted (``stale_frames``, a FAULT in a late
+statusword is still taken); a cycle without both joints' encoder counts holds
+the last commands (``held_cycles``): the law is not stepped on an old sample
+and no RPDO is sent, so the drives keep the voltages they latched and count a
+missing RPDO. The enable sequence waits for each SYNC's TPDOs, as in lockstep.
 
 Exit codes: 0 done; 1 a node faulted or stopped answering; 2 bad arguments;
 5 the record could not be written.
@@ -34,6 +45,7 @@ from bench.commands._args import Parser, number
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.master import ProcessData, _enable_step, load_process_data
 from bench.controller.mimo import MIMO_LAWS, MimoLaw, MimoSpec, build_mimo
+from bench.rtsched import DEFAULT_SPIN_S
 from bench.telemetry.config import (
     add_publish_arguments,
     publish_options_from_args,
@@ -74,10 +86,18 @@ class TwoLinkRecord:
     enable_cycle: int = 0
     loop_wall_s: float = 0.0
     emergencies: list[tuple[int, int, int]] = field(default_factory=list)
+    #: Real time: cycles whose TPDOs did not all come before the next SYNC.
+    late_cycles: int = 0
+    #: Real time: cycles without both joints' counts (the commands held).
+    held_cycles: int = 0
+    #: Real time: TPDOs that came after their cycle (dropped).
+    stale_frames: int = 0
+    #: Real time: deviation of the SYNC send period from Ts (us: count, p50, p99, max).
+    sync_period: dict[str, float] = field(default_factory=dict)
 
 
 class TwoLinkMaster:
-    """Drives nodes 1 and 2 through a lockstep run.
+    """Drives nodes 1 and 2 through a lockstep or real-time run.
 
     Parameters
     ----------
@@ -86,12 +106,17 @@ class TwoLinkMaster:
     reference : ``t -> (q1*, q2*)`` (rad)
     ts_s : cycle time (s), for the reference's clock
     fd : send CAN FD frames
+    realtime : SYNC on the wall clock (module docstring), else lockstep
+    spin_s : real time: busy-wait this long before each SYNC instead of sleeping
     """
 
     def __init__(self, bus: can.BusABC, law: MimoLaw, reference: JointReference, ts_s: float,
                  fd: bool = False, frame_timeout_s: float = 2.0,
-                 boot_timeout_s: float = 10.0) -> None:
+                 boot_timeout_s: float = 10.0, realtime: bool = False,
+                 spin_s: float = DEFAULT_SPIN_S) -> None:
         self.bus, self.law, self.reference, self.ts_s, self.fd = bus, law, reference, ts_s, fd
+        self.realtime, self.spin_s = realtime, spin_s
+        self._sync_sent: list[float] = []
         self.frame_timeout_s, self.boot_timeout_s = frame_timeout_s, boot_timeout_s
         self.pd: dict[int, ProcessData] = {n: load_process_data(n) for n in NODES}
         self.record = TwoLinkRecord()
@@ -186,6 +211,49 @@ class TwoLinkMaster:
                                         f"{self.frame_timeout_s:g} s (drives stopped or died?)")
             self._dispatch(msg)
 
+    def _drop_stale(self) -> None:
+        """Real time: what is still queued belongs to an earlier SYNC: TPDOs are
+        dropped (counted; a FAULT in a statusword is taken), the rest handled."""
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            hit = self._tpdo.get(msg.arbitration_id)
+            if hit is None:
+                self._dispatch(msg)
+                continue
+            self.record.stale_frames += 1
+            node, number = hit
+            if number == 2:
+                word, _ = self.pd[node].tpdo2.unpack(bytes(msg.data))
+                if word & cia402.SW_FAULT:
+                    self.statusword[node] = word
+
+    def _exchange_realtime(self, controlword: int, commands: tuple[int, int] | None,
+                           sync_at: float) -> bool:
+        """One real-time cycle: both RPDOs now (none when ``commands`` is None: held),
+        SYNC at ``sync_at`` (perf_counter s), then the TPDOs of that SYNC until the
+        next one is due. True if all that were due came."""
+        if commands is not None:
+            self._send(*((cob.rpdo_id(1, n), self.pd[n].rpdo1.pack(controlword, c))
+                         for n, c in zip(NODES, commands, strict=True)))
+        spin = self.spin_s
+        while (now := time.perf_counter()) < sync_at:
+            if sync_at - now > spin:
+                time.sleep(sync_at - now - spin)
+        self._drop_stale()
+        self._sync_sent.append(time.perf_counter())
+        self._send((cob.SYNC_ID, b""))
+        self._cycle += 1
+        due = {n: self.pd[n].due(self._cycle) for n in NODES}
+        self._have = {n: 0 for n in NODES}
+        deadline = sync_at + self.ts_s
+        while any(self._have[n] & due[n] != due[n] for n in NODES):
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0:
+                return False
+            msg = self.bus.recv(timeout=remaining)
+            if msg is not None:
+                self._dispatch(msg)
+        return True
+
     def run(self, duration_s: float) -> TwoLinkRecord:
         """Boot, enable both nodes, run the law for ``duration_s`` of simulated time."""
         rec = self.record
@@ -204,13 +272,18 @@ class TwoLinkMaster:
         cycles = round(duration_s / self.ts_s)
         start = time.perf_counter()
         on = cia402.CONTROLWORD_ENABLE_OPERATION
+        fresh = True
+        cmd = (0, 0)
         for k in range(cycles):
             t = k * self.ts_s
             r = self.reference(t)
-            rf = self.law.reference(r)
             c1, c2 = self.joint_counts[1], self.joint_counts[2]
-            u = self.law.update((rf[0] - counts_to_rad(c1), rf[1] - counts_to_rad(c2)))
-            cmd = (volts_to_command(u[0]), volts_to_command(u[1]))
+            if fresh:
+                rf = self.law.reference(r)
+                u = self.law.update((rf[0] - counts_to_rad(c1), rf[1] - counts_to_rad(c2)))
+                cmd = (volts_to_command(u[0]), volts_to_command(u[1]))
+            else:
+                rec.held_cycles += 1
             rec.time_s.append(t)
             rec.ref1_rad.append(r[0])
             rec.ref2_rad.append(r[1])
@@ -222,14 +295,33 @@ class TwoLinkMaster:
             rec.statusword2.append(self.statusword[2])
             if self.on_cycle is not None:
                 self.on_cycle()
-            self._exchange(on, cmd)
+            if self.realtime:
+                on_time = self._exchange_realtime(on, cmd if fresh else None,
+                                                  start + (k + 1) * self.ts_s)
+                fresh = all(self._have[n] & 1 for n in NODES)
+                rec.late_cycles += not on_time
+            else:
+                self._exchange(on, cmd)
             if any(self.statusword[n] & cia402.SW_FAULT for n in NODES):
                 raise DriveError(f"a node is in FAULT at cycle {self._cycle} "
                                  f"(statuswords {self.statusword}, EMCY {rec.emergencies[-2:]})")
         rec.loop_wall_s = time.perf_counter() - start
+        if self.realtime:
+            rec.sync_period = _sync_period(self._sync_sent, self.ts_s)
+            self._drop_stale()
         self._exchange(cia402.CONTROLWORD_SHUTDOWN, (0, 0))
         self._send((cob.NMT_ID, nmt.encode_command(NmtCommand.STOP, 0)))
         return rec
+
+
+def _sync_period(sent_s: list[float], ts_s: float) -> dict[str, float]:
+    """Deviation of the SYNC send period from ``ts_s`` (us)."""
+    periods = np.diff(np.asarray(sent_s, dtype=float))
+    if not len(periods):
+        return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "max_us": 0.0}
+    dev = np.abs(periods - ts_s) * 1e6
+    return {"count": len(periods), "p50_us": float(np.percentile(dev, 50)),
+            "p99_us": float(np.percentile(dev, 99)), "max_us": float(dev.max())}
 
 
 def _from(cob_id: int) -> Callable[[can.Message], bool]:
@@ -250,7 +342,9 @@ def save_record(path: Path, rec: TwoLinkRecord, law: str, filtered: bool = False
     arrays["meta_json"] = np.asarray(json.dumps(
         {"enable_cycle": rec.enable_cycle, "loop_wall_s": rec.loop_wall_s, "law": law,
          "reference_filter": filtered,
-         "emergencies": rec.emergencies}))
+         "emergencies": rec.emergencies, "late_cycles": rec.late_cycles,
+         "held_cycles": rec.held_cycles, "stale_frames": rec.stale_frames,
+         "sync_period": rec.sync_period}))
     write_whole(path, lambda tmp: np.savez(tmp, **arrays))  # type: ignore[arg-type]
 
 
@@ -258,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The command line."""
     p = Parser(prog="python -m bench.controller.two_link",
                description="CANopen master of the two-link arm (nodes 1 and 2, voltage mode, "
-               "one 2x2 law, lockstep).",
+               "one 2x2 law, lockstep or real time).",
                epilog="Exit codes: 0 done; 1 a node faulted or stopped answering; 2 bad "
                "arguments; 5 the record could not be written.")
     add_bus_arguments(p)
@@ -272,6 +366,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reference-filter", choices=["on", "off"], default="on",
                    help="feed the reference through the controller's reference filter, if it "
                    "has one (default: %(default)s)")
+    p.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep: each SYNC waits for the TPDOs; realtime: SYNC every Ts on "
+                   "the wall clock, late cycles counted (default: %(default)s)")
+    p.add_argument("--spin-us", type=number(ge=0, le=1e5, unit=" us"),
+                   default=DEFAULT_SPIN_S * 1e6,
+                   help="real time: busy-wait this long before each SYNC (default: %(default)g)")
     p.add_argument("--record", type=Path, help="write the per-cycle record here (.npz)")
     p.add_argument("--parent-pid", type=int, help="exit when this parent process is gone")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -302,7 +402,8 @@ def main(argv: list[str] | None = None) -> int:
     telemetry = None
     try:
         master = TwoLinkMaster(bus, MimoLaw(spec), joint_reference(args.reference), ts_s,
-                               fd=bus_config.fd)
+                               fd=bus_config.fd, realtime=args.clock == "realtime",
+                               spin_s=args.spin_us * 1e-6)
         if publish is not None:
             telemetry = Publisher(telemetry_from_args(args), publish)
             tap = two_link_controller_tap(telemetry, master.record, drain=args.record is None)
