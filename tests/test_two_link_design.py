@@ -191,3 +191,36 @@ def test_reference_filter_takes_out_the_step_overshoot(design: h2.H2Design) -> N
     bare = replace(h2_spec(design), reference_filter=None)
     run = simulate(bare, design.params, joint_reference("step"), 2 * step)
     assert np.all(np.degrees(run.q_rad[step:]).max(axis=0) - 60.0 > 0.02 * 30.0)
+
+
+def test_bare_loop_damping_is_bounded_by_the_reduction(params: two_link.TwoLinkParams,
+                                                       design: h2.H2Design) -> None:
+    """Why the paper's loop alone overshoots on an 8-state arm (docs/two-link.md, "Is
+    there an arm ..."): the 2-state model's right-half-plane zeros stand in for the
+    neglected mechanical lags, and for any weight ratio of eq 30's form the bench's
+    sampled loop keeps a pole pair damped at most like a Butterworth pair (0.71), so
+    it overshoots by more than 2 % while two Hankel singular values dominate."""
+    from bench.design.h2_search import score
+
+    zeros = np.asarray(control.zeros(design.reduced))
+    lags = -np.linalg.eigvals(np.asarray(design.full.A, float)).real
+    assert len(zeros) == 2 and np.all(zeros.real > 0)
+    for z in zeros.real:
+        assert np.min(np.abs(lags - z) / z) < 0.2  # a neglected lag near each zero
+    for ratio in (1e5, 1e8):
+        s = score(params, ratio)
+        assert s.stable and s.hankel_ratio > 100
+        assert s.min_damping < 0.72
+        assert max(s.overshoot_pct) > 2.0
+
+
+def test_search_command_reports_and_refuses_bad_input(capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    from bench.design import h2_search
+
+    assert h2_search.main(["--samples", "0", "--no-sweep"]) == 2
+    assert "--samples" in capsys.readouterr().err
+    assert h2_search.main(["--samples", "1", "--no-sweep", "--bench-check", "0",
+                           "--top", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "trials 1:" in out and "meeting overshoot < 0.5 %" in out
