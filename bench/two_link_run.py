@@ -23,7 +23,8 @@ Metrics (``metrics.json``)
   ``cycles_per_s`` of the loop (wall clock), and the ``verdict`` (``valid``,
   ``reasons``: ``diverged`` when an angle ends more than 10 deg off the
   reference or leaves the finite numbers; ``late_cycles`` in real time).
-- ``clock``; ``late_cycles``, ``missing_rpdo_cycles``, ``held_cycles``,
+- ``clock``; ``late_cycles``, ``missing_rpdo_cycles``, ``plant_dropped_cycles``,
+  ``held_cycles``,
   ``stale_frames``, ``max_late_fraction``, ``sync_period`` (the master's SYNC
   send period's deviation from Ts, us) and ``sim_per_wall``: the real-time
   accounting, as for the single axis (all zero in lockstep).
@@ -114,7 +115,7 @@ class TwoLinkScenario:
         args = ["-m", "drive_emulator", "--robot", "two-link", *bus.to_args(),
                 "--ts-us", f"{self.ts_us:g}", "--record", str(record)]
         if self.clock == "realtime":
-            args += ["--clock", "realtime"]
+            args += ["--clock", "realtime", "--plant-time", "wall"]
         if self.m2_step is not None:
             args += ["--m2-step", f"{self.m2_step[0]:.17g}:{self.m2_step[1]:.17g}"]
         if self.params_file is not None:
@@ -309,8 +310,10 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any],
     Real time, as for the single axis: a cycle is late when the master did not
     get all the TPDOs due before the next SYNC (``late_cycles``) or a drive got
     no command for it (``missing_rpdo_cycles``, the larger of the two nodes');
-    the larger share above ``max_late_fraction`` makes the verdict
-    ``late_cycles`` (not valid)."""
+    cycles of plant time the drives dropped because their plant could not keep
+    the wall clock (``plant_dropped_cycles``) count as late too; the largest
+    share above ``max_late_fraction`` makes the verdict ``late_cycles`` (not
+    valid)."""
     t = data["t_s"]
     q_deg = np.degrees(data["q_rad"])
     ref_deg = np.degrees(data["ref_rad"])
@@ -353,15 +356,19 @@ def metrics(s: TwoLinkScenario, bus: BusConfig, data: dict[str, Any],
     late = int(meta.get("late_cycles", 0))
     missing = max((int(v.get("rpdo_missed", 0)) for v in stats.values()
                    if isinstance(v, dict)), default=0)
+    dropped = max((int(v.get("wall_dropped_cycles", 0)) for v in stats.values()
+                   if isinstance(v, dict)), default=0)
     m.update({"late_cycles": late, "missing_rpdo_cycles": missing,
+              "plant_dropped_cycles": dropped,
               "held_cycles": int(meta.get("held_cycles", 0)),
               "stale_frames": int(meta.get("stale_frames", 0)),
               "max_late_fraction": max_late_fraction,
               "sync_period": meta.get("sync_period", {}) if s.clock == "realtime" else {},
               "sim_per_wall": len(t) * s.ts_us * 1e-6 / wall if wall > 0 else None})
-    if s.clock == "realtime" and len(t) and max(late, missing) / len(t) > max_late_fraction:
+    worst = max(late, missing, dropped)
+    if s.clock == "realtime" and len(t) and worst / len(t) > max_late_fraction:
         reasons.append("late_cycles")
-        text["late_cycles"] = (f"{max(late, missing)} of {len(t)} cycles late "
+        text["late_cycles"] = (f"{worst} of {len(t)} cycles late "
                                f"(more than {100 * max_late_fraction:g} %; --max-late-pct)")
     if m["bus_load"]["max_pct"] > 100:
         reasons.append("bus_overload")

@@ -161,7 +161,8 @@ def _two_link(args: argparse.Namespace) -> int:
         drives = TwoLinkDrives(params, ts_us * 1e-6, heartbeat_ms=args.heartbeat_ms,
                                record=args.record is not None or publish is not None,
                                clock=args.clock,
-                               sdo_timeout_s=args.sdo_timeout)
+                               sdo_timeout_s=args.sdo_timeout,
+                               plant_time=args.plant_time)
         if args.m2_step:
             at, _, kg = args.m2_step.partition(":")
             try:

@@ -16,6 +16,23 @@ its peer's command as it stands (the peer has not handled SYNC k yet, so that
 is still the one of k-1); the second finds the plant already at k. The
 coupling is exact and the pair is deterministic.
 
+Real time
+---------
+With the realtime node clock, ``plant_time="sync"`` (the conformance suite's)
+steps the plant one cycle per SYNC at whatever pace they come;
+``plant_time="wall"`` (what ``hilbench run --robot two-link --clock realtime``
+uses) keeps the plant's time with the wall clock at the granularity of a
+cycle: a SYNC that comes ``m`` cycles after the previous one first runs the
+``m - 1`` cycles in between with both commands held (the arm moves whether or
+not the SYNC is on time), then its own; one that comes early still runs its
+own cycle (the plant never goes back), and the absolute schedule catches up
+at the next. The cycles run in between are counted (``wall_extra_cycles``).
+A SYNC runs at most :data:`MAX_CATCH_UP_CYCLES` in between: a plant that
+costs more than its cycle would otherwise fall further behind with each
+catch-up and stop answering; the time beyond is dropped and counted
+(``wall_dropped_cycles``; the run's verdict counts those cycles as late).
+The drive function runs once per SYNC.
+
 Joint specifics
 ---------------
 - Power-on mode: the voltage mode (-1). 0x6071 carries the command voltage in
@@ -39,7 +56,7 @@ from pathlib import Path
 
 from drive_emulator.axis import AxisConfig
 from drive_emulator.cia402_drive import Cia402Drive
-from drive_emulator.node import CycleRecord, DriveNode, Frame, NodeClock
+from drive_emulator.node import MAX_SYNC_GAP_S, CycleRecord, DriveNode, Frame, NodeClock
 from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, Encoder
 from drive_emulator.two_link import Joint, TwoLinkArm, TwoLinkParams
 from protocols import cia402, cob
@@ -49,6 +66,8 @@ from protocols.cia402 import Mode, State
 VOLT_PER_COUNT = 0.01
 #: Node ids of the two joints.
 JOINT_NODE_IDS = (1, 2)
+#: Wall plant time: the most cycles one SYNC runs in between (the rest is dropped).
+MAX_CATCH_UP_CYCLES = 10
 #: The two-link arm's default cycle time (s).
 TWO_LINK_TS_S = 1e-3
 
@@ -272,12 +291,19 @@ class TwoLinkDrives:
     ts_s : cycle time (s)
     heartbeat_ms, record, clock, sdo_timeout_s : as for :class:`DriveNode`
     substeps : RK4 sub-steps per cycle, at least
+    plant_time : "sync" or "wall" (realtime clock only; the module docstring)
     """
 
     def __init__(self, params: TwoLinkParams, ts_s: float = TWO_LINK_TS_S,
                  heartbeat_ms: int = 100, record: bool = True,
                  clock: NodeClock | str = NodeClock.LOCKSTEP, substeps: int = 1,
-                 sdo_timeout_s: float = 1.0) -> None:
+                 sdo_timeout_s: float = 1.0, plant_time: str = "sync") -> None:
+        if plant_time not in ("sync", "wall"):
+            raise ValueError(f"plant time {plant_time!r}: use sync or wall")
+        if plant_time == "wall" and NodeClock(clock) is not NodeClock.REALTIME:
+            raise ValueError("a plant on wall time needs the realtime clock")
+        self._wall_plant = plant_time == "wall"
+        self._anchor_s: float | None = None
         self.shared = SharedArm(TwoLinkArm(params, ts_s, substeps))
         config = AxisConfig(ts_s=ts_s, substeps=1, dead_time_s=0.0,
                             motor_counts_per_rev=MOTOR_COUNTS_PER_REV,
@@ -327,6 +353,8 @@ class TwoLinkDrives:
     def on_frame(self, cob_id: int, data: bytes, now_s: float | None = None) -> list[Frame]:
         """One received frame to both nodes; their frames to send, node 1's first."""
         out: list[Frame] = []
+        if self._wall_plant and cob_id == cob.SYNC_ID and now_s is not None:
+            self._catch_up(now_s)
         step = self._m2_step
         if step is not None and cob_id == cob.SYNC_ID and self.arm.time_s + 1e-12 >= step[0]:
             self.set_m2(step[1])
@@ -334,6 +362,32 @@ class TwoLinkDrives:
         for node in self.nodes:
             out += node.on_frame(cob_id, data, now_s)
         return out
+
+    def _catch_up(self, now_s: float) -> None:
+        """Wall plant time: the cycles between the previous SYNC and this one, the
+        commands held (see the module docstring)."""
+        arm, ts = self.arm, self.arm.ts_s
+        if self._anchor_s is None:
+            # This SYNC ends cycle arm.cycles + 1 on the wall clock.
+            self._anchor_s = now_s - ts * (arm.cycles + 1)
+            return
+        extra = round((now_s - self._anchor_s) / ts) - arm.cycles - 1
+        cap = min(math.ceil(MAX_SYNC_GAP_S / ts), MAX_CATCH_UP_CYCLES)
+        if extra > cap:
+            # A plant slower than the wall clock would fall further behind with
+            # every catch-up: the time beyond the cap is dropped, and counted.
+            self.stats["wall_dropped_cycles"] += extra - cap
+            self._anchor_s += (extra - cap) * ts
+            extra = cap
+        if extra <= 0:
+            return
+        held = (self.nodes[0].command, self.nodes[1].command)
+        for _ in range(extra):
+            arm.cycle(held)
+        self.stats["wall_extra_cycles"] += extra
+        for node in self.nodes:
+            node.axis.cycles = arm.cycles
+            node.axis.time_s = arm.time_s
 
     def poll(self, now_s: float | None = None) -> list[Frame]:
         """Both nodes' timers."""

@@ -19,7 +19,7 @@ from bench.runner import RecordingPlan
 from bench.two_link_reference import joint_reference
 from bench.two_link_run import TwoLinkScenario, aligned, execute, metrics, plot_recording
 from drive_emulator.two_link import TwoLinkArm, load_params
-from drive_emulator.two_link_node import VOLT_PER_COUNT, TwoLinkDrives
+from drive_emulator.two_link_node import MAX_CATCH_UP_CYCLES, VOLT_PER_COUNT, TwoLinkDrives
 from protocols import cob, nmt
 from protocols.cia402 import State
 from protocols.nmt import NmtCommand
@@ -142,14 +142,43 @@ def test_realtime_run_counts_its_late_cycles(tmp_path: Path) -> None:
     assert m["missing_rpdo_cycles"] >= m["held_cycles"] - 1
     assert m["sync_period"]["count"] == n - 1
     assert m["sim_per_wall"] > 0
-    late = max(m["late_cycles"], m["missing_rpdo_cycles"]) / n > m["max_late_fraction"]
+    late = max(m["late_cycles"], m["missing_rpdo_cycles"], m["plant_dropped_cycles"]) / n
+    late = late > m["max_late_fraction"]
     assert ("late_cycles" in m["verdict"]["reasons"]) == late
     assert code == (0 if m["verdict"]["valid"] else 3)
-    # The drives' plant advanced one cycle per SYNC they handled.
+    # The drives' plant kept the wall clock's time: a cycle per SYNC they handled, and
+    # the cycles between late SYNCs, counted.
     with np.load(out / "drive.npz") as d:
         t = d["drive1_time_s"]
-        assert t[-1] == pytest.approx(len(t) * 1e-3)
+        stats = json.loads(str(d["stats_json"]))["drive1"]
+        assert round(t[-1] / 1e-3) == len(t) + stats.get("wall_extra_cycles", 0)
+        assert m["plant_dropped_cycles"] == stats.get("wall_dropped_cycles", 0)
+        assert np.all(np.diff(t) > 0)
         np.testing.assert_array_equal(d["drive1_time_s"], d["drive2_time_s"])
+
+
+def test_wall_plant_time_runs_the_cycles_between_late_syncs() -> None:
+    params = load_params()
+    with pytest.raises(ValueError, match="realtime clock"):
+        TwoLinkDrives(params, record=False, plant_time="wall")
+    d = TwoLinkDrives(params, record=False, clock="realtime", plant_time="wall")
+    d.boot(0.0)
+    d.on_frame(cob.NMT_ID, nmt.encode_command(NmtCommand.START, 0), 0.0)
+    c0 = d.arm.cycles
+    # On time, two cycles late, early (the plant never goes back), on time again.
+    for now, cycles in ((0.010, c0 + 1), (0.011, c0 + 2), (0.014, c0 + 5), (0.0141, c0 + 6),
+                        (0.016, c0 + 7), (0.017, c0 + 8)):
+        d.on_frame(cob.SYNC_ID, b"", now)
+        assert d.arm.cycles == cycles
+        assert all(node.axis.cycles == cycles for node in d.nodes)
+    assert d.stats["wall_extra_cycles"] == 2
+    # A long gap runs at most MAX_CATCH_UP_CYCLES; the rest is dropped and counted.
+    d.on_frame(cob.SYNC_ID, b"", 0.5)
+    assert d.arm.cycles == c0 + 8 + MAX_CATCH_UP_CYCLES + 1
+    assert d.stats["wall_dropped_cycles"] == round(0.5 / 1e-3) - 17 - MAX_CATCH_UP_CYCLES - 1
+    # ... and the schedule goes on from there.
+    d.on_frame(cob.SYNC_ID, b"", 0.501)
+    assert d.arm.cycles == c0 + 8 + MAX_CATCH_UP_CYCLES + 2
 
 
 def test_both_nodes_pass_conformance_checks() -> None:
