@@ -60,11 +60,21 @@ CONTROLLER_EPILOG = f"""process config:
   outputs:  {CONTROLLER.outputs}
   compared: {CONTROLLER.compared}
 
+--controller-cmd 'CMD': the program runs as under hilbench run --controller-cmd
+  (the same placeholders {{python}} {{interface}} {{channel}} {{node}}
+  {{reference}} ... and HILBENCH_* environment; its own session, stopped with
+  this command) on a private embedded bus, where this command plays the drive's
+  recorded frames, each once the program has sent the NMT, SYNC and SDO frames
+  that earned it in the recording.
+
 exit codes:
   0  identical, or within the --tol tolerances
-  1  divergence (the first is named: cycle, COB-ID, object, expected vs got)
+  1  divergence (the first is named: cycle, COB-ID, object, expected vs got),
+     or the program exited with a code other than 0, stalled or timed out
   2  bad input: not a lockstep hilbench recording, another PDO mapping, no
-     SYNC, an unreadable controller file, bad arguments; nothing is written
+     SYNC, an unreadable controller file, a program that cannot be started,
+     bad arguments; nothing is written
+  130 interrupted (the program is stopped)
 """
 
 
@@ -159,6 +169,12 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     which.add_argument("--law", choices=catalog.LAWS + catalog.EXCITATIONS,
                        help="a shipped law, built today (default: the recording's)")
     which.add_argument("--controller", type=Path, help="a controller file (hilbench design)")
+    which.add_argument("--controller-cmd", metavar="CMD",
+                       help="an external controller program, as for hilbench run, e.g. "
+                       "'{python} examples/pd_controller.py --node {node}'")
+    c.add_argument("--timeout", type=float, metavar="S",
+                   help="with --controller-cmd: wall seconds before the program is stopped "
+                   "(default: 60 + 200 x the recorded duration)")
     c.add_argument("--tol", action="append", default=[], metavar="OBJECT=VALUE",
                    help="tolerance of a mapped object in its unit, e.g. 0x6071=1 (repeat)")
     c.add_argument("--json", type=Path, metavar="FILE", help="write the comparison here")
@@ -329,6 +345,10 @@ def _update(golden: golden_module.Golden) -> int:
 
 
 def _controller(args: argparse.Namespace) -> int:
+    if args.controller_cmd is not None:
+        return _controller_cmd(args)
+    if args.timeout is not None:
+        return _fail(ConfigError("--timeout applies to --controller-cmd only"), args.debug)
     try:
         check_writable(args.json)
         tolerances = parse_tolerances(args.tol)
@@ -351,3 +371,40 @@ def _controller(args: argparse.Namespace) -> int:
                                "outputs_got": result.outputs_got, "notes": result.notes,
                                **cmp.to_json()})
     return 0 if cmp.ok else 1
+
+
+def _controller_cmd(args: argparse.Namespace) -> int:
+    from bench import external
+    from bench.replay.program import describe, replay_program
+
+    try:
+        check_writable(args.json)
+        tolerances = parse_tolerances(args.tol)
+        if args.timeout is not None and not args.timeout > 0:
+            raise ConfigError(f"--timeout {args.timeout:g} must be positive")
+        external.check_startable(args.controller_cmd)
+        trace = _read(args.file, False)
+        node = select_node(trace, args.node)
+        result = replay_program(trace, node, args.controller_cmd, tolerances, args.timeout)
+    except ConfigError as err:
+        return _fail(err, args.debug)
+    except BusError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    cmp = result.comparison
+    print(f"{args.file}: node {node}, program {args.controller_cmd!r}, {result.inputs} drive "
+          f"frames played, {result.outputs_got} out (recorded {result.outputs_expected})")
+    for line in describe(result):
+        print(line)
+    print(cmp.report())
+    if args.json:
+        write_json(args.json, {"file": str(args.file), "node": node,
+                               "controller_cmd": args.controller_cmd,
+                               "program": {"ended": result.ended,
+                                           "exit_code": result.exit_code,
+                                           "ok": result.program_ok, "log": result.log},
+                               "inputs": result.inputs,
+                               "outputs_expected": result.outputs_expected,
+                               "outputs_got": result.outputs_got, "notes": result.notes,
+                               **cmp.to_json()})
+    return 0 if result.ok else 1

@@ -25,10 +25,12 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from bench.faults.spec import parse_all
 from bench.replay.compare import Comparison, OutFrame, PdoDecoder, compare
 from bench.replay.trace import Trace, TraceError, TraceFrame
 from drive_emulator.actuator import DEFAULT_DEAD_TIME_S
 from drive_emulator.axis import PEAK_TORQUE_NM, Axis, AxisConfig
+from drive_emulator.faults import DriveFaults
 from drive_emulator.node import DriveNode, NodeClock
 from drive_emulator.plant import Load, arm_params
 from protocols import cob
@@ -85,6 +87,10 @@ class DriveSetup:
     heartbeat_ms : producer heartbeat time (ms)
     clock : ``lockstep``; ``realtime`` timers run on the trace's timestamps
     eds : the EDS to load (None: the bundled one)
+    faults : the run's fault specs (``--fault``); the drive-side ones are applied
+        before each SYNC as the emulator applies them, the others are the bus's or
+        the master's and already in the recorded frames
+    seed : the run's seed, for faults that give none
     """
 
     node_id: int = 1
@@ -97,14 +103,20 @@ class DriveSetup:
     heartbeat_ms: int = 100
     clock: str = NodeClock.LOCKSTEP.value
     eds: Path | None = None
+    faults: tuple[str, ...] = ()
+    seed: int = 0
 
     @classmethod
     def from_recording(cls, trace: Trace, node_id: int,
                        overrides: Mapping[str, Any] | None = None) -> DriveSetup:
         """The drive the recording says ran (its ``drive<id>`` metadata), with overrides."""
         meta = trace.metadata.get(f"drive{node_id}", {})
-        names = {f.name for f in fields(cls)} - {"eds", "node_id"}
-        values = {k: v for k, v in meta.items() if k in names}
+        names = {f.name for f in fields(cls)} - {"eds", "node_id", "faults", "seed"}
+        values: dict[str, Any] = {k: v for k, v in meta.items() if k in names}
+        scenario = trace.metadata.get("scenario", {})
+        if scenario.get("faults"):
+            values["faults"] = tuple(str(f) for f in scenario["faults"])
+            values["seed"] = int(scenario.get("seed", 0))
         values.update({k: v for k, v in (overrides or {}).items() if v is not None})
         try:
             return cls(node_id=node_id, **values)
@@ -116,6 +128,16 @@ class DriveSetup:
         if self.eds is None:
             return od_module.load_default(self.node_id)
         return od_module.load_file(self.eds, self.node_id)
+
+    def drive_faults(self) -> DriveFaults | None:
+        """The drive-side part of :attr:`faults` (None: there is none)."""
+        if not self.faults:
+            return None
+        try:
+            faults = DriveFaults(parse_all(self.faults), self.ts_us * 1e-6, self.seed)
+        except ValueError as err:
+            raise ConfigError(f"drive setup: the recorded faults: {err}") from err
+        return faults if faults.faults else None
 
     def build(self) -> DriveNode:
         """A powered-off node (call :meth:`DriveNode.boot`)."""
@@ -280,6 +302,7 @@ def replay_drive(trace: Trace, setup: DriveSetup,
         lengths), has no SYNC, or holds nothing of the node.
     """
     node = setup.build()
+    faults = setup.drive_faults()
     od = node.od
     check_trace(trace, od, setup.node_id)
     realtime = node.clock is NodeClock.REALTIME
@@ -305,11 +328,19 @@ def replay_drive(trace: Trace, setup: DriveSetup,
             continue
         if fr.cob_id in own:
             expected.append(OutFrame(fr, cycle, decoder.decode(fr.cob_id, fr.data)))
+            if realtime:
+                # Time passes between input frames too: the node's timers (heartbeat,
+                # EMCY inhibit, event timers) also run at each recorded answer's time.
+                got += [OutFrame(TraceFrame(fr.seq, fr.t_s, c, d, is_fd=fr.is_fd), cycle,
+                                 decoder.decode(c, d))
+                        for c, d in node.poll(fr.t_s)]
             continue
         if fr.cob_id == sync_id:
             cycle += 1
         now = fr.t_s if realtime else None
         answers = node.poll(now) if realtime else []
+        if faults is not None and fr.cob_id == cob.SYNC_ID:
+            answers += faults.before_sync(node)
         answers += node.on_frame(fr.cob_id, fr.data, now)
         result.inputs += 1
         for c, d in answers:
