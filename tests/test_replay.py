@@ -20,6 +20,7 @@ import can
 import numpy as np
 import pytest
 
+from bench import cli
 from bench.embedded_bus import BrokerConfig, BrokerProcess
 from bench.replay import bus as bus_replay
 from bench.replay.drive import DriveSetup, replay_drive, select_node
@@ -377,20 +378,23 @@ def test_compare_matches_per_cob_id_and_counts_what_differs() -> None:
 PD_GOLDEN = ROOT / "recordings" / "pd-example-15kg.mcap"
 
 
-def test_a_program_that_fails_fails_the_replay(tmp_path: Path) -> None:
-    proc = hilbench("replay", "controller", str(PD_GOLDEN), "--controller-cmd",
-                    "{python} -c \"import sys; print('error: no drive here'); sys.exit(3)\"",
-                    "--json", str(tmp_path / "out.json"))
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "program: exited (exit code 3)" in proc.stdout
-    assert "the program exited with code 3: error: no drive here" in proc.stdout
+def test_a_program_that_fails_fails_the_replay(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    code = cli.main(["replay", "controller", str(PD_GOLDEN), "--controller-cmd",
+                     "{python} -c \"import sys; print('error: no drive here'); sys.exit(3)\"",
+                     "--json", str(tmp_path / "out.json")])
+    stdout = capsys.readouterr().out
+    assert code == 1, stdout
+    assert "program: exited (exit code 3)" in stdout
+    assert "the program exited with code 3: no drive here" in stdout
     out = json.loads((tmp_path / "out.json").read_text())
     assert out["program"] == {"ended": "exited", "exit_code": 3, "ok": False,
-                              "log": "error: no drive here"}
+                              "log": "no drive here"}
     assert out["missing"] == out["outputs_expected"] > 0
 
 
-def test_a_hung_program_is_stopped_at_the_timeout_with_its_children(tmp_path: Path) -> None:
+def test_a_hung_program_is_stopped_at_the_timeout_with_its_children(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     pids = tmp_path / "pids"
     # The program starts a child and both hang: the whole group must go.
     hang = tmp_path / "hang.py"
@@ -399,25 +403,29 @@ def test_a_hung_program_is_stopped_at_the_timeout_with_its_children(tmp_path: Pa
         "child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)'])\n"
         f"open({str(pids)!r}, 'w').write(f'{{os.getpid()}} {{child.pid}}')\n"
         "time.sleep(120)\n")
-    proc = hilbench("replay", "controller", str(PD_GOLDEN), "--controller-cmd",
-                    f"{{python}} {hang}", "--timeout", "4", timeout=60)
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "program: timeout" in proc.stdout
-    assert "did not finish within 4 s and was stopped" in proc.stdout
+    code = cli.main(["replay", "controller", str(PD_GOLDEN), "--controller-cmd",
+                     f"{{python}} {hang}", "--timeout", "4"])
+    stdout = capsys.readouterr().out
+    assert code == 1, stdout
+    assert "program: timeout" in stdout
+    assert "did not finish within 4 s and was stopped" in stdout
     for pid in map(int, pids.read_text().split()):
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(
             f"/proc/{pid}/status").read_text(), f"pid {pid} outlived the replay"
 
 
-def test_a_program_that_cannot_start_is_bad_input(tmp_path: Path) -> None:
+def test_a_program_that_cannot_start_is_bad_input(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
     for cmd, why in (("./no-such-program --node {node}", "command not found"),
                      ("{python} x.py {nodes}", "unknown placeholder {nodes}")):
-        proc = hilbench("replay", "controller", str(PD_GOLDEN), "--controller-cmd", cmd,
-                        "--json", str(tmp_path / "out.json"))
-        assert proc.returncode == 2, proc.stdout + proc.stderr
-        assert proc.stderr.startswith("error: --controller-cmd") and why in proc.stderr
-        assert len(proc.stderr.strip().splitlines()) == 1 and not proc.stdout
+        code = cli.main(["replay", "controller", str(PD_GOLDEN), "--controller-cmd", cmd,
+                         "--json", str(tmp_path / "out.json")])
+        out, err = capsys.readouterr()
+        assert code == 2, out + err
+        assert err.startswith("error: --controller-cmd") and why in err
+        assert len(err.strip().splitlines()) == 1 and not out
         assert not (tmp_path / "out.json").exists()
-    proc = hilbench("replay", "controller", str(PD_GOLDEN), "--law", "ppi",
-                    "--controller-cmd", "{python} x.py")
-    assert proc.returncode == 2 and "not allowed with argument" in proc.stderr
+    with pytest.raises(SystemExit) as exited:
+        cli.main(["replay", "controller", str(PD_GOLDEN), "--law", "ppi",
+                  "--controller-cmd", "{python} x.py"])
+    assert exited.value.code == 2 and "not allowed with argument" in capsys.readouterr().err

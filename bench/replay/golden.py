@@ -36,18 +36,22 @@ class Golden:
     Attributes
     ----------
     path : the recording (``.mcap``)
-    run_args : the arguments of ``hilbench run`` that made it (without ``--out``)
+    run_args : the arguments of ``hilbench run`` that made it (without ``--out``), or
+        of ``hilbench conformance`` when :attr:`kind` is ``conformance``
     purpose : what it guards, in one line
+    kind : ``run`` (a bench run) or ``conformance`` (a conformance session against
+        the emulator, every frame on the bus recorded: :func:`record_conformance`)
     """
 
     path: Path
     run_args: tuple[str, ...]
     purpose: str
+    kind: str = "run"
 
     @property
     def command(self) -> str:
         """The command line that makes it, as the README gives it."""
-        return " ".join(("hilbench", "run", *self.run_args))
+        return " ".join(("hilbench", self.kind, *self.run_args))
 
 
 def load_manifest(directory: Path) -> list[Golden]:
@@ -71,14 +75,16 @@ def load_manifest(directory: Path) -> list[Golden]:
         raise TraceError(f"{path}: no 'recordings' table")
     out = []
     for name, entry in entries.items():
-        args = entry.get("run") if isinstance(entry, dict) else None
+        kind = "conformance" if isinstance(entry, dict) and "conformance" in entry else "run"
+        args = entry.get(kind) if isinstance(entry, dict) else None
         if not (isinstance(args, list) and all(isinstance(a, str) for a in args)):
-            raise TraceError(f"{path}: {name}: 'run' must be the list of hilbench run arguments")
+            raise TraceError(f"{path}: {name}: '{kind}' must be the list of hilbench {kind} "
+                             "arguments")
         own = [a for a in args if a.split("=")[0] in _OWN_OPTIONS]
         if own:
             raise TraceError(f"{path}: {name}: {own[0]} is chosen by the re-recording; "
                              "leave it out")
-        out.append(Golden(directory / name, tuple(args), str(entry.get("purpose", ""))))
+        out.append(Golden(directory / name, tuple(args), str(entry.get("purpose", "")), kind))
     return out
 
 
@@ -109,6 +115,8 @@ def rerecord(golden: Golden, workdir: Path, timeout_s: float = 600.0) -> Path:
         The run did not complete with a valid result (exit code other than 0):
         a golden recording is never replaced by one that is not valid.
     """
+    if golden.kind == "conformance":
+        return record_conformance(golden, workdir, timeout_s)
     out = workdir / golden.path.stem
     cmd = [sys.executable, "-m", "bench.cli", "run", *golden.run_args, "--out", str(out)]
     try:
@@ -121,6 +129,77 @@ def rerecord(golden: Golden, workdir: Path, timeout_s: float = 600.0) -> Path:
         raise TraceError(f"{golden.command}: exit {proc.returncode} ({last[0]}); "
                          f"{golden.path} is left as it was")
     return out / "recording.mcap"
+
+
+#: The conformance emulator's drive (``python -m drive_emulator --clock realtime``), with
+#: no producer heartbeat at power-on: its beats on the wall clock, stamped when received,
+#: do not replay beat for beat (the checks that turn it on are left out).
+CONFORMANCE_DRIVE = {"node_id": 1, "load_kg": 15.0, "clock": "realtime", "heartbeat_ms": 0,
+                     "ts_us": 250.0, "substeps": 4, "eds": "hilbench_drive.eds"}
+
+
+def record_conformance(golden: Golden, workdir: Path, timeout_s: float = 600.0) -> Path:
+    """A conformance session against the emulator, every bus frame recorded.
+
+    On a private embedded bus: a listener (python-can, the ``.mcap`` writer of
+    :mod:`bench.mcap_can`) joins first, then the emulator starts as
+    ``hilbench conformance`` starts it (real-time timers), so its power-on
+    boot-up is recorded, then ``hilbench conformance --no-emulator`` runs the
+    manifest's checks. The file's ``drive1`` metadata says which drive answered.
+
+    Raises
+    ------
+    TraceError
+        The session did not pass (exit code other than 0) or did not end.
+    """
+    import can
+
+    from bench.config import BusConfig
+    from bench.conformance.emulator import emulator_args
+    from bench.embedded_bus import BrokerConfig, BrokerProcess
+    from bench.lifeline import child_env
+    from bench.mcap_can import McapWriter
+
+    out = workdir / golden.path.name
+    bus = BusConfig(interface="hilbench", channel=f"golden{os.getpid()}")
+    with BrokerProcess(BrokerConfig(channel=bus.channel, bitrate=bus.bitrate,
+                                    data_bitrate=bus.data_bitrate)):
+        listener = bus.open()
+        writer = McapWriter(out, run=golden.path.stem)
+        # The writer is stopped here, after its metadata, not by the notifier.
+        notifier = can.Notifier(listener, [writer.on_message_received], timeout=0.05)
+        emulator = subprocess.Popen([*emulator_args(bus, 1), "--heartbeat-ms",
+                                     str(CONFORMANCE_DRIVE["heartbeat_ms"])], env=child_env(),
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                    stdin=subprocess.DEVNULL)
+        try:
+            cmd = [sys.executable, "-m", "bench.cli", "conformance", *bus.to_args(),
+                   "--no-emulator", *golden.run_args]
+            try:
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s,
+                                      env=child_env())
+            except subprocess.TimeoutExpired as err:
+                raise TraceError(f"{golden.command}: did not end within {timeout_s:g} s") from err
+        finally:
+            emulator.terminate()
+            try:
+                emulator.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                emulator.kill()
+                emulator.wait()
+            notifier.stop()
+            listener.shutdown()
+            writer._writer.metadata("drive1", CONFORMANCE_DRIVE)
+            writer._writer.metadata("conformance", {"args": list(golden.run_args)})
+            writer.stop()
+    if proc.returncode != 0:
+        failed = [line.split()[1] for line in proc.stdout.splitlines()
+                  if " FAIL " in f" {line} " and len(line.split()) > 1]
+        why = ("failed: " + ", ".join(failed) if failed else
+               ((proc.stderr.strip() or proc.stdout.strip()).splitlines()[-1:] or [""])[0])
+        raise TraceError(f"{golden.command}: exit {proc.returncode} ({why}); "
+                         f"{golden.path} is left as it was")
+    return out
 
 
 def replace_with(golden: Golden, new: Path) -> None:
