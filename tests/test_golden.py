@@ -64,7 +64,7 @@ def test_every_shipped_law_has_a_golden_recording_at_15kg() -> None:
     assert sorted(_arg(g, "--law") for g in plain) == sorted(LAWS)
     assert PROGRAM and FAULTED and CONFORMANCE, (
         "golden recordings of an external program, of a fault and of a conformance session")
-    assert {float(_arg(g, "--load")) for g in GOLDEN} == {15.0}
+    assert {float(_arg(g, "--load")) for g in RUNS} == {15.0}
     for g in GOLDEN:
         assert g.path.is_file(), f"{g.path} is listed in {MANIFEST} but missing"
         assert g.path.stat().st_size <= MAX_BYTES, f"{g.path} is not small"
@@ -252,6 +252,19 @@ def test_update_refuses_a_file_without_a_command_and_drive_flags(
     assert capsys.readouterr().err.strip() == (
         "error: --update re-runs the recorded command; --load does not apply to it")
     assert golden.path.read_bytes() == before
+
+
+def test_a_manifest_entry_may_not_choose_what_the_recording_chooses(tmp_path: Path) -> None:
+    for kind, flag in (("run", "--out"), ("conformance", "--channel")):
+        (tmp_path / MANIFEST).write_text(json.dumps({"recordings": {
+            "x.mcap": {kind: ["--only", "SDO", flag, "y"]}}}))
+        with pytest.raises(TraceError, match=f"{flag} is chosen by the re-recording"):
+            load_manifest(tmp_path)
+    (tmp_path / MANIFEST).write_text(json.dumps({"recordings": {
+        "x.mcap": {"conformance": ["--only", "SDO"]}}}))
+    (golden,) = load_manifest(tmp_path)
+    assert golden.kind == "conformance"
+    assert golden.command == "hilbench conformance --only SDO"
 
 
 def test_replay_controller_command(capsys: pytest.CaptureFixture[str]) -> None:

@@ -27,6 +27,10 @@ from bench.replay.trace import TraceError
 MANIFEST = "golden.json"
 #: Options of ``hilbench run`` that the re-recording chooses itself: where the run goes.
 _OWN_OPTIONS = ("--out", "--recording", "--no-recorder", "--no-telemetry")
+#: Options of ``hilbench conformance`` that the recording chooses: the bus and the emulator.
+_OWN_CONFORMANCE_OPTIONS = ("--interface", "--channel", "--bitrate", "--fd", "--no-fd",
+                            "--data-bitrate", "--node", "--eds", "--emulator", "--no-emulator",
+                            "--robot", "--list", "--junit", "--emulator-log")
 
 
 @dataclass(frozen=True)
@@ -80,7 +84,8 @@ def load_manifest(directory: Path) -> list[Golden]:
         if not (isinstance(args, list) and all(isinstance(a, str) for a in args)):
             raise TraceError(f"{path}: {name}: '{kind}' must be the list of hilbench {kind} "
                              "arguments")
-        own = [a for a in args if a.split("=")[0] in _OWN_OPTIONS]
+        chosen = _OWN_OPTIONS if kind == "run" else _OWN_CONFORMANCE_OPTIONS
+        own = [a for a in args if a.split("=")[0] in chosen]
         if own:
             raise TraceError(f"{path}: {name}: {own[0]} is chosen by the re-recording; "
                              "leave it out")
