@@ -15,7 +15,14 @@ both measured the same way: per frame |sent - scheduled| (sent = when the
 send call returned) and the drift of the last frame. Printed per run and as
 medians; the machine's CPU model and load average go with the figures.
 
+With ``--golden`` it times instead what CI does with each golden recording
+(``tests/test_golden.py``): read it, replay it drive-side, and controller-side
+(in-process, or the external program for a recording made with
+``--controller-cmd``), wall and CPU seconds of this process per check, beside
+the same run's time to read the file alone (the baseline every check pays).
+
 Usage: python benchmarks/bench_replay.py [--seconds 10] [--trace FILE] [--repeat 3]
+       python benchmarks/bench_replay.py --golden [--repeat 3]
 """
 
 from __future__ import annotations
@@ -68,6 +75,54 @@ def make_trace(seconds: float, out: Path) -> Path:
     return out / "recording.mcap"
 
 
+def _timed(fn: Any) -> tuple[float, float]:
+    import time
+
+    w, c = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w, time.process_time() - c
+
+
+def golden_checks(repeat: int, json_path: Path | None) -> int:
+    """Wall / CPU seconds of each golden recording's CI checks; the medians of ``repeat``."""
+    from bench.replay.controller import replay_controller
+    from bench.replay.drive import DriveSetup, replay_drive
+    from bench.replay.golden import load_manifest
+    from bench.replay.program import replay_program
+
+    os.chdir(ROOT)  # the manifest's program paths are relative to the repository
+    print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; load average before "
+          f"{os.getloadavg()[0]:.2f}")
+    rows = []
+    for g in load_manifest(ROOT / "recordings"):
+        runs: dict[str, list[tuple[float, float]]] = {"read": [], "drive": [], "controller": []}
+        for _ in range(repeat):
+            runs["read"].append(_timed(lambda g=g: read_trace(g.path)))
+            trace = read_trace(g.path)
+            runs["drive"].append(_timed(lambda t=trace: replay_drive(
+                t, DriveSetup.from_recording(t, 1))))
+            if g.kind != "run":
+                continue
+            if "--controller-cmd" in g.run_args:
+                cmd = g.run_args[g.run_args.index("--controller-cmd") + 1]
+                runs["controller"].append(_timed(lambda t=trace, c=cmd: replay_program(t, 1, c)))
+            else:
+                runs["controller"].append(_timed(lambda t=trace: replay_controller(t, 1)))
+        row: dict[str, Any] = {"file": g.path.name, "bytes": g.path.stat().st_size}
+        for k, v in runs.items():
+            if v:
+                row[k] = {"wall_s": statistics.median(x[0] for x in v),
+                          "cpu_s": statistics.median(x[1] for x in v)}
+        rows.append(row)
+        print(f"{row['file']:38} {row['bytes'] / 1e3:6.0f} kB  " + "  ".join(
+            f"{k} {row[k]['wall_s']:.2f} s ({row[k]['cpu_s']:.2f} cpu)"
+            for k in ("read", "drive", "controller") if k in row))
+    print(f"load average after {os.getloadavg()[0]:.2f}")
+    if json_path:
+        json_path.write_text(json.dumps({"cpu": cpu_model(), "golden": rows}, indent=2))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=10.0, help="simulated time of the trace")
@@ -77,7 +132,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bus", choices=["embedded", "virtual"], default="embedded",
                    help="the embedded bus with a receiver process (default), or python-can's "
                    "in-process virtual bus: the players alone, without a broker to compete with")
+    p.add_argument("--golden", action="store_true",
+                   help="time the CI replay checks of every golden recording instead")
     args = p.parse_args(argv)
+    if args.golden:
+        return golden_checks(args.repeat, args.json)
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
         path = args.trace or make_trace(args.seconds, Path(tmp) / "run")
         trace = read_trace(path)
