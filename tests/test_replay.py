@@ -429,3 +429,37 @@ def test_a_program_that_cannot_start_is_bad_input(tmp_path: Path,
         cli.main(["replay", "controller", str(PD_GOLDEN), "--law", "ppi",
                   "--controller-cmd", "{python} x.py"])
     assert exited.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_the_program_and_its_bus(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    pids = tmp_path / "pids"
+    hang = tmp_path / "hang.py"
+    hang.write_text(f"import os, time\nopen({str(pids)!r}, 'w').write(str(os.getpid()))\n"
+                    "time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "replay", "controller",
+                             str(PD_GOLDEN), "--controller-cmd", f"{{python}} {hang}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not pids.exists() or not pids.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.05)
+        children = [int(x) for x in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                    .read_text().split()]
+        program = int(pids.read_text())
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out + err
+    assert "interrupted" in err
+    # The program and the broker (the replay's other child) are gone with it.
+    assert program in children and len(children) >= 2
+    for pid in children:
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(
+            f"/proc/{pid}/status").read_text(), f"pid {pid} outlived the replay"
