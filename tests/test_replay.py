@@ -20,6 +20,7 @@ import can
 import numpy as np
 import pytest
 
+from bench import cli
 from bench.embedded_bus import BrokerConfig, BrokerProcess
 from bench.replay import bus as bus_replay
 from bench.replay.drive import DriveSetup, replay_drive, select_node
@@ -370,3 +371,95 @@ def test_compare_matches_per_cob_id_and_counts_what_differs() -> None:
     assert short.missing == 2 and not short.ok
     assert compare(expected, [*expected[:1], OutFrame(TraceFrame(9, 0.0, 0x701, b"\x7f"), 0),
                               *expected[2:]]).first.what.startswith("heartbeat")
+
+
+# -- controller-side replay of a program (--controller-cmd) ------------------------
+
+PD_GOLDEN = ROOT / "recordings" / "pd-example-15kg.mcap"
+
+
+def test_a_program_that_fails_fails_the_replay(tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    code = cli.main(["replay", "controller", str(PD_GOLDEN), "--controller-cmd",
+                     "{python} -c \"import sys; print('error: no drive here'); sys.exit(3)\"",
+                     "--json", str(tmp_path / "out.json")])
+    stdout = capsys.readouterr().out
+    assert code == 1, stdout
+    assert "program: exited (exit code 3)" in stdout
+    assert "the program exited with code 3: no drive here" in stdout
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["program"] == {"ended": "exited", "exit_code": 3, "ok": False,
+                              "log": "no drive here"}
+    assert out["missing"] == out["outputs_expected"] > 0
+
+
+def test_a_hung_program_is_stopped_at_the_timeout_with_its_children(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pids = tmp_path / "pids"
+    # The program starts a child and both hang: the whole group must go.
+    hang = tmp_path / "hang.py"
+    hang.write_text(
+        "import os, subprocess, sys, time\n"
+        "child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)'])\n"
+        f"open({str(pids)!r}, 'w').write(f'{{os.getpid()}} {{child.pid}}')\n"
+        "time.sleep(120)\n")
+    code = cli.main(["replay", "controller", str(PD_GOLDEN), "--controller-cmd",
+                     f"{{python}} {hang}", "--timeout", "4"])
+    stdout = capsys.readouterr().out
+    assert code == 1, stdout
+    assert "program: timeout" in stdout
+    assert "did not finish within 4 s and was stopped" in stdout
+    for pid in map(int, pids.read_text().split()):
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(
+            f"/proc/{pid}/status").read_text(), f"pid {pid} outlived the replay"
+
+
+def test_a_program_that_cannot_start_is_bad_input(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    for cmd, why in (("./no-such-program --node {node}", "command not found"),
+                     ("{python} x.py {nodes}", "unknown placeholder {nodes}")):
+        code = cli.main(["replay", "controller", str(PD_GOLDEN), "--controller-cmd", cmd,
+                         "--json", str(tmp_path / "out.json")])
+        out, err = capsys.readouterr()
+        assert code == 2, out + err
+        assert err.startswith("error: --controller-cmd") and why in err
+        assert len(err.strip().splitlines()) == 1 and not out
+        assert not (tmp_path / "out.json").exists()
+    with pytest.raises(SystemExit) as exited:
+        cli.main(["replay", "controller", str(PD_GOLDEN), "--law", "ppi",
+                  "--controller-cmd", "{python} x.py"])
+    assert exited.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
+
+
+def test_ctrl_c_stops_the_program_and_its_bus(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    pids = tmp_path / "pids"
+    hang = tmp_path / "hang.py"
+    hang.write_text(f"import os, time\nopen({str(pids)!r}, 'w').write(str(os.getpid()))\n"
+                    "time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-m", "bench.cli", "replay", "controller",
+                             str(PD_GOLDEN), "--controller-cmd", f"{{python}} {hang}"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not pids.exists() or not pids.read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.05)
+        children = [int(x) for x in Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+                    .read_text().split()]
+        program = int(pids.read_text())
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out + err
+    assert "interrupted" in err
+    # The program and the broker (the replay's other child) are gone with it.
+    assert program in children and len(children) >= 2
+    for pid in children:
+        assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(
+            f"/proc/{pid}/status").read_text(), f"pid {pid} outlived the replay"
