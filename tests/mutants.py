@@ -601,6 +601,7 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, only: tuple[str, ...]
     from bench.config import BusConfig
     from bench.conformance.emulator import emulator_args, wait_for_boot
     from bench.embedded_bus import BrokerConfig, BrokerProcess
+    from bench.lifeline import child_env
 
     workdir.mkdir(parents=True, exist_ok=True)
     channel = f"mut{os.getpid()}{''.join(c for c in name if c.isalnum())[:40]}"
@@ -609,9 +610,9 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, only: tuple[str, ...]
     drive_cmd = emulator_args(bus, node_id)
     assert drive_cmd[1:3] == ["-m", "drive_emulator"], drive_cmd
     drive_cmd[1:3] = ["-m", "tests.mutants", name]
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"]
-                                     if env.get("PYTHONPATH") else "")
+    # Both children die with this process (a SIGTERM'd pytest takes them along),
+    # and import this checkout first.
+    env = child_env()
     log_path = workdir / "drive.log"
     junit = workdir / "conformance.xml"
     suite_cmd = [sys.executable, "-m", "bench.cli", "conformance", "--no-emulator",

@@ -9,13 +9,14 @@ from pathlib import Path
 
 import pytest
 
+from bench import cli
 from bench.cli import SUBCOMMANDS
 
 ROOT = Path(__file__).resolve().parents[1]
 
+#: Fresh interpreters: ``hilbench --help`` builds every subcommand's parser there.
 COMMANDS = [
     ["-m", "bench.cli"],
-    *[["-m", "bench.cli", name] for name in SUBCOMMANDS],
     ["-m", "drive_emulator"],
     ["-m", "bench.controller"],
     ["-m", "bench.embedded_bus"],
@@ -28,6 +29,17 @@ def test_help(command: list[str]) -> None:
                           text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert "usage:" in proc.stdout
+
+
+@pytest.mark.parametrize("name", SUBCOMMANDS)
+def test_subcommand_help(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    # The parsers are the ones `hilbench --help` built in a fresh interpreter above; a
+    # subcommand's --help stops at its parser, so it runs here without a process start.
+    with pytest.raises(SystemExit) as exit_:
+        cli.main([name, "--help"])
+    out = capsys.readouterr().out
+    assert exit_.value.code == 0, out
+    assert out.startswith(f"usage: hilbench {name}")
 
 
 def test_controller_without_a_drive_fails_cleanly(tmp_path: Path) -> None:

@@ -21,6 +21,7 @@ import can
 import pytest
 
 from bench import cli
+from bench.config import timing_slack
 from bench.conformance import (
     CATEGORIES,
     CaseResult,
@@ -363,8 +364,10 @@ def test_draining_a_device_that_never_goes_quiet_is_bounded() -> None:
         finally:
             stop.set()
             t.join()
-        assert 0.5 <= took < 2.0 and n > 10
+        # At least its longest; the upper bounds (a drain that never ends fails them)
+        # leave room for a loaded machine.
+        assert 0.5 <= took < 2.0 * timing_slack() and n > 10
         # Quiet again, it ends at once.
         tester.drain()
         t0 = time.monotonic()
-        assert tester.drain() == 0 and time.monotonic() - t0 < 0.5
+        assert tester.drain() == 0 and time.monotonic() - t0 < 0.5 * timing_slack()

@@ -68,7 +68,10 @@ def test_killing_the_run_takes_every_child_along(tmp_path: Path, sig: signal.Sig
         os.kill(run.pid, sig)
         killed = time.monotonic()
         run.wait(30)
-        while any(alive(p) for p in kids) and time.monotonic() - killed < 10:
+        # The promise is 1 s; the bound leaves room for a loaded machine (an orphan
+        # lives on for good, so it still fails).
+        bound = 10 * timing_slack()
+        while any(alive(p) for p in kids) and time.monotonic() - killed < bound:
             time.sleep(0.02)
         gone_after = time.monotonic() - killed
         left = {p: c for p, c in kids.items() if alive(p)}
