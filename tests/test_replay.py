@@ -12,14 +12,16 @@ import json
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 import pytest
 
+from bench import cli
 from bench.embedded_bus import BrokerConfig, BrokerProcess
 from bench.replay import bus as bus_replay
 from bench.replay.drive import DriveSetup, replay_drive, select_node
@@ -130,6 +132,19 @@ def test_a_trace_written_by_python_can_replays_identically(trace: Trace, tmp_pat
 # -- bad input -----------------------------------------------------------------
 
 
+@pytest.fixture
+def here(capsys: pytest.CaptureFixture[str]
+         ) -> Callable[..., subprocess.CompletedProcess[str]]:
+    """``hilbench ARGS`` in this process, for refusals decided before anything starts
+    (the process start is what a subprocess would add; exit codes as ``main`` returns them)."""
+    def run(*args: str) -> subprocess.CompletedProcess[str]:
+        capsys.readouterr()
+        code = cli.main(list(args))
+        out = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, out.out, out.err)
+    return run
+
+
 def _bad(proc: subprocess.CompletedProcess[str], *words: str) -> None:
     assert proc.returncode == 2, proc.stdout + proc.stderr
     err = proc.stderr.strip().splitlines()
@@ -138,14 +153,14 @@ def _bad(proc: subprocess.CompletedProcess[str], *words: str) -> None:
         assert w in err[-1], err[-1]
 
 
-def test_an_unknown_format_is_refused(tmp_path: Path) -> None:
+def test_an_unknown_format_is_refused(tmp_path: Path, here: Callable[..., Any]) -> None:
     path = tmp_path / "trace.xyz"
     path.write_text("not a trace\n")
-    _bad(hilbench("replay", "drive", str(path)), "unknown trace format", ".xyz")
-    _bad(hilbench("replay", "bus", str(path)), "unknown trace format")
+    _bad(here("replay", "drive", str(path)), "unknown trace format", ".xyz")
+    _bad(here("replay", "bus", str(path)), "unknown trace format")
     fake = tmp_path / "fake.mcap"
     fake.write_bytes(b"not mcap at all")
-    _bad(hilbench("replay", "drive", str(fake)), "not an MCAP file")
+    _bad(here("replay", "drive", str(fake)), "not an MCAP file")
 
 
 def test_a_truncated_recording_is_refused_unless_accepted(runs: dict[str, Path],
@@ -211,10 +226,10 @@ def test_frames_of_several_nodes_need_a_choice(trace: Trace, tmp_path: Path) -> 
     _bad(hilbench("replay", "drive", str(path), "--node", "5"), "node 5 sent no frames")
 
 
-def test_bad_tolerances_are_refused(runs: dict[str, Path]) -> None:
+def test_bad_tolerances_are_refused(runs: dict[str, Path], here: Callable[..., Any]) -> None:
     rec = str(runs["base"] / "recording.mcap")
-    _bad(hilbench("replay", "drive", rec, "--tol", "0x6064"), "--tol")
-    _bad(hilbench("replay", "drive", rec, "--tol", "0x6064=-1"), "--tol")
+    _bad(here("replay", "drive", rec, "--tol", "0x6064"), "--tol")
+    _bad(here("replay", "drive", rec, "--tol", "0x6064=-1"), "--tol")
 
 
 # -- onto a bus ----------------------------------------------------------------
@@ -287,10 +302,11 @@ def test_the_cli_filters_loops_and_reports_both_players(runs: dict[str, Path], t
     assert "end drift" in proc.stdout
 
 
-def test_a_frame_filter_that_keeps_nothing_is_bad_input(runs: dict[str, Path]) -> None:
-    _bad(hilbench("replay", "bus", str(runs["base"] / "recording.mcap"), "--include", "0x7FF"),
+def test_a_frame_filter_that_keeps_nothing_is_bad_input(runs: dict[str, Path],
+                                                        here: Callable[..., Any]) -> None:
+    _bad(here("replay", "bus", str(runs["base"] / "recording.mcap"), "--include", "0x7FF"),
          "no frame passes")
-    _bad(hilbench("replay", "bus", str(runs["base"] / "recording.mcap"), "--include", "zz"),
+    _bad(here("replay", "bus", str(runs["base"] / "recording.mcap"), "--include", "zz"),
          "no COB-ID")
 
 
