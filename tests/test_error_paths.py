@@ -3,11 +3,16 @@
 0 the run completed and is valid; 1 a process failed (named, with its reason);
 2 bad arguments, refused before any process starts or any file is written;
 3 the run completed but its result is not valid (diverged, saturated).
-Every case runs the real console script in its own process.
+Every case runs the real console script in its own process, except the tables of
+bad arguments: those are refused by ``main`` before anything starts, so each row runs
+``main`` in the test process (the same exit code and stderr), and the first row of
+each table runs the console script too.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import resource
@@ -19,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench import cli
 from bench.metrics import MAX_SATURATED_FRACTION, move_metrics, verdict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,6 +47,18 @@ def assert_usage_error(proc: subprocess.CompletedProcess[str], *words: str) -> N
     assert "Traceback" not in proc.stderr + proc.stdout
     for word in words:
         assert word in lines[0], lines[0]
+
+
+def in_process(*args: str) -> subprocess.CompletedProcess[str]:
+    """``hilbench ARGS`` through ``main`` in this process, stdout and stderr captured;
+    an argument error's ``SystemExit`` is its exit code."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = cli.main(list(args))
+        except SystemExit as exit_:
+            code = exit_.code if isinstance(exit_.code, int) else 2
+    return subprocess.CompletedProcess(list(args), code, out.getvalue(), err.getvalue())
 
 
 def write_controller(path: Path, **change: object) -> Path:
@@ -100,10 +118,23 @@ BAD_RUN_ARGS = [
 def test_run_refuses_bad_arguments_before_starting(args: list[str], word: str,
                                                    tmp_path: Path) -> None:
     out = tmp_path / "out"
-    proc = hilbench("run", "--out", str(out), *args, timeout=60)
-    assert_usage_error(proc, word)
+    assert_usage_error(in_process("run", "--out", str(out), *args), word)
     # The output directory is made just before the first process starts: nothing ran.
     assert not out.exists()
+
+
+def test_the_console_script_refuses_bad_arguments_in_its_own_process(tmp_path: Path) -> None:
+    # The first row of each table, as a user types it: the exit code and the one line
+    # come out of the real process.
+    (args, word), out = BAD_RUN_ARGS[0], tmp_path / "out"
+    assert_usage_error(hilbench("run", "--out", str(out), *args, timeout=60), word)
+    assert not out.exists()
+    (args, word), d = OTHER_BAD[0], tmp_path / "other"
+    d.mkdir()
+    proc = subprocess.run([*HILBENCH, *args], cwd=d, capture_output=True, text=True,
+                          timeout=120)
+    assert_usage_error(proc, word)
+    assert not list(d.iterdir()), "files were written"
 
 
 def test_run_refuses_a_bad_environment_default(tmp_path: Path) -> None:
@@ -357,11 +388,11 @@ OTHER_BAD = [
 
 @pytest.mark.parametrize(("args", "word"), OTHER_BAD, ids=lambda a: " ".join(a)
                          if isinstance(a, list) else None)
-def test_other_commands_refuse_bad_input(args: list[str], word: str, tmp_path: Path) -> None:
+def test_other_commands_refuse_bad_input(args: list[str], word: str, tmp_path: Path,
+                                         monkeypatch: pytest.MonkeyPatch) -> None:
     eds = tmp_path / "garbage.eds"
     eds.write_text("garbage\n")
     args = [str(eds) if a == "EDS" else a for a in args]
-    proc = subprocess.run([*HILBENCH, *args], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120)
-    assert_usage_error(proc, word)
+    monkeypatch.chdir(tmp_path)
+    assert_usage_error(in_process(*args), word)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["garbage.eds"], "files were written"
