@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench import cli
 from bench.identify import frequency_response, modes
 from bench.recording import read_series
 from bench.records import load_record
@@ -104,11 +105,13 @@ def test_a_bus_that_does_not_fit_still_warns(tmp_path: Path) -> None:
     assert warning.startswith("bus overloaded:") and "CAN 1000000 bit/s" in warning
 
 
-def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
+def test_lockstep_runs_are_deterministic(runs: dict[str, tuple[Path, dict]],
+                                        tmp_path: Path) -> None:
+    # The same scenario as the module's 15 kg run, once more in processes of its own.
+    again = tmp_path / "again"
+    run_ok(again, "--load", "15", "--duration", "1.0")
     arrays = []
-    for i in range(2):
-        d = tmp_path / f"r{i}"
-        run_ok(d, "--load", "12.5", "--duration", "0.3")
+    for d in (runs["15kg"][0], again):
         with load_record(d / "drive.rec") as drive, load_record(d / "controller.rec") as ctrl:
             arrays.append({**{f"drive.{k}": drive[k] for k in drive.files if k != "stats_json"},
                            **{f"ctrl.{k}": ctrl[k] for k in ctrl.files
@@ -118,7 +121,7 @@ def test_lockstep_runs_are_deterministic(tmp_path: Path) -> None:
     for k in a:
         assert np.array_equal(a[k], b[k]), k
     # RPDO1 + SYNC + TPDO1 every cycle, TPDO2 every 4th.
-    assert len(a["ctrl.frame_id"]) > 3.25 * 1200
+    assert len(a["ctrl.frame_id"]) > 3.25 * 4000
 
 
 @pytest.mark.parametrize("load", list(Load))
@@ -141,16 +144,25 @@ def test_modes_through_the_whole_loop_match_table2(load: Load, tmp_path: Path) -
         assert measured == pytest.approx(expected, rel=0.03)
 
 
-def test_a_bad_dead_time_is_refused_before_the_drive_starts(tmp_path: Path) -> None:
+def _refused(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    """``hilbench ARGS`` in this process (nothing starts before the refusal): its stderr,
+    after asserting exit code 2."""
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(list(args))
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2, err
+    return err
+
+
+def test_a_bad_dead_time_is_refused_before_the_drive_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     # Once found by the drive process after it started (exit 1); now an argument error.
-    proc = hilbench("run", "--out", str(tmp_path / "x"), "--dead-time-us", "-5")
-    assert proc.returncode == 2
-    assert "--dead-time-us" in proc.stderr and not (tmp_path / "x").exists()
+    err = _refused(capsys, "run", "--out", str(tmp_path / "x"), "--dead-time-us", "-5")
+    assert "--dead-time-us" in err and not (tmp_path / "x").exists()
 
 
-def test_bad_arguments_exit_2(tmp_path: Path) -> None:
-    proc = hilbench("run", "--load", "11")
-    assert proc.returncode == 2 and "invalid choice" in proc.stderr
+def test_bad_arguments_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
+    assert "invalid choice" in _refused(capsys, "run", "--load", "11")
 
 
 def test_ctrl_c_stops_every_process(tmp_path: Path) -> None:
