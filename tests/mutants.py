@@ -584,6 +584,11 @@ def categories_to_run(name: str, whole: bool = False) -> tuple[str, ...]:
     return tuple(c for c in CATEGORIES if c in wanted)
 
 
+#: ``hilbench conformance ARGS`` as ``python -c _SUITE_MAIN conformance ARGS``.
+_SUITE_MAIN = ("import sys; from bench.cli import main; "
+               "sys.exit(main(sys.argv[1:], ('conformance',)))")
+
+
 def run_mutant(name: str, workdir: Path, node_id: int = 1, only: tuple[str, ...] = (),
                timeout_s: float = 240.0) -> MutantRun:
     """Start a broker and the drive with mutant ``name`` on a private embedded-bus
@@ -615,7 +620,9 @@ def run_mutant(name: str, workdir: Path, node_id: int = 1, only: tuple[str, ...]
     env = child_env()
     log_path = workdir / "drive.log"
     junit = workdir / "conformance.xml"
-    suite_cmd = [sys.executable, "-m", "bench.cli", "conformance", "--no-emulator",
+    # hilbench's main with its conformance command alone: the same command, without the
+    # parsers of the others (``run``'s imports the design tools, seconds of CPU per start).
+    suite_cmd = [sys.executable, "-c", _SUITE_MAIN, "conformance", "--no-emulator",
                  *bus.to_args(), "--node", str(node_id), "--junit", str(junit)]
     for category in only:
         suite_cmd += ["--only", category]

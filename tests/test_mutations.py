@@ -3,9 +3,9 @@
 Each mutant of :mod:`tests.mutants` runs as a real drive process (the
 launcher applies one patch, then ``drive_emulator``'s main) on a private
 embedded-bus channel with its broker; the real ``hilbench conformance``
-CLI runs the suite against it with ``--no-emulator`` and its JUnit report
-says which checks failed. The test asserts that the checks the
-mutant names are among them. The unmutated drive, through the same
+CLI (its main with that command alone) runs the suite against it with
+``--no-emulator`` and its JUnit report says which checks failed. The test
+asserts that the checks the mutant names are among them. The unmutated drive, through the same
 launcher, must pass the whole suite: the harness itself adds no failure.
 
 A mutant's run covers the categories of the checks it names
