@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bench import cli
 from bench import scenario as sc
 from bench.campaign import Outcome
 from bench.campaign.report import cases_of, write_junit, write_report
@@ -334,18 +335,24 @@ def hilbench(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
                           text=True, cwd=cwd, env=child_env(), timeout=300)
 
 
-def test_bad_scenarios_exit_2_before_anything_starts(tmp_path: Path) -> None:
+def test_bad_scenarios_exit_2_before_anything_starts(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # Refused by hilbench's main before anything starts: run here, in the test process.
+    def here(*args: str) -> tuple[int, str]:
+        code = cli.main(list(args))
+        return code, capsys.readouterr().err
+
     bad = write(tmp_path, "[plant]\nload = 15\nwheels = 4\n")
     out = tmp_path / "out"
-    run = hilbench("run", str(bad), "--out", str(out))
-    test = hilbench("test", str(bad), str(ROOT / "scenarios"), "--results", str(out))
-    for proc in (run, test):
-        assert proc.returncode == 2, proc.stdout + proc.stderr
-        assert proc.stderr.strip() == f"error: {bad}:3: plant.wheels: unknown key"
+    run = here("run", str(bad), "--out", str(out))
+    test = here("test", str(bad), str(ROOT / "scenarios"), "--results", str(out))
+    for code, err in (run, test):
+        assert code == 2, err
+        assert err.strip() == f"error: {bad}:3: plant.wheels: unknown key"
     assert not out.exists()
     matrix = write(tmp_path, "[matrix]\n'plant.load' = [15, 10]\n", "m.toml")
-    proc = hilbench("run", str(matrix))
-    assert proc.returncode == 2 and "hilbench test" in proc.stderr
+    code, err = here("run", str(matrix))
+    assert code == 2 and "hilbench test" in err
 
 
 def test_a_scenario_file_runs_with_its_criteria_and_is_stored(tmp_path: Path) -> None:
