@@ -40,7 +40,6 @@ from bench.config import BusConfig, timing_slack
 from bench.external import ExternalMaster, MasterOutcome
 from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
-from bench.plots import plot_run
 from bench.records import Record, load_record, peak_rss_mib
 from bench.reference import Reference, SCurve, parse_reference
 from bench.rtsched import DEFAULT_SPIN_S, MAX_PRIORITY
@@ -871,6 +870,8 @@ def collect(s: Scenario, bus: BusConfig, out_dir: Path, run_name: str,
     # A long run is drawn from each pixel column's extremes: no peak is lost and
     # matplotlib never holds millions of points.
     k = envelope(n, [arm_meas_deg, ctrl["tau_cmd_nm"], applied])
+    from bench.plots import plot_run  # matplotlib: once the run is over, not to start one
+
     _write_output(out_dir / "run.png", lambda tmp: plot_run(
         tmp, t[k], arm_meas_deg[k], ref[k], ctrl["tau_cmd_nm"][k], applied[k], title))
     return metrics
@@ -1172,6 +1173,8 @@ def collect_external(s: Scenario, bus: BusConfig, out_dir: Path, ext: ExternalMa
     _write_output(out_dir / "metrics.json", lambda tmp: tmp.write_text(text))
     if series is not None and len(series.time_s) >= 2:
         title = f"external controller, {s.load_kg:g} kg load, {s.amplitude_deg:g} deg S-curve"
+        from bench.plots import plot_run  # matplotlib: once the run is over, not to start one
+
         _write_output(out_dir / "run.png", lambda tmp: plot_run(
             tmp, series.time_s, series.arm_deg, series.ref_deg, series.tau_cmd_nm,
             series.tau_applied_nm, title, arm_label="arm position θa (true, from the drive)"))

@@ -9,7 +9,6 @@ from dataclasses import replace
 from pathlib import Path
 
 from bench.commands._args import integer, number, writable_file
-from bench.design import catalog
 from drive_emulator.plant import Load
 from protocols.errors import ConfigError
 
@@ -71,6 +70,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
 def _run(args: argparse.Namespace) -> int:
     if args.kind in TWO_LINK_KINDS:
         return _two_link(args)
+    from bench.design import catalog
     load = Load.from_kg(args.load)
     ts_s = (args.ts_us or 250.0) * 1e-6
     out: Path = args.out or Path(f"{args.kind}{'-afb' if args.afb else ''}.json")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from bench.config import add_bus_arguments, bus_config_from_args
 from bench.controller.laws import ControllerSpec
-from bench.design import catalog
+from bench.design import names
 from bench.replay import bus as bus_replay
 from bench.replay import golden as golden_module
 from bench.replay.compare import parse_tolerances
@@ -166,7 +166,7 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     c.add_argument("file", type=Path, help="the recording")
     c.add_argument("--node", type=int, help="the node (default: the only drive)")
     which = c.add_mutually_exclusive_group()
-    which.add_argument("--law", choices=catalog.LAWS + catalog.EXCITATIONS,
+    which.add_argument("--law", choices=names.LAWS + names.EXCITATIONS,
                        help="a shipped law, built today (default: the recording's)")
     which.add_argument("--controller", type=Path, help="a controller file (hilbench design)")
     which.add_argument("--controller-cmd", metavar="CMD",

@@ -23,7 +23,7 @@ from bench.commands._args import (
     writable_dir,
 )
 from bench.config import BusConfig, add_bus_arguments, bus_config_from_args
-from bench.design.catalog import LAWS
+from bench.design.names import LAWS
 from bench.metrics import BAND_DEG
 from protocols.errors import ConfigError
 

@@ -30,7 +30,6 @@ from bench.controller.master import (
     load_process_data,
 )
 from bench.controller.options import add_scenario_arguments
-from bench.design import catalog
 from bench.faults.master_side import master_hook
 from bench.faults.spec import parse_all
 from bench.records import SPILL_ROWS, RecordError, RecordWriter, peak_rss_mib, take
@@ -260,6 +259,9 @@ def main(argv: list[str] | None = None) -> int:
         process_data = load_process_data(cfg.node_id, cfg.eds_path)
         max_torque_nm = process_data.units.override(cfg).max_torque_nm
         law: Law
+        if not args.controller:
+            # python-control and scipy take seconds to import: only to build a shipped law.
+            from bench.design import catalog
         if args.controller:
             spec = ControllerSpec.load(args.controller)
             if abs(spec.ts_s - ts_s) > 1e-12:

@@ -47,7 +47,6 @@ from enum import Enum
 
 import can
 import numpy as np
-import scipy.signal
 
 from bench import rtsched
 from bench.config import timing_slack
@@ -207,6 +206,8 @@ class ArmAccelerationEstimator:
     def __init__(self, ts_s: float, gear_ratio: float, counts_per_rev: int,
                  cutoff_hz: float = ACC_FILTER_HZ) -> None:
         self._scale = 2.0 * math.pi * gear_ratio / counts_per_rev / (ts_s * ts_s)
+        import scipy.signal  # only the acceleration-feedback laws pay for its import
+
         b, a = scipy.signal.butter(2, cutoff_hz, fs=1.0 / ts_s)
         self.lowpass = (tuple(float(x) for x in b), tuple(float(x) for x in a))
         self.ts_s = ts_s

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from bench.commands._args import number
-from bench.design import catalog
+from bench.design import names
 from bench.reference import CsvReference, parse_reference
 
 LOADS_KG = [15.0, 12.5, 10.0]
@@ -31,7 +31,7 @@ def reference_spec(text: str) -> str:
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """The law, the feedforward's load, the move and the clock."""
     law = p.add_mutually_exclusive_group()
-    law.add_argument("--law", choices=catalog.LAWS + catalog.EXCITATIONS + TWO_LINK_LAWS,
+    law.add_argument("--law", choices=names.LAWS + names.EXCITATIONS + TWO_LINK_LAWS,
                      default="2dof-ppi",
                      help="control law: ppi = 1-DoF P-PI, 2dof-ppi = P-PI + co-prime "
                      "feedforward; chirp = open-loop torque sweep for identification; "

@@ -11,14 +11,12 @@ from bench.design.afb import DEFAULT_RD, afb_gain
 from bench.design.discrete import DiscreteSS
 from bench.design.feedforward import DEFAULT_WC_RAD_S, feedforward_system
 from bench.design.models import TwoMassModel
+from bench.design.names import LAWS
 from bench.design.ppi import PpiGains, position_controller, velocity_controller
 from drive_emulator.axis import TS_S
 from drive_emulator.plant import Load, arm_params
 from protocols.errors import ConfigError
 
-LAWS = ("ppi", "2dof-ppi", "ppi-afb", "hinf", "hinf-afb")
-#: Open-loop excitations for identification (no controller file).
-EXCITATIONS = ("chirp",)
 #: The committed H-inf design (``hilbench design hinf --out bench/data/hinf.json``).
 HINF_FILE = "hinf.json"
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import control
 import numpy as np
+
+if TYPE_CHECKING:  # python-control is imported where a design is made, not to step one
+    import control
 
 
 @dataclass(frozen=True)
@@ -22,6 +24,8 @@ class DiscreteSS:
     @classmethod
     def from_continuous(cls, sys: control.StateSpace, ts_s: float) -> DiscreteSS:
         """Tustin (bilinear) discretization, as the paper does (section 5)."""
+        import control
+
         sysd = control.c2d(sys, ts_s, method="tustin")
         return cls(
             np.atleast_2d(np.asarray(sysd.A, float)),
@@ -34,6 +38,8 @@ class DiscreteSS:
     @classmethod
     def from_continuous_zoh(cls, sys: control.StateSpace, ts_s: float) -> DiscreteSS:
         """Zero-order-hold equivalent (exact at the samples for inputs held per cycle)."""
+        import control
+
         sysd = control.c2d(sys, ts_s, method="zoh")
         return cls(
             np.atleast_2d(np.asarray(sysd.A, float)),

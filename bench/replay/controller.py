@@ -23,7 +23,6 @@ import can
 
 from bench.controller.laws import CascadeLaw, ChirpExcitation, ControllerSpec, Law
 from bench.controller.master import Clock, Master, MasterConfig, load_process_data
-from bench.design import catalog
 from bench.reference import SCurve
 from bench.replay.compare import Comparison, OutFrame, PdoDecoder, compare
 from bench.replay.drive import DriveSetup, ProcessConfig, check_trace
@@ -134,6 +133,8 @@ def recorded_law(trace: Trace, law: str | None = None,
         elif name is None:
             raise TraceError(f"{trace.path} names no law; choose one with --law or --controller")
         else:
+            from bench.design import catalog  # python-control: only to build a law
+
             spec = catalog.build(str(name), ff, ts_s)
     if abs(spec.ts_s - ts_s) > 1e-12:
         raise TraceError(f"controller designed for Ts={spec.ts_s} s, recording's cycle is "
