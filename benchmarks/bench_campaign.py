@@ -33,6 +33,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _machine import cpu_model, load_avg  # noqa: E402
+
 from bench.lifeline import child_env  # noqa: E402
 
 TWELVE = """
@@ -46,18 +48,6 @@ duration = {duration}
 [criteria]
 late_cycles = 0
 """
-
-
-def cpu_model() -> str:
-    with open("/proc/cpuinfo") as f:
-        for line in f:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return "unknown"
-
-
-def load_avg() -> str:
-    return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def hilbench(*args: str) -> int:

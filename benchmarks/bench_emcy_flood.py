@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, os.fspath(Path(__file__).resolve().parents[1]))
+
+from _machine import cpu_model
 
 from bench.config import BusConfig
 from bench.conformance.client import Tester
@@ -56,16 +57,6 @@ def flood(t: Tester, seconds: float) -> tuple[int, int, float, int]:
     emcys = len(seen)
     span = (max(seen) - min(seen)) if len(seen) > 1 else 0.0
     return sent, emcys, span, t.read_uint(0x1003, 0)
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "?"
 
 
 def main() -> int:

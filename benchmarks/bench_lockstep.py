@@ -32,11 +32,9 @@ Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K] [--only-ben
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import multiprocessing as mp
 import os
-import platform
 import socket
 import statistics
 import subprocess
@@ -49,6 +47,8 @@ import can
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _machine import cpu_model  # noqa: E402
 
 from bench.config import BusConfig  # noqa: E402
 from bench.embedded_bus import BrokerConfig, BrokerProcess  # noqa: E402
@@ -110,15 +110,6 @@ def floor_cycles_per_s(cycles: int) -> float:
         a.close()
         peer.wait(10)
     return cycles / dt
-
-
-def cpu_model() -> str:
-    """The CPU's model name and count (Linux), else the platform's processor string."""
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip() + f" x {os.cpu_count()}"
-    return platform.processor() or "unknown CPU"
 
 
 def uptime() -> str:

@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -44,6 +43,8 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _machine import cpu_model  # noqa: E402
 
 from bench.config import BusConfig  # noqa: E402
 from bench.rtsched import DEFAULT_SPIN_S  # noqa: E402
@@ -55,14 +56,6 @@ OPTIONS = ("sleep", "spin", "spin+fifo", "spin+fifo+telemetry")
 _HOG = ("import ctypes, signal\n"
         "ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)\n"
         "while True:\n    pass\n")
-
-
-def cpu_model() -> str:
-    with open("/proc/cpuinfo") as f:
-        for line in f:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
 
 
 def uptime() -> str:

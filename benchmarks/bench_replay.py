@@ -42,6 +42,8 @@ import can
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _machine import cpu_model  # noqa: E402
+
 from bench.config import BusConfig  # noqa: E402
 from bench.embedded_bus import BrokerConfig, BrokerProcess  # noqa: E402
 from bench.replay import bus as replay  # noqa: E402
@@ -55,16 +57,6 @@ def _drain(channel: str, runtime_dir: str, ready: Any, stop: Any) -> None:
     while bus.recv(timeout=0.1) is not None or not stop.is_set():
         pass
     bus.shutdown()
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
 
 
 def make_trace(seconds: float, out: Path) -> Path:

@@ -28,6 +28,8 @@ import struct
 import time
 from collections.abc import Callable
 
+from _machine import cpu_model
+
 from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode
 from drive_emulator.plant import arm_params
@@ -78,23 +80,12 @@ def two_link_drives(cycles: int) -> float:
     return cycles / (time.perf_counter() - t)
 
 
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--cycles", type=int, default=2000)
     p.add_argument("--repeat", type=int, default=5)
     args = p.parse_args()
-    print(f"CPU: {_cpu()} ({os.cpu_count()} cores); load before: {os.getloadavg()}")
+    print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load before: {os.getloadavg()}")
     for name, fn in (("single-axis drive (baseline)", single_axis),
                      ("two-link plant", two_link_plant),
                      ("two-link drives (2 nodes + plant)", two_link_drives)):

@@ -30,16 +30,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
+from _machine import cpu_model
 
 
 def _run(argv: list[str], out: Path, telemetry: bool) -> float:
@@ -65,7 +56,7 @@ def main() -> None:
                    "quarter of it: the same number of cycles at 250 us)")
     p.add_argument("--telemetry", action="store_true", help="record the runs too")
     args = p.parse_args()
-    print(f"CPU: {_cpu()} ({os.cpu_count()} cores); load before: {os.getloadavg()}")
+    print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load before: {os.getloadavg()}")
     rates: dict[str, list[float]] = {"single-axis": [], "two-link": []}
     with tempfile.TemporaryDirectory(prefix="bench-two-link-loop-") as tmp:
         for k in range(args.rounds):

@@ -35,16 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-
-def _cpu() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown CPU"
+from _machine import cpu_model
 
 
 def _run(argv: list[str], out: Path) -> dict[str, Any]:
@@ -81,7 +72,7 @@ def main() -> None:
                    help="simulated seconds of the two-link run (the single axis runs half "
                    "of it: twice the cycles at 250 us)")
     args = p.parse_args()
-    print(f"CPU: {_cpu()} ({os.cpu_count()} cores); load before: {os.getloadavg()}")
+    print(f"CPU: {cpu_model()} ({os.cpu_count()} cores); load before: {os.getloadavg()}")
     rows: dict[str, list[dict[str, Any]]] = {"single-axis": [], "two-link": []}
     plant: list[float] = []
     with tempfile.TemporaryDirectory(prefix="bench-two-link-rt-") as tmp:
