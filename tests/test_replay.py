@@ -129,6 +129,19 @@ def test_a_trace_written_by_python_can_replays_identically(trace: Trace, tmp_pat
     assert f"({suffix[1:]} trace)" in proc.stdout and "identical:" in proc.stdout
 
 
+def test_a_logger_s_own_frames_before_the_boot_up_do_not_hide_the_power_on(
+        trace: Trace, tmp_path: Path) -> None:
+    # A candump log of a vcan run holds the witness's marker frames (another ID, no
+    # node's) before the drive boots: the power-on is in the trace and is compared.
+    assert trace.frames[0].cob_id == 0x701 and trace.frames[0].data == b"\x00"
+    first = trace.frames[0]
+    marker = replace(first, cob_id=0x7FE, data=b"\x00", t_s=first.t_s - 1e-3)
+    path = _frames_to(tmp_path / "marked.log", [marker, *trace.frames])
+    proc = hilbench("replay", "drive", str(path))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "identical:" in proc.stdout and "power-on" not in proc.stdout
+
+
 # -- bad input -----------------------------------------------------------------
 
 

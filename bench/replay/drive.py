@@ -291,6 +291,17 @@ def _outputs(node: DriveNode, od: ObjectDictionary) -> set[int]:
     return ids
 
 
+def _inputs(od: ObjectDictionary, node_id: int, sync_id: int) -> set[int]:
+    """The COB-IDs the node takes in: NMT, SYNC, its SDO requests, its valid RPDOs."""
+    ids = {cob.NMT_ID, sync_id, cob.sdo_rx_id(node_id)}
+    for n in range(512):
+        if 0x1400 + n in od:
+            value = od.get(0x1400 + n, 1)
+            if isinstance(value, int) and not value & (1 << 31):
+                ids.add(value & 0x7FF)
+    return ids
+
+
 def replay_drive(trace: Trace, setup: DriveSetup,
                  tolerances: Mapping[str, float] | None = None) -> DriveReplay:
     """Feed the trace's master frames to a new drive and compare its answers.
@@ -313,15 +324,18 @@ def replay_drive(trace: Trace, setup: DriveSetup,
     own = _outputs(node, od)
     sdo_rx = cob.sdo_rx_id(setup.node_id)
     boot = node.boot(t0 if realtime else None)
+    sync_id = _int(od.get(0x1005)) & 0x7FF if 0x1005 in od else cob.SYNC_ID
+    # The first frame the node takes in: frames of other nodes or of a tool (a
+    # logger's marker) before it say nothing of whether the power-on was recorded.
+    inputs = _inputs(od, setup.node_id, sync_id)
     first_input = next((fr.seq for fr in trace.frames
-                        if fr.is_data and fr.cob_id not in own), math.inf)
+                        if fr.is_data and fr.cob_id in inputs), math.inf)
     recorded_before = any(fr.cob_id in own for fr in trace.frames if fr.seq < first_input)
     result = DriveReplay(Comparison())
     if recorded_before:
         got += [OutFrame(TraceFrame(-1, t0, c, d), 0, decoder.decode(c, d)) for c, d in boot]
     else:
         result.power_on_skipped = len(boot)
-    sync_id = _int(od.get(0x1005)) & 0x7FF if 0x1005 in od else cob.SYNC_ID
     cycle = 0
     for fr in trace.frames:
         if not fr.is_data:
