@@ -25,12 +25,11 @@ from bench.controller.laws import CascadeLaw, ChirpExcitation, ControllerSpec, L
 from bench.controller.master import Clock, Master, MasterConfig, load_process_data
 from bench.reference import SCurve
 from bench.replay.compare import Comparison, OutFrame, PdoDecoder, compare
-from bench.replay.drive import DriveSetup, ProcessConfig, check_trace
+from bench.replay.drive import DriveSetup, ProcessConfig, check_trace, outputs_of
 from bench.replay.trace import Trace, TraceError, TraceFrame
 from drive_emulator.plant import Load
 from protocols import cob
 from protocols.errors import HilBenchError
-from protocols.od import ObjectDictionary
 
 CONTROLLER = ProcessConfig(
     name="controller",
@@ -163,7 +162,7 @@ def replay_controller(trace: Trace, node_id: int, law: str | None = None,
     od = DriveSetup(node_id=node_id).dictionary()
     check_trace(trace, od, node_id)
     name, the_law = recorded_law(trace, law, spec)
-    drive_ids = _outputs_of(node_id, od)
+    drive_ids = outputs_of(node_id, od)
     triggers = (cob.NMT_ID, cob.SYNC_ID, cob.sdo_rx_id(node_id))
     counts = [0, 0, 0]
     gated, expected = [], []
@@ -203,12 +202,3 @@ def replay_controller(trace: Trace, node_id: int, law: str | None = None,
     return result
 
 
-def _outputs_of(node_id: int, od: ObjectDictionary) -> set[int]:
-    """The node's own COB-IDs: EMCY, SDO response, heartbeat, its valid TPDOs."""
-    ids = {cob.emcy_id(node_id), cob.sdo_tx_id(node_id), cob.heartbeat_id(node_id)}
-    for n in range(512):
-        if 0x1800 + n in od:
-            value = od.get(0x1800 + n, 1)
-            if isinstance(value, int) and not value & (1 << 31):
-                ids.add(value & 0x7FF)
-    return ids

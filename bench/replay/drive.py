@@ -280,26 +280,27 @@ def _int(value: object) -> int:
     return value
 
 
-def _outputs(node: DriveNode, od: ObjectDictionary) -> set[int]:
-    ids = {cob.emcy_id(node.node_id), cob.sdo_tx_id(node.node_id),
-           cob.heartbeat_id(node.node_id)}
+def _valid_pdo_ids(od: ObjectDictionary, comm_base: int) -> set[int]:
+    """The COB-IDs of the valid PDOs whose communication objects start at ``comm_base``
+    (0x1400 RPDOs, 0x1800 TPDOs)."""
+    ids = set()
     for n in range(512):
-        if 0x1800 + n in od:
-            value = od.get(0x1800 + n, 1)
+        if comm_base + n in od:
+            value = od.get(comm_base + n, 1)
             if isinstance(value, int) and not value & (1 << 31):
                 ids.add(value & 0x7FF)
     return ids
+
+
+def outputs_of(node_id: int, od: ObjectDictionary) -> set[int]:
+    """The node's own COB-IDs: EMCY, SDO response, heartbeat, its valid TPDOs."""
+    return {cob.emcy_id(node_id), cob.sdo_tx_id(node_id), cob.heartbeat_id(node_id),
+            *_valid_pdo_ids(od, 0x1800)}
 
 
 def _inputs(od: ObjectDictionary, node_id: int, sync_id: int) -> set[int]:
     """The COB-IDs the node takes in: NMT, SYNC, its SDO requests, its valid RPDOs."""
-    ids = {cob.NMT_ID, sync_id, cob.sdo_rx_id(node_id)}
-    for n in range(512):
-        if 0x1400 + n in od:
-            value = od.get(0x1400 + n, 1)
-            if isinstance(value, int) and not value & (1 << 31):
-                ids.add(value & 0x7FF)
-    return ids
+    return {cob.NMT_ID, sync_id, cob.sdo_rx_id(node_id), *_valid_pdo_ids(od, 0x1400)}
 
 
 def replay_drive(trace: Trace, setup: DriveSetup,
@@ -321,7 +322,7 @@ def replay_drive(trace: Trace, setup: DriveSetup,
     got: list[OutFrame] = []
     expected: list[OutFrame] = []
     decoder = PdoDecoder(od)
-    own = _outputs(node, od)
+    own = outputs_of(setup.node_id, od)
     sdo_rx = cob.sdo_rx_id(setup.node_id)
     boot = node.boot(t0 if realtime else None)
     sync_id = _int(od.get(0x1005)) & 0x7FF if 0x1005 in od else cob.SYNC_ID
@@ -363,7 +364,7 @@ def replay_drive(trace: Trace, setup: DriveSetup,
         if fr.cob_id in (sdo_rx, cob.NMT_ID):
             # Only SDO writes and NMT resets change a mapping or a COB-ID.
             decoder = PdoDecoder(od)
-            own = _outputs(node, od)
+            own = outputs_of(setup.node_id, od)
     result.comparison = compare(expected, got, tolerances)
     result.outputs_expected, result.outputs_got, result.cycles = len(expected), len(got), cycle
     if result.power_on_skipped:

@@ -34,8 +34,7 @@ import can
 from bench import external
 from bench.config import BusConfig
 from bench.replay.compare import Comparison, OutFrame, PdoDecoder, compare
-from bench.replay.controller import _outputs_of
-from bench.replay.drive import DriveSetup, check_trace
+from bench.replay.drive import DriveSetup, check_trace, outputs_of
 from bench.replay.trace import Trace, TraceError, TraceFrame
 from protocols import cob
 from protocols.errors import BusError
@@ -106,7 +105,7 @@ def plan(trace: Trace, node_id: int) -> _Plan:
                          "replays controller-side frame for frame")
     od = DriveSetup(node_id=node_id).dictionary()
     check_trace(trace, od, node_id)
-    drive_ids = _outputs_of(node_id, od)
+    drive_ids = outputs_of(node_id, od)
     triggers = (cob.NMT_ID, cob.SYNC_ID, cob.sdo_rx_id(node_id))
     counts = [0, 0, 0]
     gated: list[tuple[TraceFrame, tuple[int, int, int]]] = []
