@@ -184,7 +184,8 @@ def _tie() -> None:
 
 def start(args: list[str], env: dict[str, str], log: Any, cwd: Path | None = None
           ) -> subprocess.Popen[bytes]:
-    """Start the program in its own session, its output into ``log`` (a ``_LogTee``).
+    """Start the program in its own session, its output into ``log``
+    (a :class:`bench.childlog.LogTee`).
 
     Raises
     ------

@@ -24,17 +24,16 @@ import secrets
 import signal
 import subprocess
 import sys
-import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
 from bench.atomic import write_whole
+from bench.childlog import LogTee
 from bench.commands._args import EXIT_FAILED, EXIT_INVALID, EXIT_OK, integer, number
 from bench.config import BusConfig, timing_slack
 from bench.external import ExternalMaster, MasterOutcome
@@ -324,7 +323,7 @@ class _Recorder:
     """The run's ``hilbench record`` process: started before the children, stopped after."""
 
     def __init__(self, s: Any, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
-                 run_name: str, env: dict[str, str], log: _LogTee,
+                 run_name: str, env: dict[str, str], log: LogTee,
                  sources: tuple[str, ...] | None = None) -> None:
         self.path = plan.path or out_dir / "recording.mcap"
         self.log = log
@@ -381,66 +380,9 @@ class _Recorder:
         return RecorderOutcome(self.path, stats, f"recording failed: {why}")
 
 
-class _LogTee:
-    """A child's output, into its log file while the disk takes it and its last lines
-    in memory: a full disk (or a log file that cannot be written at all) never hides
-    why a process failed."""
-
-    def __init__(self, path: Path, keep: int = 50) -> None:
-        self.path = path
-        self.lines: deque[str] = deque(maxlen=keep)
-        self._thread: threading.Thread | None = None
-        self._file: IO[bytes] | None = None
-        with contextlib.suppress(OSError):  # then the lines are kept in memory only
-            self._file = open(path, "wb")  # noqa: SIM115 - closed by the pump or close()
-
-    def start(self, args: list[str], env: dict[str, str], **popen: Any
-              ) -> subprocess.Popen[bytes]:
-        """Start the child with its stdout and stderr into this tee (``popen``: more
-        :class:`subprocess.Popen` arguments)."""
-        proc = subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, **popen)
-        assert proc.stdout is not None
-        self._thread = threading.Thread(target=self._pump, args=(proc.stdout,),
-                                        name=f"log {self.path.name}", daemon=True)
-        self._thread.start()
-        return proc
-
-    def _pump(self, stream: IO[bytes]) -> None:
-        with stream:
-            for raw in iter(stream.readline, b""):
-                self.lines.append(raw.decode(errors="replace").rstrip())
-                if self._file is None:
-                    continue
-                try:
-                    self._file.write(raw)
-                    self._file.flush()
-                except OSError:
-                    self._close_file()
-
-    def _close_file(self) -> None:
-        f, self._file = self._file, None
-        if f is not None:
-            with contextlib.suppress(OSError):  # the disk is full; the lines are in memory
-                f.close()
-
-    def close(self, timeout_s: float = 5.0) -> None:
-        """Wait for the child's last lines (its pipe closes when it exits)."""
-        if self._thread is not None:
-            self._thread.join(timeout=timeout_s)
-        self._close_file()
-
-    def reason(self, lines: int = 5) -> str:
-        """Why the (exited) child failed: its ``error`` lines if it wrote any (a process of
-        the bench says why in one), else its last ``lines`` lines."""
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        return _reason(list(self.lines), lines)
-
-
 @contextlib.contextmanager
-def _tees(paths: dict[str, Path]) -> Iterator[dict[str, _LogTee]]:
-    tees = {name: _LogTee(path) for name, path in paths.items()}
+def _tees(paths: dict[str, Path]) -> Iterator[dict[str, LogTee]]:
+    tees = {name: LogTee(path) for name, path in paths.items()}
     try:
         yield tees
     finally:
@@ -466,14 +408,6 @@ def _processes() -> Iterator[list[subprocess.Popen[bytes]]]:
                 p.wait()
 
 
-def _reason(text: list[str], lines: int = 5) -> str:
-    errors = [line.strip().removeprefix("error: ") for line in text
-              if line.lower().startswith("error:") or ": error: " in line.lower()]
-    if errors:
-        return " | ".join(dict.fromkeys(errors[-3:]))
-    return " | ".join(line for line in text[-lines:] if line.strip()) or "(no output)"
-
-
 def _write_output(path: Path, write: Any) -> None:
     """Write one of the run's outputs through a temporary file: on a full disk the
     output is absent rather than half written, and the error names the file."""
@@ -494,7 +428,7 @@ class _RunTelemetry:
 
 
 def _start_telemetry(s: Any, bus: BusConfig, plan: RecordingPlan | None, out_dir: Path,
-                     run_name: str, env: dict[str, str], tees: dict[str, _LogTee],
+                     run_name: str, env: dict[str, str], tees: dict[str, LogTee],
                      procs: list[subprocess.Popen[bytes]], stack: contextlib.ExitStack,
                      sources: tuple[str, ...] | None = None) -> _RunTelemetry:
     """The recorder (if the plan has one) and the tap on the bus, started before the
@@ -615,7 +549,7 @@ class ControllerDied(RunError):
 
 
 def _wait_for(drive: subprocess.Popen[bytes], ctrl: subprocess.Popen[bytes],
-              tees: dict[str, _LogTee], timeout: float,
+              tees: dict[str, LogTee], timeout: float,
               bus_gone: Callable[[], str | None] | None = None,
               tolerate: frozenset[int] = frozenset()) -> None:
     """Wait for the controller to end its run, then stop the drive; raise if either

@@ -154,8 +154,8 @@ def replay_program(trace: Trace, node_id: int, command: str,
     BusError
         The embedded bus could not be started.
     """
+    from bench.childlog import LogTee
     from bench.embedded_bus import BrokerConfig, BrokerProcess
-    from bench.runner import _LogTee
 
     external.check_startable(command)
     p = plan(trace, node_id)
@@ -176,7 +176,7 @@ def replay_program(trace: Trace, node_id: int, command: str,
             channel=bus_cfg.channel, bitrate=bus_cfg.bitrate,
             data_bitrate=bus_cfg.data_bitrate if fd else None)))
         bus = stack.enter_context(bus_cfg.open())
-        log = _LogTee(log_path if log_path is not None else work / "controller.log")
+        log = LogTee(log_path if log_path is not None else work / "controller.log")
         stack.callback(log.close)
         player = _Player(bus, p, PdoDecoder(DriveSetup(node_id=node_id).dictionary()))
         player.release()  # what the drive sent before any master frame (its boot-up)
