@@ -6,6 +6,13 @@ which appends them to one ``.npy`` file per column and empties the lists. So
 memory stays flat however long the run, and the end of a run only writes the
 last chunk and the files' headers.
 
+In a real-time process the writer works in the background
+(``RecordWriter(path, background=True)``): the loop thread only hands over
+copies of the lists, and a thread of the writer converts them into arrays in
+pieces of :data:`PIECE_ROWS` rows and writes them, so a spill never stalls a
+cycle by the milliseconds a whole chunk's conversion takes (the interpreter
+lock changes hands between pieces; see :func:`bench.rtsched.apply`).
+
 A record is a directory::
 
     drive.rec/
@@ -23,8 +30,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import queue
 import shutil
-from collections.abc import Iterator, Mapping
+import threading
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -37,6 +46,10 @@ __all__ = ["Record", "RecordError", "RecordWriter", "load_record", "peak_rss_mib
 
 #: Rows a process keeps in its lists before they go to disk.
 SPILL_ROWS = 2048
+
+#: Rows a background writer converts at a time: each piece holds the interpreter
+#: lock for tens of microseconds, not the milliseconds of a whole chunk.
+PIECE_ROWS = 256
 
 _MAGIC = b"\x93NUMPY\x01\x00"
 #: Fixed length of the header we write (magic + length + dict, padded): room for
@@ -95,16 +108,25 @@ class RecordWriter:
     partial directory is then removed (:meth:`abort`) and nothing is left.
     """
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, background: bool = False) -> None:
         self.path = Path(path)
         self.part = self.path.with_name(self.path.name + ".part")
         self._columns: dict[str, _Column] = {}
         self._dtypes: dict[str, np.dtype[Any]] = {}
+        self._queue: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...]] | None] | None
+        self._queue = None
+        self._thread: threading.Thread | None = None
+        self._failed: RecordError | None = None
         try:
             shutil.rmtree(self.part, ignore_errors=True)
             self.part.mkdir(parents=False)
         except OSError as err:
             raise self._error(err) from err
+        if background:
+            self._queue = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._work, name=f"record {self.path.name}",
+                                            daemon=True)
+            self._thread.start()
 
     def _error(self, err: OSError) -> RecordError:
         self.abort()
@@ -115,18 +137,75 @@ class RecordWriter:
         self._dtypes[name] = np.dtype(dtype)
 
     def append(self, columns: Mapping[str, Any]) -> None:
-        """Append rows: column name -> sequence of rows (every column may differ in length)."""
+        """Append rows: column name -> sequence of rows (every column may differ in length).
+
+        A background writer keeps ``columns`` as given until it has written them:
+        hand over copies (as :func:`take` does), never lists that go on growing.
+        """
+        self.append_from(dict, columns)
+
+    def append_from(self, make: Callable[..., Mapping[str, Any]], *args: Any) -> None:
+        """Append the rows ``make(*args)`` returns (column name -> rows); a background
+        writer calls ``make`` in its own thread, so building the columns costs the
+        caller nothing."""
+        if self._failed is not None:
+            raise self._failed
+        if self._queue is not None:
+            self._queue.put((make, args))
+            return
+        self._append(make(*args), pieces=False)
+
+    def _append(self, columns: Mapping[str, Any], pieces: bool) -> None:
         try:
             for name, rows in columns.items():
-                if not len(rows):
+                n = len(rows)
+                if not n:
                     continue
-                a = np.asarray(rows, dtype=self._dtypes.get(name))
                 col = self._columns.get(name)
+                if not pieces:
+                    a = np.asarray(rows, dtype=self._dtypes.get(name))
+                    if col is None:
+                        col = self._columns[name] = _Column(self.part / f"{name}.npy", a)
+                    col.append(a)
+                    continue
+                dtype = col.dtype if col is not None else self._dtypes.get(name)
+                parts = [np.asarray(rows[i:i + PIECE_ROWS], dtype=dtype)
+                         for i in range(0, n, PIECE_ROWS)]
                 if col is None:
-                    col = self._columns[name] = _Column(self.part / f"{name}.npy", a)
-                col.append(a)
+                    # The dtype the whole chunk at once would have had.
+                    first = parts[0].astype(np.result_type(*parts), copy=False)
+                    col = self._columns[name] = _Column(self.part / f"{name}.npy", first)
+                for a in parts:
+                    col.append(a)
         except OSError as err:
             raise self._error(err) from err
+
+    def _work(self) -> None:
+        assert self._queue is not None
+        while (item := self._queue.get()) is not None:
+            if self._failed is not None:
+                continue  # the record is gone; what comes is dropped
+            make, args = item
+            try:
+                self._append(make(*args), pieces=True)
+            except RecordError as err:
+                self._failed = err
+            except OSError as err:
+                self._failed = self._error(err)
+            except Exception as err:  # reported to the owner, never lost
+                self.abort()
+                self._failed = RecordError(0, f"cannot write {self.path}: {err!r}")
+
+    def flush(self) -> None:
+        """Wait until a background writer has written everything handed over; raise
+        what it met."""
+        if self._thread is not None and self._queue is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+            self._queue = None
+        if self._failed is not None:
+            raise self._failed
 
     def close(self, meta: Mapping[str, Any], empty: Mapping[str, tuple[Any, tuple[int, ...]]]
               | None = None) -> None:
@@ -135,6 +214,7 @@ class RecordWriter:
         ``empty`` gives dtype and row shape of columns that may have had no rows,
         so that a short record has the same columns as a long one.
         """
+        self.flush()
         try:
             for name, (dtype, tail) in (empty or {}).items():
                 if name not in self._columns:
@@ -152,7 +232,15 @@ class RecordWriter:
             raise self._error(err) from err
 
     def abort(self) -> None:
-        """Remove what was written."""
+        """Remove what was written (a background writer drops what it still holds)."""
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            if self._failed is None:
+                self._failed = RecordError(0, f"record {self.path} aborted")
+            assert self._queue is not None
+            self._queue.put(None)
+            thread.join()
+            self._thread = self._queue = None
         for col in self._columns.values():
             with contextlib.suppress(OSError):
                 col.file.close()

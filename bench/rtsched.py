@@ -16,7 +16,9 @@ The kernel's real-time throttling (``/proc/sys/kernel/sched_rt_runtime_us``,
 from __future__ import annotations
 
 import argparse
+import gc
 import os
+import sys
 from dataclasses import dataclass
 
 from bench.commands._args import integer
@@ -74,8 +76,29 @@ class Granted:
                 "refused": list(self.refused)}
 
 
+def freeze_heap() -> None:
+    """Collect once, then move every object alive into the collector's permanent
+    generation (:func:`gc.freeze`): the imports and the set-up of a process (numpy,
+    scipy, python-control, the object dictionary) are hundreds of thousands of
+    objects that a full collection would otherwise walk mid-loop, a pause of
+    milliseconds at a random cycle. Objects the loop creates afterwards are collected
+    as usual."""
+    gc.collect()
+    gc.freeze()
+
+
+#: How long another thread of the process may keep the interpreter lock once the
+#: loop thread waits for it (s; Python's default is 5 ms, five 1 ms cycles).
+SWITCH_INTERVAL_S = 50e-6
+
+
 def apply(want: Scheduling) -> Granted:
-    """Apply ``want`` to the calling thread as far as permitted; return what it got."""
+    """Apply ``want`` to the calling thread as far as permitted, freeze the heap
+    (:func:`freeze_heap`) and shorten the interpreter's switch interval
+    (:data:`SWITCH_INTERVAL_S`: a publisher or record-writer thread hands the lock
+    back within it); return what the thread got."""
+    freeze_heap()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     refused: list[str] = []
     if want.cpu is not None:
         try:

@@ -143,7 +143,7 @@ def serve(
     spill = None
     if record_path is not None and node.record is not None:
         try:
-            writer = RecordWriter(record_path)
+            writer = RecordWriter(record_path, background=node.clock is NodeClock.REALTIME)
         except RecordError as err:
             log.error("cannot write the drive's record: %s", err)
             bus.shutdown()

@@ -241,3 +241,26 @@ def test_a_broker_killed_before_its_clients_connect_fails_the_run_at_once(
             tmp_path / "k")
     # Neither a hang on the dead socket nor a run on a broker a client started.
     assert time.monotonic() - t0 < 15.0 * timing_slack()
+
+
+def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_interval(
+) -> None:
+    """What a real-time loop asks for on top of SCHED_FIFO: the set-up's objects out of
+    the collector's reach, and other threads handing the interpreter lock back within
+    :data:`bench.rtsched.SWITCH_INTERVAL_S` instead of Python's 5 ms."""
+    import gc
+    import sys
+
+    from bench import rtsched
+
+    before = sys.getswitchinterval()
+    try:
+        gc.unfreeze()
+        got = rtsched.apply(rtsched.Scheduling())  # no FIFO, no pinning: nothing refused
+        assert got.refused == () and got.policy == "other"
+        assert gc.get_freeze_count() > 1000
+        assert sys.getswitchinterval() == pytest.approx(rtsched.SWITCH_INTERVAL_S)
+        assert before > rtsched.SWITCH_INTERVAL_S
+    finally:
+        gc.unfreeze()
+        sys.setswitchinterval(before)

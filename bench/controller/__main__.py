@@ -190,8 +190,8 @@ class RecordSpool:
     """
 
     def __init__(self, path: Path, rec: ControllerRecord,
-                 telemetry: ControllerTelemetry | None) -> None:
-        self.writer = RecordWriter(path)
+                 telemetry: ControllerTelemetry | None, background: bool = False) -> None:
+        self.writer = RecordWriter(path, background=background)
         self.rec = rec
         self.telemetry = telemetry
         self.lists = {f.name: getattr(rec, f.name) for f in fields(rec)
@@ -210,7 +210,7 @@ class RecordSpool:
         if cycle is not None:
             while k and frames[k - 1][0] >= cycle:
                 k -= 1
-        self.writer.append(frame_columns(frames[:k]))
+        self.writer.append_from(frame_columns, frames[:k])
         before = len(frames)
         tel = self.telemetry
         take(self.writer, self.lists,
@@ -308,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         telemetry.config("bus", asdict(bus_config))
     if args.record is not None:
         try:
-            spool = RecordSpool(args.record, master.record, tap)
+            spool = RecordSpool(args.record, master.record, tap,
+                                background=args.clock == "realtime")
         except RecordError as err:
             print(f"error: cannot write the controller's record: {err}", file=sys.stderr)
             bus.shutdown()
