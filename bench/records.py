@@ -6,12 +6,13 @@ which appends them to one ``.npy`` file per column and empties the lists. So
 memory stays flat however long the run, and the end of a run only writes the
 last chunk and the files' headers.
 
-In a real-time process the writer works in the background
-(``RecordWriter(path, background=True)``): the loop thread only hands over
-copies of the lists, and a thread of the writer converts them into arrays in
-pieces of :data:`PIECE_ROWS` rows and writes them, so a spill never stalls a
-cycle by the milliseconds a whole chunk's conversion takes (the interpreter
-lock changes hands between pieces; see :func:`bench.rtsched.apply`).
+In a real-time process the writer is deferred (``RecordWriter(path,
+deferred=True)``): a spill only hands over copies of the lists, and the loop
+calls :meth:`RecordWriter.work` once a cycle, in the time it has to spare, to
+convert and write one piece of :data:`PIECE_ROWS` rows. A spill then never
+stalls a cycle by the milliseconds a whole chunk's conversion takes. (A writer
+thread would not do: it takes the interpreter lock from the loop while the loop
+computes, not only while it waits.)
 
 A record is a directory::
 
@@ -30,9 +31,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import queue
 import shutil
-import threading
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -47,8 +47,8 @@ __all__ = ["Record", "RecordError", "RecordWriter", "load_record", "peak_rss_mib
 #: Rows a process keeps in its lists before they go to disk.
 SPILL_ROWS = 2048
 
-#: Rows a background writer converts at a time: each piece holds the interpreter
-#: lock for tens of microseconds, not the milliseconds of a whole chunk.
+#: Rows a deferred writer converts at a time: tens of microseconds, not the
+#: milliseconds of a whole chunk.
 PIECE_ROWS = 256
 
 _MAGIC = b"\x93NUMPY\x01\x00"
@@ -97,36 +97,50 @@ class _Column:
         self.file.close()
 
 
+#: Chunks a deferred writer holds at most before it writes them all at once.
+_MAX_JOBS = 256
+
+
+class _Job:
+    """A chunk a deferred writer has yet to write: the rows of one column (``name``),
+    or rows that ``make`` turns into columns; ``pos`` rows are done."""
+
+    __slots__ = ("fresh", "make", "name", "pos", "rows")
+
+    def __init__(self, rows: Any, name: str = "",
+                 make: Callable[[Any], Mapping[str, Any]] | None = None) -> None:
+        self.rows = rows
+        self.name = name
+        self.make = make
+        self.pos = 0
+        self.fresh: dict[str, list[np.ndarray]] = {}
+
+
 class RecordWriter:
     """Writes a record directory column by column, chunk by chunk.
 
     Parameters
     ----------
     path : the record directory to create (replaced if it exists)
+    deferred : hold what is appended until :meth:`work` writes it piece by piece
+        (a real-time loop); :meth:`close` writes the rest
 
     Every method raises :class:`RecordError` when the disk refuses a write; the
     partial directory is then removed (:meth:`abort`) and nothing is left.
     """
 
-    def __init__(self, path: Path, background: bool = False) -> None:
+    def __init__(self, path: Path, deferred: bool = False) -> None:
         self.path = Path(path)
         self.part = self.path.with_name(self.path.name + ".part")
         self._columns: dict[str, _Column] = {}
         self._dtypes: dict[str, np.dtype[Any]] = {}
-        self._queue: queue.SimpleQueue[tuple[Callable[..., Any], tuple[Any, ...]] | None] | None
-        self._queue = None
-        self._thread: threading.Thread | None = None
-        self._failed: RecordError | None = None
+        self._deferred = deferred
+        self._jobs: deque[_Job] = deque()
         try:
             shutil.rmtree(self.part, ignore_errors=True)
             self.part.mkdir(parents=False)
         except OSError as err:
             raise self._error(err) from err
-        if background:
-            self._queue = queue.SimpleQueue()
-            self._thread = threading.Thread(target=self._work, name=f"record {self.path.name}",
-                                            daemon=True)
-            self._thread.start()
 
     def _error(self, err: OSError) -> RecordError:
         self.abort()
@@ -139,73 +153,83 @@ class RecordWriter:
     def append(self, columns: Mapping[str, Any]) -> None:
         """Append rows: column name -> sequence of rows (every column may differ in length).
 
-        A background writer keeps ``columns`` as given until it has written them:
+        A deferred writer keeps the sequences until :meth:`work` has written them:
         hand over copies (as :func:`take` does), never lists that go on growing.
         """
-        self.append_from(dict, columns)
-
-    def append_from(self, make: Callable[..., Mapping[str, Any]], *args: Any) -> None:
-        """Append the rows ``make(*args)`` returns (column name -> rows); a background
-        writer calls ``make`` in its own thread, so building the columns costs the
-        caller nothing."""
-        if self._failed is not None:
-            raise self._failed
-        if self._queue is not None:
-            self._queue.put((make, args))
+        if not self._deferred:
+            self._write(columns)
             return
-        self._append(make(*args), pieces=False)
+        for name, rows in columns.items():
+            if len(rows):
+                self._defer(_Job(rows, name=name))
 
-    def _append(self, columns: Mapping[str, Any], pieces: bool) -> None:
+    def append_rows(self, make: Callable[[Any], Mapping[str, Any]], rows: Any) -> None:
+        """Append the columns ``make(rows)`` returns; a deferred writer calls ``make`` on
+        :data:`PIECE_ROWS` rows at a time from :meth:`work`, so building the columns
+        (e.g. from logged frames) costs the loop no more than a piece at once."""
+        if not self._deferred:
+            self._write(make(rows))
+        elif len(rows):
+            self._defer(_Job(rows, make=make))
+
+    def _defer(self, job: _Job) -> None:
+        if len(self._jobs) >= _MAX_JOBS:  # a loop that never has time: bound the memory
+            self.flush()
+        self._jobs.append(job)
+
+    def _write(self, columns: Mapping[str, Any]) -> None:
         try:
             for name, rows in columns.items():
-                n = len(rows)
-                if not n:
-                    continue
-                col = self._columns.get(name)
-                if not pieces:
-                    a = np.asarray(rows, dtype=self._dtypes.get(name))
-                    if col is None:
-                        col = self._columns[name] = _Column(self.part / f"{name}.npy", a)
-                    col.append(a)
-                    continue
-                dtype = col.dtype if col is not None else self._dtypes.get(name)
-                parts = [np.asarray(rows[i:i + PIECE_ROWS], dtype=dtype)
-                         for i in range(0, n, PIECE_ROWS)]
-                if col is None:
-                    # The dtype the whole chunk at once would have had.
-                    first = parts[0].astype(np.result_type(*parts), copy=False)
-                    col = self._columns[name] = _Column(self.part / f"{name}.npy", first)
-                for a in parts:
-                    col.append(a)
+                if len(rows):
+                    self._put(name, np.asarray(rows, dtype=self._dtypes.get(name)))
         except OSError as err:
             raise self._error(err) from err
 
-    def _work(self) -> None:
-        assert self._queue is not None
-        while (item := self._queue.get()) is not None:
-            if self._failed is not None:
-                continue  # the record is gone; what comes is dropped
-            make, args = item
-            try:
-                self._append(make(*args), pieces=True)
-            except RecordError as err:
-                self._failed = err
-            except OSError as err:
-                self._failed = self._error(err)
-            except Exception as err:  # reported to the owner, never lost
-                self.abort()
-                self._failed = RecordError(0, f"cannot write {self.path}: {err!r}")
+    def _column_dtype(self, name: str) -> np.dtype[Any] | None:
+        col = self._columns.get(name)
+        return col.dtype if col is not None else self._dtypes.get(name)
+
+    def _put(self, name: str, a: np.ndarray) -> None:
+        col = self._columns.get(name)
+        if col is None:
+            col = self._columns[name] = _Column(self.part / f"{name}.npy", a)
+        col.append(a)
+
+    def work(self) -> bool:
+        """Write one piece (:data:`PIECE_ROWS` rows of one column) of what a deferred
+        writer holds; True while more is left. A real-time loop calls it once a cycle,
+        where it has time to spare."""
+        if not self._jobs:
+            return False
+        job = self._jobs[0]
+        piece = job.rows[job.pos:job.pos + PIECE_ROWS]
+        job.pos += PIECE_ROWS
+        done = job.pos >= len(job.rows)
+        try:
+            columns = {job.name: piece} if job.make is None else job.make(piece)
+            for name, rows in columns.items():
+                if not len(rows):
+                    continue
+                a = np.asarray(rows, dtype=self._column_dtype(name))
+                if name in self._columns:
+                    self._columns[name].append(a)
+                else:
+                    # A new column takes the dtype the whole chunk at once would have.
+                    job.fresh.setdefault(name, []).append(a)
+            if done:
+                self._jobs.popleft()
+                for name, parts in job.fresh.items():
+                    dtype = np.result_type(*parts)
+                    for part in parts:
+                        self._put(name, part.astype(dtype, copy=False))
+        except OSError as err:
+            raise self._error(err) from err
+        return bool(self._jobs)
 
     def flush(self) -> None:
-        """Wait until a background writer has written everything handed over; raise
-        what it met."""
-        if self._thread is not None and self._queue is not None:
-            self._queue.put(None)
-            self._thread.join()
-            self._thread = None
-            self._queue = None
-        if self._failed is not None:
-            raise self._failed
+        """Write everything a deferred writer still holds."""
+        while self.work():
+            pass
 
     def close(self, meta: Mapping[str, Any], empty: Mapping[str, tuple[Any, tuple[int, ...]]]
               | None = None) -> None:
@@ -232,15 +256,8 @@ class RecordWriter:
             raise self._error(err) from err
 
     def abort(self) -> None:
-        """Remove what was written (a background writer drops what it still holds)."""
-        thread = self._thread
-        if thread is not None and thread is not threading.current_thread():
-            if self._failed is None:
-                self._failed = RecordError(0, f"record {self.path} aborted")
-            assert self._queue is not None
-            self._queue.put(None)
-            thread.join()
-            self._thread = self._queue = None
+        """Remove what was written (and what a deferred writer still holds)."""
+        self._jobs.clear()
         for col in self._columns.values():
             with contextlib.suppress(OSError):
                 col.file.close()

@@ -77,13 +77,13 @@ class Granted:
 
 
 def freeze_heap() -> None:
-    """Collect once, then move every object alive into the collector's permanent
-    generation (:func:`gc.freeze`): the imports and the set-up of a process (numpy,
-    scipy, python-control, the object dictionary) are hundreds of thousands of
-    objects that a full collection would otherwise walk mid-loop, a pause of
-    milliseconds at a random cycle. Objects the loop creates afterwards are collected
-    as usual."""
-    gc.collect()
+    """Move every object alive into the collector's permanent generation
+    (:func:`gc.freeze`, which costs no walk of the heap): the imports and the set-up
+    of a process (numpy, scipy, python-control, the object dictionary) are hundreds
+    of thousands of objects that a full collection would otherwise walk mid-loop, a
+    pause of milliseconds at a random cycle. No collection first: that alone takes
+    tens of milliseconds with python-control loaded, and the loop is about to start.
+    Objects the loop creates afterwards are collected as usual."""
     gc.freeze()
 
 

@@ -143,7 +143,7 @@ def serve(
     spill = None
     if record_path is not None and node.record is not None:
         try:
-            writer = RecordWriter(record_path, background=node.clock is NodeClock.REALTIME)
+            writer = RecordWriter(record_path, deferred=realtime)
         except RecordError as err:
             log.error("cannot write the drive's record: %s", err)
             bus.shutdown()
@@ -229,6 +229,8 @@ def serve(
                 tap.poll()
             if spill is not None and len(time_s) >= SPILL_ROWS:
                 spill()
+            elif realtime and writer is not None and msg.arbitration_id == cob.SYNC_ID:
+                writer.work()  # one piece of the record, in the time before the next SYNC
             if run_for_s is not None and msg.arbitration_id == cob.SYNC_ID:
                 if enabled_at_s is None and node.drive.state == State.OPERATION_ENABLED:
                     enabled_at_s = node.axis.time_s
@@ -312,7 +314,11 @@ def sync_period(arrivals_s: list[float], ts_s: float) -> dict[str, float | int]:
 
 class SyncPeriods:
     """The SYNC period deviation of :func:`sync_period`, accumulated as SYNCs arrive
-    (constant memory: a histogram of 0.1 us bins up to 100 ms, the maximum exact)."""
+    (constant memory: a histogram of 0.1 us bins up to 100 ms, the maximum exact).
+
+    Each SYNC adds to its bin at once, a fraction of a microsecond: folding a batch
+    into the histogram with ``np.bincount(..., minlength=1_000_001)`` built an 8 MB
+    array and stalled a real-time drive for milliseconds every 4096 SYNCs."""
 
     _BIN_US = 0.1
     _BINS = 1_000_000
@@ -323,7 +329,6 @@ class SyncPeriods:
         self._seen = 0
         self._counts = np.zeros(self._BINS + 1, dtype=np.int64)
         self._max_us = 0.0
-        self._pending: list[float] = []
 
     def arrival(self, t_s: float) -> None:
         """A SYNC arrived at ``t_s`` (monotonic s)."""
@@ -333,21 +338,13 @@ class SyncPeriods:
         self._seen += 1
         if self._seen == 1:
             return  # the first period follows the enable sequence
-        self._pending.append(abs(t_s - last - self.ts_s) * 1e6)
-        if len(self._pending) >= 4096:
-            self._fold()
-
-    def _fold(self) -> None:
-        dev = np.asarray(self._pending)
-        self._pending.clear()
-        if len(dev):
-            self._max_us = max(self._max_us, float(dev.max()))
-            idx = np.minimum((dev / self._BIN_US).astype(np.int64), self._BINS)
-            self._counts += np.bincount(idx, minlength=self._BINS + 1)
+        dev = abs(t_s - last - self.ts_s) * 1e6
+        if dev > self._max_us:
+            self._max_us = dev
+        self._counts[min(int(dev / self._BIN_US), self._BINS)] += 1
 
     def summary(self) -> dict[str, float | int]:
         """``count``, ``p50_us``, ``p99_us``, ``max_us`` (0 without periods)."""
-        self._fold()
         n = int(self._counts.sum())
         if not n:
             return {"count": 0, "p50_us": 0.0, "p99_us": 0.0, "max_us": 0.0}

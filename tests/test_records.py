@@ -21,7 +21,7 @@ import bench.controller.__main__ as controller_main
 import drive_emulator.runner as drive_runner
 from bench.controller.master import Master, MasterConfig
 from bench.embedded_bus import BrokerConfig, BrokerProcess
-from bench.records import RecordError, RecordWriter, load_record
+from bench.records import PIECE_ROWS, RecordError, RecordWriter, load_record
 from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode
 from drive_emulator.plant import arm_params
@@ -50,48 +50,49 @@ def test_columns_written_in_chunks_read_back_whole(tmp_path: Path) -> None:
     assert set(rec.files) == {"x", "b", "never", "note"}
 
 
-def test_a_background_writer_writes_what_the_loop_thread_would(tmp_path: Path) -> None:
-    """Chunks handed over as lists (ints before floats in one column, bytes rows, a
-    column built by a callable in the writer's thread) come out as the writer of the
-    loop thread writes them, read back by numpy's own reader."""
+def test_a_deferred_writer_writes_what_an_immediate_one_does(tmp_path: Path) -> None:
+    """Chunks handed over as lists (ints before floats in one column, bytes rows, frame
+    columns built from logged rows) come out as an immediate writer writes them, read
+    back by numpy's own reader; the deferred one builds them a piece at a time."""
     rng = np.random.default_rng(2)
     n = 3 * 2048 + 17
     x = [int(v) for v in rng.integers(-5, 5, size=300)] + rng.normal(size=n - 300).tolist()
     b = rng.integers(0, 256, size=(n, 8), dtype=np.uint8)
-    made: list[str] = []
+    logged = [(i, i % 3) for i in range(n)]
+    made: list[int] = []
 
-    def frames(lo: int, hi: int) -> dict[str, np.ndarray]:
-        made.append(threading.current_thread().name)
-        return {"f": np.arange(lo, hi, dtype=np.int64)}
+    def frames(rows: list[tuple[int, int]]) -> dict[str, np.ndarray]:
+        made.append(len(rows))
+        return {"f": np.array([r[0] for r in rows], dtype=np.int64),
+                "g": np.array([r[1] for r in rows], dtype=np.uint8)}
 
-    for name, background in (("fg.rec", False), ("bg.rec", True)):
-        w = RecordWriter(tmp_path / name, background=background)
+    for name, deferred in (("now.rec", False), ("later.rec", True)):
+        made.clear()
+        w = RecordWriter(tmp_path / name, deferred=deferred)
         for lo in range(0, n, 2048):
             w.append({"x": x[lo:lo + 2048], "b": b[lo:lo + 2048]})
-            w.append_from(frames, lo, min(n, lo + 2048))
+            w.append_rows(frames, logged[lo:lo + 2048])
+            assert w.work() is deferred  # more is left after one piece
         w.close({})
-    for col in ("x", "b", "f"):
-        fg = np.load(tmp_path / "fg.rec" / f"{col}.npy")
-        bg = np.load(tmp_path / "bg.rec" / f"{col}.npy")
-        assert fg.dtype == bg.dtype and np.array_equal(fg, bg), col
-    assert np.load(tmp_path / "bg.rec" / "x.npy").dtype == np.float64  # the whole chunk's dtype
-    assert any(t.startswith("record ") for t in made)  # built in the writer's thread
-    assert "MainThread" in made  # and by the caller without one
+        assert max(made) == (PIECE_ROWS if deferred else 2048)
+    for col in ("x", "b", "f", "g"):
+        now = np.load(tmp_path / "now.rec" / f"{col}.npy")
+        later = np.load(tmp_path / "later.rec" / f"{col}.npy")
+        assert now.dtype == later.dtype and np.array_equal(now, later), col
+    assert np.load(tmp_path / "later.rec" / "x.npy").dtype == np.float64  # the chunk's dtype
 
 
-def test_a_background_writer_reports_a_failed_chunk_and_leaves_nothing(tmp_path: Path) -> None:
-    w = RecordWriter(tmp_path / "r.rec", background=True)
+def test_a_deferred_writer_that_fails_leaves_nothing(tmp_path: Path) -> None:
+    w = RecordWriter(tmp_path / "r.rec", deferred=True)
     w.append({"x": [1.0, 2.0]})
 
-    def broken() -> dict[str, list[float]]:
+    def broken(rows: list[int]) -> dict[str, list[float]]:
         raise OSError(28, "No space left on device")
 
-    w.append_from(broken)
+    w.append_rows(broken, [1, 2, 3])
     with pytest.raises(RecordError, match="No space left"):
         w.close({})
     assert list(tmp_path.iterdir()) == []
-    with pytest.raises(RecordError):
-        w.append({"x": [3.0]})
 
 
 def test_an_aborted_record_leaves_nothing(tmp_path: Path) -> None:

@@ -104,7 +104,9 @@ class CycleTimer:
     """Wall time between consecutive control cycles, for the loop's timing figures.
 
     Constant memory however long the run: intervals go into a histogram of 1 us
-    bins up to 1 s (the mean and the maximum are exact).
+    bins up to 1 s (the mean and the maximum are exact). Each cycle adds to its bin
+    at once: folding a batch with ``np.bincount(..., minlength=1_000_001)`` built an
+    8 MB array and stalled a real-time master for milliseconds every 4096 cycles.
     """
 
     _BINS = 1_000_000
@@ -112,7 +114,6 @@ class CycleTimer:
     def __init__(self) -> None:
         self._last: float | None = None
         self._cpu0 = (0.0, 0.0)
-        self._pending: list[float] = []
         self._counts = np.zeros(self._BINS + 1, dtype=np.int64)
         self._n = 0
         self._sum_us = 0.0
@@ -122,27 +123,19 @@ class CycleTimer:
         """Per-cycle hook (``Master.on_cycle``)."""
         now = time.perf_counter()
         if self._last is not None:
-            self._pending.append(now - self._last)
-            if len(self._pending) >= 4096:
-                self._fold()
+            x = (now - self._last) * 1e6
+            self._n += 1
+            self._sum_us += x
+            if x > self._max_us:
+                self._max_us = x
+            self._counts[min(int(x), self._BINS)] += 1
         else:
             self._cpu0 = (time.thread_time(), time.process_time())
         self._last = now
 
-    def _fold(self) -> None:
-        x = np.asarray(self._pending) * 1e6
-        self._pending.clear()
-        if len(x):
-            self._n += len(x)
-            self._sum_us += float(x.sum())
-            self._max_us = max(self._max_us, float(x.max()))
-            self._counts += np.bincount(np.minimum(x.astype(np.int64), self._BINS),
-                                        minlength=self._BINS + 1)
-
     def summary(self) -> dict[str, float]:
         """Interval mean, median, 99th percentile and maximum (us); CPU per cycle (us) of
         the loop's thread and of the whole process (publisher thread included)."""
-        self._fold()
         n = self._n
         if not n:
             return {}
@@ -190,8 +183,9 @@ class RecordSpool:
     """
 
     def __init__(self, path: Path, rec: ControllerRecord,
-                 telemetry: ControllerTelemetry | None, background: bool = False) -> None:
-        self.writer = RecordWriter(path, background=background)
+                 telemetry: ControllerTelemetry | None, deferred: bool = False) -> None:
+        self.writer = RecordWriter(path, deferred=deferred)
+        self.deferred = deferred
         self.rec = rec
         self.telemetry = telemetry
         self.lists = {f.name: getattr(rec, f.name) for f in fields(rec)
@@ -202,6 +196,8 @@ class RecordSpool:
         """Per-cycle hook (after telemetry's)."""
         if len(self.rec.time_s) >= SPILL_ROWS:
             self.spill(cycle)
+        elif self.deferred:
+            self.writer.work()  # one piece, in the time before the next SYNC
 
     def spill(self, cycle: int | None) -> None:
         """Write every row, and the frames of cycles before ``cycle`` (None: all)."""
@@ -210,7 +206,7 @@ class RecordSpool:
         if cycle is not None:
             while k and frames[k - 1][0] >= cycle:
                 k -= 1
-        self.writer.append_from(frame_columns, frames[:k])
+        self.writer.append_rows(frame_columns, frames[:k])
         before = len(frames)
         tel = self.telemetry
         take(self.writer, self.lists,
@@ -309,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.record is not None:
         try:
             spool = RecordSpool(args.record, master.record, tap,
-                                background=args.clock == "realtime")
+                                deferred=args.clock == "realtime")
         except RecordError as err:
             print(f"error: cannot write the controller's record: {err}", file=sys.stderr)
             bus.shutdown()
