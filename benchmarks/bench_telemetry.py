@@ -61,11 +61,14 @@ def _port() -> int:
         return int(s.getsockname()[1])
 
 
-def _recorder(out: Path, endpoint: str, stats: Path) -> subprocess.Popen[bytes]:
+def _recorder(out: Path, endpoint: str, stats: Path, root: Path = ROOT,
+              extra: tuple[str, ...] = ()) -> subprocess.Popen[bytes]:
+    """A ``hilbench record`` process; ``root``: the source tree it runs from (another
+    commit's, for a before / after in one run: ``python -m`` imports from its cwd)."""
     ready = out.with_suffix(".ready")
     proc = subprocess.Popen([sys.executable, "-m", "bench.commands.record", "--out", str(out),
                              "--listen", endpoint, "--stats", str(stats), "--ready-file",
-                             str(ready), "--quiet", "--linger", "10"], cwd=ROOT)
+                             str(ready), "--quiet", "--linger", "10", *extra], cwd=root)
     while not ready.exists():
         if proc.poll() is not None:
             raise SystemExit("recorder failed to start")
@@ -283,8 +286,14 @@ def raw_sink(ep: str, expect: int, out: Path) -> int:
     return 0
 
 
-def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any]:
-    """Pre-encoded batches through raw Zenoh, then through ``hilbench record`` to disk."""
+#: A recorder to measure: (label, source tree, extra ``hilbench record`` arguments).
+Variant = tuple[str, Path, tuple[str, ...]]
+
+
+def pipeline(samples: int, streams: int, batch: int, tmp: Path,
+             variants: list[Variant] | None = None) -> dict[str, Any]:
+    """Pre-encoded batches through raw Zenoh, then through ``hilbench record`` to disk
+    (each of ``variants`` in turn, the same packets)."""
     packets = _packets(streams, samples, batch)
     n_packets = sum(len(p) + 1 for _, p in packets)
     total = samples * streams
@@ -300,28 +309,74 @@ def pipeline(samples: int, streams: int, batch: int, tmp: Path) -> dict[str, Any
     start = _put_all(ep, packets, samples, lambda: sink.poll() is None)
     sink.wait(timeout=300)
     raw = json.loads(res.read_text())
+    res.unlink()
+    res.with_suffix(".ready").unlink()
     raw_rate = total / (raw["last"] - start)
-    raw_cpu = raw["cpu"]
-    # The recorder: same packets, every sample into the MCAP file.
-    ep = f"tcp/127.0.0.1:{_port()}"
-    out, stats_path = tmp / f"pipe{streams}.mcap", tmp / f"pipe{streams}.json"
-    rec = _recorder(out, ep, stats_path)
-    cpu0 = _cpu_s(rec.pid)
-    start = _put_all(ep, packets, samples, _settling(rec.pid))
-    rec_cpu = _cpu_s(rec.pid) - cpu0  # the recorder is idle once the last packet is in
-    rec.send_signal(signal.SIGINT)
-    rec.wait(timeout=300)
-    st = json.loads(stats_path.read_text())
-    received = sum(v["received"] for v in st["streams"].values())
-    rec_rate = total / (st["last_packet_unix_s"] - start)
-    return {"streams": streams, "samples": total, "batch": batch, "received": received,
-            "lost": st["lost_samples"], "raw_zenoh_samples_per_s": raw_rate,
-            "raw_packets": raw["n"], "recorder_samples_per_s": rec_rate,
-            "ratio": rec_rate / raw_rate, "mcap_bytes": out.stat().st_size,
-            # CPU of the whole process (every thread) per sample, from the first put
-            # to the last packet: what a loaded machine changes less than the rates.
-            "raw_cpu_ns_per_sample": raw_cpu / total * 1e9,
-            "recorder_cpu_ns_per_sample": rec_cpu / total * 1e9}
+    out: dict[str, Any] = {
+        "streams": streams, "samples": total, "batch": batch,
+        "raw_zenoh_samples_per_s": raw_rate, "raw_packets": raw["n"],
+        # CPU of the whole process (every thread) per sample, from the first put
+        # to the last packet: what a loaded machine changes less than the rates.
+        "raw_cpu_ns_per_sample": raw["cpu"] / total * 1e9, "recorders": {}}
+    for label, root, extra in variants or [("recorder", ROOT, ())]:
+        ep = f"tcp/127.0.0.1:{_port()}"
+        name = f"pipe{streams}-{label}"
+        mcap, stats_path = tmp / f"{name}.mcap", tmp / f"{name}.json"
+        rec = _recorder(mcap, ep, stats_path, root, extra)
+        cpu0 = _cpu_s(rec.pid)
+        start = _put_all(ep, packets, samples, _settling(rec.pid))
+        rec_cpu = _cpu_s(rec.pid) - cpu0  # the recorder is idle once the last packet is in
+        rec.send_signal(signal.SIGINT)
+        rec.wait(timeout=300)
+        st = json.loads(stats_path.read_text())
+        rate = total / (st["last_packet_unix_s"] - start)
+        out["recorders"][label] = {
+            "received": sum(v["received"] for v in st["streams"].values()),
+            "lost": st["lost_samples"], "samples_per_s": rate, "ratio": rate / raw_rate,
+            "mcap_bytes": mcap.stat().st_size, "cpu_ns_per_sample": rec_cpu / total * 1e9}
+        mcap.unlink()
+    return out
+
+
+def foxglove_writer(samples: int, batch: int, tmp: Path) -> dict[str, float] | None:
+    """CPU per sample of ``foxglove-sdk``'s MCAP writer (Rust) fed the same messages, one
+    ``Channel.log`` per message (its Python interface has no batch call), beside the batch
+    writer in the same run; None if ``foxglove`` is not importable."""
+    try:
+        import foxglove
+    except ImportError:
+        return None
+    from bench.telemetry.encoding import CDR_LE_HEADER, StreamSchema, decode_packet
+    from bench.telemetry.mcapwriter import BatchWriter
+
+    key, packets = _packets(1, samples, batch)[0]
+    pkts = [decode_packet(p) for p in packets]
+    schema = StreamSchema.parse(pkts[0].schema_name, pkts[0].schema_text)
+    size = schema.record_size
+    out: dict[str, float] = {}
+    path = tmp / "fox.mcap"
+    c0 = time.process_time()
+    writer = foxglove.open_mcap(str(path), allow_overwrite=True)
+    chan = foxglove.Channel(key, message_encoding="cdr", schema=foxglove.Schema(
+        name=schema.name, encoding="ros2msg", data=schema.text().encode()))
+    for pk in pkts:
+        recs = pk.records
+        times = np.rint(np.frombuffer(recs, dtype=schema.dtype)["t"] * 1e9).astype(np.int64)
+        for i, t in enumerate(times.tolist()):
+            chan.log(CDR_LE_HEADER + recs[i * size:(i + 1) * size], log_time=t)
+    writer.close()
+    out["foxglove_sdk_cpu_ns_per_sample"] = (time.process_time() - c0) / samples * 1e9
+    out["foxglove_sdk_bytes"] = path.stat().st_size
+    path = tmp / "batch.mcap"
+    c0 = time.process_time()
+    bw = BatchWriter(path)
+    cid = bw.channel(key, schema)
+    for pk in pkts:
+        bw.write_batch(cid, schema, pk.first_seq, pk.count, pk.records)
+    bw.finish()
+    out["batch_writer_cpu_ns_per_sample"] = (time.process_time() - c0) / samples * 1e9
+    out["batch_writer_bytes"] = path.stat().st_size
+    return out
 
 
 def recorder_cpu(samples: int, batch: int, tmp: Path) -> dict[str, float]:
@@ -398,9 +453,17 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=10.0, help="simulated s per run")
     p.add_argument("--repeat", type=int, default=2, help="runs with and without telemetry")
     p.add_argument("--samples", type=int, default=400_000, help="samples per stream (e2e)")
-    p.add_argument("--batch", type=int, default=64, help="samples per put (e2e)")
+    p.add_argument("--batch", default="64",
+                   help="samples per put (e2e, cpu, pipe: comma-separated for several)")
+    p.add_argument("--compression", default="lz4",
+                   help="the recorder's chunk compressions to measure (pipe; comma-separated "
+                   "of lz4, zstd, none)")
+    p.add_argument("--before", type=Path, metavar="TREE",
+                   help="also measure the recorder of this source tree (pipe: another "
+                   "commit checked out, e.g. with git archive)")
     p.add_argument("--cycles", type=int, default=200_000, help="cycles (hot path)")
-    p.add_argument("--only", default="hot,e2e,cpu,pipe,run", help="which parts, comma-separated")
+    p.add_argument("--only", default="hot,e2e,cpu,pipe,run",
+                   help="which parts, comma-separated (also: fox, foxglove-sdk's writer)")
     p.add_argument("--json", type=Path, help="also write the figures here")
     p.add_argument("--raw-sink", help=argparse.SUPPRESS)
     p.add_argument("--expect", type=int, help=argparse.SUPPRESS)
@@ -420,14 +483,15 @@ def main() -> int:
         if "e2e" in parts:
             figures["end_to_end"] = []
             for streams in (1, 4):
-                e = end_to_end(args.samples, streams, args.batch, tmp)
+                e = end_to_end(args.samples, streams, int(args.batch.split(",")[0]), tmp)
                 figures["end_to_end"].append(e)
                 print(f"end to end, {streams} stream(s): {e['samples']} samples, "
                       f"{e['received']} recorded, {e['lost']} lost; "
                       f"{e['samples_per_s']:,.0f} samples/s ({e['per_stream_per_s']:,.0f} per "
                       f"stream = {e['per_stream_per_s'] / 4000:.1f}x the 4 kHz rate)")
         if "cpu" in parts:
-            c = figures["recorder_cpu"] = recorder_cpu(args.samples, args.batch, tmp)
+            c = figures["recorder_cpu"] = recorder_cpu(args.samples, int(args.batch.split(",")[0]),
+                                                       tmp)
             print(f"recorder CPU per sample ({args.batch} per put, no network): mcap library "
                   f"writer {c['mcap_library_cpu_ns_per_sample']:.0f} ns, batch writer "
                   f"{c['batch_writer_cpu_ns_per_sample']:.0f} ns: {c['cpu_speedup']:.1f}x "
@@ -435,17 +499,34 @@ def main() -> int:
                   f"second)")
         if "pipe" in parts:
             figures["pipeline"] = []
-            for streams in (1, 4):
-                e = pipeline(args.samples, streams, args.batch, tmp)
-                figures["pipeline"].append(e)
-                print(f"pipeline, {streams} stream(s), {args.batch} samples per put: raw Zenoh "
-                      f"{e['raw_zenoh_samples_per_s']:,.0f} samples/s; recorder to MCAP "
-                      f"{e['recorder_samples_per_s']:,.0f} samples/s ({e['received']} of "
-                      f"{e['samples']} recorded, {e['lost']} lost); recorder / raw Zenoh = "
-                      f"{e['ratio']:.2f}; process CPU per sample: raw "
-                      f"{e['raw_cpu_ns_per_sample']:.0f} ns, recorder "
-                      f"{e['recorder_cpu_ns_per_sample']:.0f} ns (= "
-                      f"{1e9 / e['recorder_cpu_ns_per_sample']:,.0f} samples per CPU second)")
+            variants: list[Variant] = [(f"recorder {c}", ROOT, ("--compression", c))
+                                       for c in args.compression.split(",")]
+            if args.before is not None:
+                variants.insert(0, ("before", args.before.resolve(), ()))
+            for batch in (int(b) for b in args.batch.split(",")):
+                for streams in (1, 4):
+                    e = pipeline(args.samples, streams, batch, tmp, variants)
+                    figures["pipeline"].append(e)
+                    print(f"pipeline, {streams} stream(s), {batch} samples per put: raw "
+                          f"Zenoh {e['raw_zenoh_samples_per_s']:,.0f} samples/s (process "
+                          f"CPU {e['raw_cpu_ns_per_sample']:.0f} ns per sample)")
+                    for label, r in e["recorders"].items():
+                        print(f"  {label} to MCAP: {r['samples_per_s']:,.0f} samples/s "
+                              f"({r['received']} of {e['samples']} recorded, {r['lost']} "
+                              f"lost); / raw Zenoh = {r['ratio']:.2f}; process CPU "
+                              f"{r['cpu_ns_per_sample']:.0f} ns per sample; "
+                              f"{r['mcap_bytes'] / e['samples']:.0f} bytes per sample")
+        if "fox" in parts:
+            f = foxglove_writer(args.samples, int(args.batch.split(",")[0]), tmp)
+            if f is None:
+                print("foxglove-sdk writer: not measured (foxglove-sdk is not installed)")
+            else:
+                figures["foxglove_writer"] = f
+                print(f"foxglove-sdk MCAP writer, one Channel.log per message: "
+                      f"{f['foxglove_sdk_cpu_ns_per_sample']:.0f} ns CPU per sample "
+                      f"({f['foxglove_sdk_bytes']:,} bytes); batch writer, same messages: "
+                      f"{f['batch_writer_cpu_ns_per_sample']:.0f} ns "
+                      f"({f['batch_writer_bytes']:,} bytes)")
         if "run" in parts:
             r = figures["runs"] = runs(args.duration, args.repeat, tmp)
             tel, plain = r["telemetry"], r["no_telemetry"]

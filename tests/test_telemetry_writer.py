@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from bench.recording import recover
+from bench.recording import RecordingError, recover
 from bench.telemetry.bustap import TAP_FRAME_SCHEMA
 from bench.telemetry.encoding import BUS_LOAD_SCHEMA, StreamSchema, encode_records, infer_field
 from bench.telemetry.mcapwriter import BatchWriter
@@ -45,10 +45,11 @@ def _frames(first: int, n: int) -> bytes:
         "bitrate_switch": True, "data": data, "rx_time_s": 1e9 + k * 1e-4, "wire_s": 1e-4})
 
 
-def write_sample(path: Path, chunk_size: int = 64 << 10) -> dict[str, int]:
+def write_sample(path: Path, chunk_size: int = 64 << 10, compression: str = "lz4",
+                 workers: int = 2) -> dict[str, int]:
     """Three channels in interleaved batches, chunks closed by size and by flush,
     metadata and attachments between them; returns the message count per topic."""
-    w = BatchWriter(path, chunk_size=chunk_size)
+    w = BatchWriter(path, chunk_size=chunk_size, compression=compression, workers=workers)
     chans = {"hilbench/t/drive1/state": (STATE, _state), "hilbench/t/bus/load":
              (BUS_LOAD_SCHEMA, _load), "hilbench/t/bus/frames": (TAP_FRAME_SCHEMA, _frames)}
     ids = {topic: w.channel(topic, schema) for topic, (schema, _) in chans.items()}
@@ -67,9 +68,13 @@ def write_sample(path: Path, chunk_size: int = 64 << 10) -> dict[str, int]:
     return counts
 
 
-def test_the_mcap_library_reads_every_sample_back(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("compression", "workers"), [
+    ("lz4", 2), ("lz4", 0), ("zstd", 2), ("none", 2)])
+def test_the_mcap_library_reads_every_sample_back(tmp_path: Path, compression: str,
+                                                   workers: int) -> None:
     path = tmp_path / "w.mcap"
-    counts = write_sample(path)
+    # Small chunks: many of them in flight in the build pool at once.
+    counts = write_sample(path, 16 << 10, compression, workers)
     got: dict[str, list] = {}
     with open(path, "rb") as f:
         reader = make_reader(f, validate_crcs=True, decoder_factories=[DecoderFactory()])
@@ -77,7 +82,11 @@ def test_the_mcap_library_reads_every_sample_back(tmp_path: Path) -> None:
         assert summary is not None and summary.statistics is not None
         assert summary.statistics.message_count == sum(counts.values())
         assert len(summary.chunk_indexes) > 4
-        for _, channel, message, msg in reader.iter_decoded_messages(log_time_order=True):
+        assert {c.compression for c in summary.chunk_indexes} == {
+            "" if compression == "none" else compression}
+        # The chunks lie in the file in the order they were closed, whichever thread of
+        # the pool built them: read in file order, every channel's sequence ascends.
+        for _, channel, message, msg in reader.iter_decoded_messages(log_time_order=False):
             got.setdefault(channel.topic, []).append((message, msg))
         assert [m.name for m in reader.iter_metadata()] == ["scenario"]
         assert [a.name for a in reader.iter_attachments()] == ["controller.json"]
@@ -89,6 +98,23 @@ def test_the_mcap_library_reads_every_sample_back(tmp_path: Path) -> None:
     assert [s.theta_l for s in state[:3]] == pytest.approx([0.0, 1e-3, 2e-3])
     frames = [s for _, s in got["hilbench/t/bus/frames"]]
     assert [f.data[0] for f in frames[250:253]] == [250, 251, 252]
+
+
+def test_a_chunk_that_cannot_be_built_fails_the_write_loudly(tmp_path: Path) -> None:
+    # A compressor that fails in the build pool: the error reaches the caller as a
+    # RecordingError (no thread left hanging, no file that looks complete).
+    w = BatchWriter(tmp_path / "w.mcap", chunk_size=1 << 10)
+
+    def broken(data: object) -> bytes:
+        raise MemoryError("no memory for the chunk")
+
+    w._compress = broken
+    cid = w.channel("hilbench/t/drive1/state", STATE)
+    with pytest.raises(RecordingError, match="no memory for the chunk"):
+        for k in range(0, 6400, 64):
+            w.write_batch(cid, STATE, k, 64, _state(k, 64))
+        w.flush()
+    w.abandon()
 
 
 def test_a_recording_cut_after_a_flush_is_recovered_up_to_it(tmp_path: Path) -> None:
@@ -128,9 +154,11 @@ def mcap_js(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return script
 
 
-def test_foxglove_s_typescript_reader_validates_the_file(tmp_path: Path, mcap_js: Path) -> None:
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_foxglove_s_typescript_reader_validates_the_file(tmp_path: Path, mcap_js: Path,
+                                                         compression: str) -> None:
     path = tmp_path / "w.mcap"
-    counts = write_sample(path)
+    counts = write_sample(path, compression=compression)
     out = subprocess.run(["node", str(mcap_js), str(path)], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr

@@ -50,6 +50,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    "have not ended (default: %(default)s)")
     p.add_argument("--duration", type=number(gt=0, unit=" s"),
                    help="stop by itself after this many seconds")
+    p.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4",
+                   help="chunk compression: lz4 (about 4:1), zstd (smaller, more CPU) or "
+                   "none (the least CPU, files about 4x larger) (default: %(default)s)")
     p.add_argument("--source", action="append", default=[], metavar="NAME",
                    help="take samples only from this source (drive1, controller, bus; "
                    "repeatable); others are refused and counted (default: every source)")
@@ -134,7 +137,7 @@ def _record(args: argparse.Namespace) -> int:
         metadata=_metadata(args.metadata), stats_path=args.stats,
         ready_path=args.ready_file, duration_s=args.duration, parent_pid=args.parent_pid,
         sources=tuple(check_chunk(x, "--source") for x in args.source),
-        live=live_from_args(args))
+        live=live_from_args(args), compression=args.compression)
     if config.live is not None and not args.quiet:
         host, others = config.live.host, config.live.allow_others
         # The port it got (--live-port 0), once it listens.

@@ -32,6 +32,8 @@ import struct
 import threading
 import zlib
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import IO, Any
@@ -46,6 +48,17 @@ MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
 OP_MESSAGE_INDEX, OP_CHUNK_INDEX, OP_ATTACHMENT, OP_ATTACHMENT_INDEX = 7, 8, 9, 10
 OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 11, 12, 13, 14, 15
+
+#: Chunk compressions: ``lz4`` (the default), ``zstd`` (level 1), ``none``.
+COMPRESSIONS = ("lz4", "zstd", "none")
+#: lz4 frames of independent blocks at lz4's fast acceleration: these records compress
+#: about as well as with the library's defaults, at about twice the speed; every lz4
+#: frame decoder reads them (the format is the same, only the encoder's search differs).
+LZ4_OPTIONS: Mapping[str, Any] = {"block_linked": False, "compression_level": -1}
+#: Threads that build and compress closed chunks beside the writer thread (lz4, zstd,
+#: zlib's CRC and numpy's copies release the GIL on these sizes); 0: the writer thread
+#: does it all.
+BUILD_WORKERS = 2
 
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _OPLEN = struct.Struct("<BQ")
@@ -74,8 +87,11 @@ class BatchWriter:
     path : output file
     chunk_size : uncompressed bytes after which a chunk is closed even before
         :meth:`flush`
-    compression : ``lz4`` (default: about 4:1 on these records at four times the speed
-        of zstd's fastest level) or ``zstd``
+    compression : ``lz4`` (default: about 4:1 on these records at several times the
+        speed of zstd's fastest level), ``zstd`` (smaller files, more CPU) or ``none``
+        (no compression: the least CPU, files about four times larger)
+    workers : threads that build and compress closed chunks (:data:`BUILD_WORKERS`);
+        the chunks are written in the order they were closed whatever thread built them
 
     Raises
     ------
@@ -83,18 +99,27 @@ class BatchWriter:
         If the file cannot be created or written.
     """
 
-    def __init__(self, path: Path, chunk_size: int = 4 << 20, compression: str = "lz4") -> None:
+    def __init__(self, path: Path, chunk_size: int = 4 << 20, compression: str = "lz4",
+                 workers: int = BUILD_WORKERS) -> None:
         self.path = Path(path)
         self._chunk_size = chunk_size
+        self._compress: Callable[[bytes | memoryview], bytes] | None
         if compression == "lz4":
-            self._compress: Callable[[bytes | memoryview], bytes] = lz4.frame.compress
+            self._compress = partial(lz4.frame.compress, **LZ4_OPTIONS)
         elif compression == "zstd":
             import zstandard
 
-            self._compress = zstandard.ZstdCompressor(level=1).compress
+            # A compressor object is not to be shared between threads: one per chunk.
+            self._compress = lambda data: zstandard.ZstdCompressor(level=1).compress(data)
+        elif compression == "none":
+            self._compress = None
         else:
-            raise ValueError(f"chunk compression must be lz4 or zstd, not {compression!r}")
-        self._compression = compression
+            raise ValueError(f"chunk compression must be one of {', '.join(COMPRESSIONS)}, "
+                             f"not {compression!r}")
+        if workers < 0:
+            raise ValueError(f"build workers must be >= 0, not {workers}")
+        # The chunk's compression as MCAP names it (uncompressed: the empty string).
+        self._compression = "" if compression == "none" else compression
         self._pos = 0
         self._data_crc = 0
         self._schemas: dict[tuple[str, str], int] = {}
@@ -120,8 +145,10 @@ class BatchWriter:
         # Building, compressing and writing chunks runs in a thread of its own (numpy and
         # zstd release the GIL), so that the recorder's loop keeps receiving meanwhile.
         # Every write goes through it, in order; a few chunks may wait (bounded memory).
-        self._error: OSError | None = None
-        self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=4)
+        self._error: Exception | None = None
+        self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=4 + workers)
+        self._pool = (ThreadPoolExecutor(workers, thread_name_prefix="mcap-chunk")
+                      if workers else None)
         self._thread = threading.Thread(target=self._work, name="mcap-writer", daemon=True)
         self._thread.start()
 
@@ -133,7 +160,7 @@ class BatchWriter:
                     return
                 if self._error is None:
                     job()
-            except OSError as err:
+            except Exception as err:  # reported by the next call (_check)
                 self._error = err
             finally:
                 self._jobs.task_done()
@@ -143,18 +170,22 @@ class BatchWriter:
         self._jobs.put(job)
 
     def _check(self) -> None:
-        if self._error is not None:
-            raise self._guard(str(self._error.strerror or self._error)) from self._error
+        err = self._error
+        if err is not None:
+            what = err.strerror if isinstance(err, OSError) and err.strerror else err
+            raise self._guard(str(what)) from err
 
     def _stop_thread(self, timeout_s: float | None = None) -> None:
         if self._thread.is_alive():
             self._jobs.put(None)
             self._thread.join(timeout_s)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
     def _guard(self, what: str) -> RecordingError:
         return RecordingError(f"writing recording {self.path} failed ({what})")
 
-    def _write(self, data: bytes, crc: bool = True) -> None:
+    def _write(self, data: bytes | memoryview, crc: bool = True) -> None:
         self._file.write(data)
         self._pos += len(data)
         if crc:
@@ -347,12 +378,21 @@ class BatchWriter:
     def _close_chunk(self) -> None:
         if not self._pending:
             return
-        self._submit(partial(self._write_chunk, self._pending))
+        pending = self._pending
         self._new_chunk()
+        if self._pool is None:
+            self._submit(partial(self._write_built, partial(self._build_chunk, pending)))
+            return
+        # Built and compressed in the pool, written by the writer thread in the order the
+        # chunks were closed (its queue is that order); both queues are bounded.
+        self._check()
+        future = self._pool.submit(self._build_chunk, pending)
+        self._submit(partial(self._write_built, future.result))
 
-    def _write_chunk(self, pending: dict[int, list[tuple[int, int, bytes | memoryview]]]
-                     ) -> None:
-        """Build, compress and write one chunk and its message indexes (writer thread)."""
+    def _build_chunk(self, pending: dict[int, list[tuple[int, int, bytes | memoryview]]]
+                     ) -> _Chunk:
+        """Message records, compression, CRC and message indexes of one chunk: everything
+        that does not depend on where the chunk lands in the file (a pool thread)."""
         parts: list[memoryview] = []
         index: list[tuple[int, np.ndarray, np.ndarray]] = []
         base = 0
@@ -364,31 +404,53 @@ class BatchWriter:
         records: bytes | memoryview = parts[0] if len(parts) == 1 else b"".join(parts)
         start = min(int(x[1].min()) for x in index)
         end = max(int(x[1].max()) for x in index)
-        compressed = self._compress(records)
+        compressed = self._compress(records) if self._compress is not None else records
         body = (_U64.pack(start) + _U64.pack(end) + _U64.pack(len(records))
                 + _U32.pack(zlib.crc32(records)) + _str(self._compression)
                 + _U64.pack(len(compressed)))
+        indexes: list[tuple[int, bytes]] = []
+        for cid, times, offs in index:
+            if len(times) > 1 and bool(np.any(times[1:] < times[:-1])):
+                order = np.argsort(times, kind="stable")
+                times, offs = times[order], offs[order]
+            pairs = np.empty((len(times), 2), dtype="<u8")
+            pairs[:, 0] = times
+            pairs[:, 1] = offs
+            entries = pairs.tobytes()
+            indexes.append((cid, _record(OP_MESSAGE_INDEX, _U16.pack(cid)
+                                         + _U32.pack(len(entries)) + entries)))
+        return _Chunk(start, end, len(records), body, compressed, indexes)
+
+    def _write_built(self, build: Callable[[], _Chunk]) -> None:
+        """Write one built chunk, its message indexes and its chunk index (writer thread)."""
+        chunk = build()
         chunk_offset = self._pos
-        self._write(_OPLEN.pack(OP_CHUNK, len(body) + len(compressed)) + body)
-        self._write(compressed)
+        self._write(_OPLEN.pack(OP_CHUNK, len(chunk.body) + len(chunk.compressed)) + chunk.body)
+        self._write(chunk.compressed)
         chunk_length = self._pos - chunk_offset
         index_offsets: list[tuple[int, int]] = []
         index_start = self._pos
-        for cid, times, offs in index:
-            order = np.argsort(times, kind="stable")
-            pairs = np.empty((len(times), 2), dtype="<u8")
-            pairs[:, 0] = times[order]
-            pairs[:, 1] = offs[order]
-            entries = pairs.tobytes()
+        for cid, rec in chunk.indexes:
             index_offsets.append((cid, self._pos))
-            self._write(_record(OP_MESSAGE_INDEX, _U16.pack(cid) + _U32.pack(len(entries))
-                                + entries))
+            self._write(rec)
         index_length = self._pos - index_start
         offsets_map = b"".join(_U16.pack(c) + _U64.pack(o) for c, o in index_offsets)
         self._chunk_indexes.append(_record(
-            OP_CHUNK_INDEX, _U64.pack(start) + _U64.pack(end) + _U64.pack(chunk_offset)
-            + _U64.pack(chunk_length) + _U32.pack(len(offsets_map)) + offsets_map
-            + _U64.pack(index_length) + _str(self._compression) + _U64.pack(len(compressed))
-            + _U64.pack(len(records))))
-        self._start = start if self._start is None else min(self._start, start)
-        self._end = max(self._end, end)
+            OP_CHUNK_INDEX, _U64.pack(chunk.start) + _U64.pack(chunk.end)
+            + _U64.pack(chunk_offset) + _U64.pack(chunk_length) + _U32.pack(len(offsets_map))
+            + offsets_map + _U64.pack(index_length) + _str(self._compression)
+            + _U64.pack(len(chunk.compressed)) + _U64.pack(chunk.size)))
+        self._start = chunk.start if self._start is None else min(self._start, chunk.start)
+        self._end = max(self._end, chunk.end)
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """A chunk built and compressed, not yet placed in the file."""
+
+    start: int
+    end: int
+    size: int
+    body: bytes
+    compressed: bytes | memoryview
+    indexes: list[tuple[int, bytes]]

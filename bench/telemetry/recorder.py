@@ -109,6 +109,8 @@ class RecorderConfig:
         whom (:mod:`bench.telemetry.live`); None: no live view
     on_ready : called with what goes into ``ready_path`` (the live view's real
         port as ``live_port``) once subscribed
+    compression : chunk compression, ``lz4``, ``zstd`` or ``none``
+        (:class:`bench.telemetry.mcapwriter.BatchWriter`)
     """
 
     out: Path
@@ -125,6 +127,7 @@ class RecorderConfig:
     sources: tuple[str, ...] = ()
     live: LiveAddress | None = None
     on_ready: Callable[[dict[str, Any]], None] | None = None
+    compression: str = "lz4"
 
 
 @dataclass
@@ -199,9 +202,11 @@ class Recorder:
         cfg = self.config
         started = time.time()
         try:
-            self._writer = BatchWriter(cfg.out, chunk_size=CHUNK_BYTES)
+            self._writer = BatchWriter(cfg.out, chunk_size=CHUNK_BYTES,
+                                       compression=cfg.compression)
             self._writer.metadata("recorder", {
-                "key": cfg.key, "connect": list(cfg.net.endpoints("recorder")[0]),
+                "key": cfg.key, "compression": cfg.compression,
+                "connect": list(cfg.net.endpoints("recorder")[0]),
                 "listen": list(cfg.net.endpoints("recorder")[1]),
                 "flush_interval_s": cfg.flush_interval_s, "started_unix_s": started})
             for name, values in cfg.metadata.items():
