@@ -239,6 +239,26 @@ def test_sigkill_leaves_a_recoverable_file_losing_at_most_the_flush_interval(
     assert read_metadata(fixed)["recovery"]["complete"] is False
 
 
+def test_the_recorder_writes_chunks_of_the_compression_asked_for(tmp_path: Path) -> None:
+    compression = "none"  # the writer's own tests read zstd and lz4 chunks
+    out = tmp_path / f"{compression}.mcap"
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_recorder(out, ep, "--compression", compression, "--quiet")
+    pub, t = _publish_paced(ep, 40_000.0, lambda k: k >= 4000)
+    pub.close(timeout_s=10.0)
+    code, text = stop(proc)
+    assert code == 0, text
+    with open(out, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert {c.compression for c in summary.chunk_indexes} == {
+            "" if compression == "none" else compression}
+        assert summary.statistics.message_count == len(t) == 4000
+    assert [s["seq"] for s in read_series(out, "/src/s")] == list(range(4000))
+    assert read_metadata(out)["recorder"]["compression"] == compression
+
+
 def _pid_of_recorder(out: Path) -> int | None:
     needle = str(out / "recording.mcap").encode()
     for entry in os.listdir("/proc"):

@@ -51,10 +51,6 @@ OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 
 
 #: Chunk compressions: ``lz4`` (the default), ``zstd`` (level 1), ``none``.
 COMPRESSIONS = ("lz4", "zstd", "none")
-#: lz4 frames of independent blocks at lz4's fast acceleration: these records compress
-#: about as well as with the library's defaults, at about twice the speed; every lz4
-#: frame decoder reads them (the format is the same, only the encoder's search differs).
-LZ4_OPTIONS: Mapping[str, Any] = {"block_linked": False, "compression_level": -1}
 #: Threads that build and compress closed chunks beside the writer thread (lz4, zstd,
 #: zlib's CRC and numpy's copies release the GIL on these sizes); 0: the writer thread
 #: does it all.
@@ -105,7 +101,7 @@ class BatchWriter:
         self._chunk_size = chunk_size
         self._compress: Callable[[bytes | memoryview], bytes] | None
         if compression == "lz4":
-            self._compress = partial(lz4.frame.compress, **LZ4_OPTIONS)
+            self._compress = lz4.frame.compress
         elif compression == "zstd":
             import zstandard
 

@@ -45,6 +45,7 @@ import logging
 import os
 import queue
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -68,6 +69,9 @@ from bench.telemetry.mcapwriter import BatchWriter
 
 log = logging.getLogger(__name__)
 
+#: GIL switch interval while recording (s): how long Zenoh's receive thread waits at
+#: most for the interpreter while the recorder's own threads run.
+SWITCH_INTERVAL_S = 250e-6
 #: Packets the loop takes from its inbox per turn at most (then flushes and checks).
 _TURN_PACKETS = 512
 #: An orphaned recorder (its orchestrator is gone) writes what it can of its backlog
@@ -170,6 +174,7 @@ class Recorder:
         self.last_packet_unix_s: float | None = None
         self.error: str | None = None
         self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._put = self._inbox.put
         #: Set once the orchestrator is found gone: the way out is bounded.
         self.orphaned = False
         #: Packets of the backlog an orphaned recorder left unwritten.
@@ -186,7 +191,7 @@ class Recorder:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh's thread: copy and go, never block the network.
-        self._inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+        self._put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def run(self, stop: threading.Event) -> dict[str, Any]:
         """Record until ``stop`` is set (or the duration is over); returns the stats.
@@ -238,9 +243,14 @@ class Recorder:
                 cfg.ready_path.write_text(json.dumps(ready))
             if cfg.on_ready is not None:
                 cfg.on_ready(ready)
+            # Zenoh's receive thread needs the GIL for every packet it hands over: it must
+            # not wait Python's default 5 ms while the loop or the writer's threads run.
+            switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
             try:
                 self._loop(stop, started)
             finally:
+                sys.setswitchinterval(switch)
                 steps = [sub.undeclare]
         except RecordingError as err:
             self.error = str(err)
