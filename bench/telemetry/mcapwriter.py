@@ -18,6 +18,14 @@ summary sections theirs. Readers that did not write it check it in the tests
 (the ``mcap`` library's reader, python-can's through the plugin, and the
 Rust ``mcap`` crate where cargo is at hand).
 
+Threads: the caller only collects batches; a closed chunk is built (the
+Message records, the lz4 or zstd compression, the CRC, the Message Indexes) by
+one of a small pool of threads, which run side by side on a multi-core machine
+while lz4, zstd and zlib's CRC work (they release the GIL on buffers of this
+size); one writer thread puts the built chunks into the file in the order
+they were closed, with everything else (schemas, channels, metadata,
+attachments, flushes) between them in call order.
+
 Durability is the recorder's: :meth:`flush` closes the open chunk and hands
 everything to the OS, so a recorder killed later loses only the chunk it was
 filling (:func:`bench.recording.recover` rewrites the rest as a whole file).
@@ -51,9 +59,8 @@ OP_STATISTICS, OP_METADATA, OP_METADATA_INDEX, OP_SUMMARY_OFFSET, OP_DATA_END = 
 
 #: Chunk compressions: ``lz4`` (the default), ``zstd`` (level 1), ``none``.
 COMPRESSIONS = ("lz4", "zstd", "none")
-#: Threads that build and compress closed chunks beside the writer thread (lz4, zstd,
-#: zlib's CRC and numpy's copies release the GIL on these sizes); 0: the writer thread
-#: does it all.
+#: Threads that build and compress closed chunks beside the writer thread (lz4, zstd
+#: and zlib's CRC release the GIL on these sizes); 0: the writer thread does it all.
 BUILD_WORKERS = 2
 
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
@@ -138,9 +145,9 @@ class BatchWriter:
             self._file.flush()
         except OSError as err:
             raise RecordingError(f"cannot write recording {self.path}: {err}") from err
-        # Building, compressing and writing chunks runs in a thread of its own (numpy and
-        # zstd release the GIL), so that the recorder's loop keeps receiving meanwhile.
-        # Every write goes through it, in order; a few chunks may wait (bounded memory).
+        # Building and compressing chunks runs in the pool, writing in a thread of its own,
+        # so that the recorder's loop keeps receiving meanwhile. Every write goes through
+        # the writer thread, in order; a few chunks may wait (bounded memory).
         self._error: Exception | None = None
         self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue(maxsize=4 + workers)
         self._pool = (ThreadPoolExecutor(workers, thread_name_prefix="mcap-chunk")

@@ -81,11 +81,12 @@ ORPHAN_DRAIN_S = 0.3
 #: ... and if its way out hangs anyway (a teardown, a disk), it exits hard after this.
 ORPHAN_EXIT_S = 3.0
 #: Uncompressed bytes after which the recorder closes a chunk before its flush
-#: interval: a recorder that falls behind (a loaded CPU) still writes chunks of
-#: about 65 kB (lz4 makes about 4:1 of these records), so a disk that fills loses
-#: one small chunk, not seconds of data. Each chunk has a fixed cost (a few dozen
-#: numpy calls per channel in the writer thread): below this size it shows.
-CHUNK_BYTES = 256 << 10
+#: interval (which closes it anyway: this only matters when more than this arrives in
+#: one interval). Each chunk has a fixed cost per channel in it (a few dozen numpy
+#: calls): with four streams, 256 kB chunks cost about 5 % more CPU per sample than
+#: 1 MB ones; a chunk in flight is held in memory (a few of them at most, see
+#: :class:`bench.telemetry.mcapwriter.BatchWriter`).
+CHUNK_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
