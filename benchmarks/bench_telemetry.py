@@ -99,6 +99,7 @@ def hot_path(cycles: int) -> dict[str, float]:
             self.record = ControllerRecord()
             self.law = Law()
             self.cfg = Cfg()
+            self.units = Cfg()  # arm_counts_per_rev
 
     def loop(with_telemetry: bool) -> float:
         master = FakeMaster()
@@ -492,7 +493,8 @@ def main() -> int:
         if "cpu" in parts:
             c = figures["recorder_cpu"] = recorder_cpu(args.samples, int(args.batch.split(",")[0]),
                                                        tmp)
-            print(f"recorder CPU per sample ({args.batch} per put, no network): mcap library "
+            print(f"recorder CPU per sample ({args.batch.split(',')[0]} per put, no network): "
+                  f"mcap library "
                   f"writer {c['mcap_library_cpu_ns_per_sample']:.0f} ns, batch writer "
                   f"{c['batch_writer_cpu_ns_per_sample']:.0f} ns: {c['cpu_speedup']:.1f}x "
                   f"(= {1e9 / c['batch_writer_cpu_ns_per_sample']:,.0f} samples per CPU "
