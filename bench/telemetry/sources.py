@@ -207,22 +207,33 @@ class ControllerTelemetry:
         self.bus = FrameTap(publisher, rec.frames, cfg.ts_s, bitrate, data_bitrate, fd, drain,
                             source=frames_as)
         self._drain = drain
+        # The per-cycle hook's work, looked up once (the lists are emptied in place, never
+        # replaced): it runs in the control loop's own thread.
+        sig = self._signals
+        self._append_t = self._t.append
+        self._appends = (sig["e_pos_rad"].append, sig["w_ref_rad_s"].append,
+                         sig["e_vel_rad_s"].append, sig["tau_ff_nm"].append)
+        self._stepper_appends = tuple((sig[name].append, st)
+                                      for name, st in self._steppers.items())
+        self._polls = (self.state.poll, self.bus.poll)
 
     def on_cycle(self, cycle: int) -> None:
         """After each control cycle; ``cycle`` is the number of the SYNC just sent."""
-        rec, law, sig = self.master.record, self.master.law, self._signals
+        master = self.master
+        rec, law = master.record, master.law
         # This cycle's samples are those of the previous SYNC.
-        self._t.append((cycle - 1) * self._ts_s)
-        r_arm = law.r_arm
+        self._append_t((cycle - 1) * self._ts_s)
+        e_pos, w_refs, e_vel, tau_ff = self._appends
         w_ref = float(getattr(law, "w_ref", 0.0))
-        sig["e_pos_rad"].append(r_arm - rec.arm_counts[-1] * self._arm_scale)
-        sig["w_ref_rad_s"].append(w_ref)
-        sig["e_vel_rad_s"].append(w_ref - rec.w_m_rad_s[-1])
-        sig["tau_ff_nm"].append(float(getattr(law, "tau_ff", 0.0)))
-        for name, st in self._steppers.items():
-            sig[name].append(st.x)  # steppers replace x each step, never mutate it
-        self.state.poll()
-        self.bus.poll(cycle)
+        e_pos(law.r_arm - rec.arm_counts[-1] * self._arm_scale)
+        w_refs(w_ref)
+        e_vel(w_ref - rec.w_m_rad_s[-1])
+        tau_ff(float(getattr(law, "tau_ff", 0.0)))
+        for append, st in self._stepper_appends:
+            append(st.x)  # steppers replace x each step, never mutate it
+        state_poll, bus_poll = self._polls
+        state_poll()
+        bus_poll(cycle)
 
     def release(self, cycle: int) -> None:
         """Hand over and drop every row and the frames of cycles before ``cycle``: the
