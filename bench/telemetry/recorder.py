@@ -45,6 +45,7 @@ import logging
 import os
 import queue
 import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -68,6 +69,9 @@ from bench.telemetry.mcapwriter import BatchWriter
 
 log = logging.getLogger(__name__)
 
+#: GIL switch interval while recording (s): how long Zenoh's receive thread waits at
+#: most for the interpreter while the recorder's own threads run.
+SWITCH_INTERVAL_S = 250e-6
 #: Packets the loop takes from its inbox per turn at most (then flushes and checks).
 _TURN_PACKETS = 512
 #: An orphaned recorder (its orchestrator is gone) writes what it can of its backlog
@@ -77,11 +81,12 @@ ORPHAN_DRAIN_S = 0.3
 #: ... and if its way out hangs anyway (a teardown, a disk), it exits hard after this.
 ORPHAN_EXIT_S = 3.0
 #: Uncompressed bytes after which the recorder closes a chunk before its flush
-#: interval: a recorder that falls behind (a loaded CPU) still writes chunks of
-#: about 65 kB (lz4 makes about 4:1 of these records), so a disk that fills loses
-#: one small chunk, not seconds of data. Each chunk has a fixed cost (a few dozen
-#: numpy calls per channel in the writer thread): below this size it shows.
-CHUNK_BYTES = 256 << 10
+#: interval (which closes it anyway: this only matters when more than this arrives in
+#: one interval). Each chunk has a fixed cost per channel in it (a few dozen numpy
+#: calls): with four streams, 256 kB chunks cost about 5 % more CPU per sample than
+#: 1 MB ones; a chunk in flight is held in memory (a few of them at most, see
+#: :class:`bench.telemetry.mcapwriter.BatchWriter`).
+CHUNK_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,8 @@ class RecorderConfig:
         whom (:mod:`bench.telemetry.live`); None: no live view
     on_ready : called with what goes into ``ready_path`` (the live view's real
         port as ``live_port``) once subscribed
+    compression : chunk compression, ``lz4``, ``zstd`` or ``none``
+        (:class:`bench.telemetry.mcapwriter.BatchWriter`)
     """
 
     out: Path
@@ -125,6 +132,7 @@ class RecorderConfig:
     sources: tuple[str, ...] = ()
     live: LiveAddress | None = None
     on_ready: Callable[[dict[str, Any]], None] | None = None
+    compression: str = "lz4"
 
 
 @dataclass
@@ -167,6 +175,7 @@ class Recorder:
         self.last_packet_unix_s: float | None = None
         self.error: str | None = None
         self._inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._put = self._inbox.put
         #: Set once the orchestrator is found gone: the way out is bounded.
         self.orphaned = False
         #: Packets of the backlog an orphaned recorder left unwritten.
@@ -183,7 +192,7 @@ class Recorder:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # Zenoh's thread: copy and go, never block the network.
-        self._inbox.put((str(sample.key_expr), sample.payload.to_bytes()))
+        self._put((str(sample.key_expr), sample.payload.to_bytes()))
 
     def run(self, stop: threading.Event) -> dict[str, Any]:
         """Record until ``stop`` is set (or the duration is over); returns the stats.
@@ -199,9 +208,11 @@ class Recorder:
         cfg = self.config
         started = time.time()
         try:
-            self._writer = BatchWriter(cfg.out, chunk_size=CHUNK_BYTES)
+            self._writer = BatchWriter(cfg.out, chunk_size=CHUNK_BYTES,
+                                       compression=cfg.compression)
             self._writer.metadata("recorder", {
-                "key": cfg.key, "connect": list(cfg.net.endpoints("recorder")[0]),
+                "key": cfg.key, "compression": cfg.compression,
+                "connect": list(cfg.net.endpoints("recorder")[0]),
                 "listen": list(cfg.net.endpoints("recorder")[1]),
                 "flush_interval_s": cfg.flush_interval_s, "started_unix_s": started})
             for name, values in cfg.metadata.items():
@@ -233,9 +244,14 @@ class Recorder:
                 cfg.ready_path.write_text(json.dumps(ready))
             if cfg.on_ready is not None:
                 cfg.on_ready(ready)
+            # Zenoh's receive thread needs the GIL for every packet it hands over: it must
+            # not wait Python's default 5 ms while the loop or the writer's threads run.
+            switch = sys.getswitchinterval()
+            sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
             try:
                 self._loop(stop, started)
             finally:
+                sys.setswitchinterval(switch)
                 steps = [sub.undeclare]
         except RecordingError as err:
             self.error = str(err)
