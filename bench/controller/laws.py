@@ -23,8 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
-
 from bench.design.discrete import DiscreteSS, Stepper
 from protocols.errors import ConfigError
 
@@ -147,10 +145,17 @@ class CascadeLaw:
     def __init__(self, spec: ControllerSpec, max_torque_nm: float) -> None:
         self.spec = spec
         self.max_torque_nm = max_torque_nm
+        for part in (spec.cp, spec.cv, spec.ff):
+            if part is not None and (part.b.shape[1] if part.a.shape[0] else part.d.shape[1]) != 1:
+                raise ConfigError(f"controller {spec.name!r}: every part takes one input")
+        if spec.cp.d.shape[0] != 1 or spec.cv.d.shape[0] != 1:
+            raise ConfigError(f"controller {spec.name!r}: C_p and C_v give one output each")
+        if spec.ff is not None and spec.ff.d.shape[0] != 3:
+            raise ConfigError(f"controller {spec.name!r}: the feedforward gives r', w_ff, tau_ff")
         self._cp = Stepper(spec.cp)
         self._cv = Stepper(spec.cv)
         self._ff = Stepper(spec.ff) if spec.ff else None
-        self._u1 = np.zeros(1)
+        self._afb_gain = spec.afb_gain
         self.r_arm = 0.0
         self.w_ref = 0.0
         self.tau_ff = 0.0
@@ -168,20 +173,17 @@ class CascadeLaw:
         w_m : measured motor velocity (rad/s)
         n_acc_a : measured arm acceleration times N (rad/s^2), for AFB
         """
-        u = self._u1
+        # Floats throughout (the steppers' products are the same as with arrays).
         if self._ff is not None:
-            u[0] = r
-            r_arm, w_ff, tau_ff = self._ff.step(u)
+            r_arm, w_ff, tau_ff = self._ff.step_outputs(r)
         else:
             r_arm, w_ff, tau_ff = r, 0.0, 0.0
-        u[0] = r_arm - n_theta_a
-        w_ref = float(self._cp.step(u)[0]) + w_ff
-        u[0] = w_ref - w_m
+        w_ref = self._cp.step_scalar(r_arm - n_theta_a) + w_ff
         cv = self._cv
-        x_before = cv.x
-        tau = float(tau_ff + cv.step(u)[0] - self.spec.afb_gain * n_acc_a)
-        clamped = max(-self.max_torque_nm, min(self.max_torque_nm, tau))
+        tau = tau_ff + cv.step_scalar(w_ref - w_m) - self._afb_gain * n_acc_a
+        limit = self.max_torque_nm
+        clamped = max(-limit, min(limit, tau))
         if clamped != tau:
-            cv.x = x_before
+            cv.undo()
         self.r_arm, self.w_ref, self.tau_ff = float(r_arm), w_ref, float(tau_ff)
         return clamped

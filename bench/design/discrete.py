@@ -65,20 +65,35 @@ class DiscreteSS:
         return cls(a, b, c, d, float(data["ts_s"]))
 
 
+#: ``numpy.dot`` of a matrix and a vector: the same BLAS call (gemv) as ``@``, at less
+#: than half of ``@``'s per-call cost for these small controllers (a ufunc's dispatch).
+_dot = np.dot
+
+
 class Stepper:
     """Runs a :class:`DiscreteSS` one sample at a time.
 
     The state update and the output are one product with the stacked matrix
     ``[[A, B], [C, D]]``: at the sizes of these controllers, numpy's per-call
     overhead dominates, so one call per sample instead of four matters.
+
+    :meth:`step` takes and returns arrays; :meth:`step_scalar` and
+    :meth:`step_outputs` are the same product for a single input, with floats in
+    and out and no copy of the state: the product's result is the next sample's
+    stacked vector (the state, then the input's slot), so only the input is
+    written per sample. Both give the same bits as :meth:`step`.
     """
 
     def __init__(self, sys: DiscreteSS) -> None:
         self.sys = sys
         nx = sys.a.shape[0]
         self._nx = nx
+        self._nu = sys.b.shape[1] if nx else sys.d.shape[1]
+        self._ny = sys.d.shape[0]
         self._m = np.block([[sys.a, sys.b], [sys.c, sys.d]]) if nx else sys.d.copy()
-        self._z = np.zeros(nx + sys.b.shape[1])
+        self._z = np.zeros(nx + self._nu)
+        #: The stacked vector before the last scalar step (see :meth:`undo`).
+        self._prev = self._z
 
     @property
     def x(self) -> np.ndarray:
@@ -97,3 +112,27 @@ class Stepper:
         out = self._m @ z
         z[:nx] = out[:nx]
         return out[nx:]
+
+    def step_scalar(self, u: float) -> float:
+        """:meth:`step` of a system with one input and one output, in floats."""
+        z = self._z
+        nx = self._nx
+        z[nx] = u
+        out = _dot(self._m, z)
+        # out = [x', y]: y's slot takes the next input.
+        self._prev, self._z = z, out
+        return out.item(nx)
+
+    def step_outputs(self, u: float) -> list[float]:
+        """:meth:`step` of a system with one input, its outputs as floats."""
+        z = self._z
+        nx = self._nx
+        z[nx] = u
+        out = _dot(self._m, z)
+        self._prev, self._z = z, out[: nx + 1]
+        return out[nx:].tolist()
+
+    def undo(self) -> None:
+        """Take back the last :meth:`step_scalar` / :meth:`step_outputs`: the state is
+        the one before it (as setting :attr:`x` to a copy taken before would)."""
+        self._z = self._prev
