@@ -22,7 +22,8 @@ of the two processes. Each repeat (a fresh interpreter) runs:
 Printed in us of CPU time (``time.thread_time``, read at the start and the end
 of each part, so a loaded machine slows the figures less than wall time) per
 lockstep cycle after enable, the median of the repeats; and whether every
-repeat of every tree sent and answered the same frames (a digest of (1)).
+repeat of every tree gave the same frames and records (a digest of (1)'s
+frames both ways and of the drive's and the master's record columns).
 The CPU model and ``uptime`` are printed.
 
 ``--baseline TREE`` runs the same on another checkout (a ``git worktree`` of
@@ -97,7 +98,7 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
         def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
             return (self._rx.popleft() if self._rx else None), False
 
-    def new_drive(tmp: Path) -> tuple[DriveNode, Any]:
+    def new_drive(tmp: Path) -> tuple[DriveNode, Any, Any]:
         node = DriveNode(1, Axis(arm_params(Load.KG15), AxisConfig()), heartbeat_ms=100,
                          record=True)
         writer = RecordWriter(tmp / "drive.rec")
@@ -109,8 +110,12 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
             if len(time_s) >= SPILL_ROWS:
                 take(writer, columns)
 
+        def finish() -> None:
+            take(writer, columns)
+            writer.close({})
+
         node.boot()  # power on, as serve does before its loop (boot-up dropped)
-        return node, spill
+        return node, spill, finish
 
     process_data = load_process_data(1)
     cfg = MasterConfig(node_id=1, ts_s=TS_S, fd=True, probe_after_s=None,
@@ -152,7 +157,7 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
         sent: list[Frame] = []
         answers: list[list[Frame]] = []
         (tmp / "a").mkdir()
-        node, spill = new_drive(tmp / "a")
+        node, spill, finish = new_drive(tmp / "a")
 
         def drive_answer(cid: int, data: bytes) -> list[can.Message]:
             sent.append((cid, bytes(data)))
@@ -173,11 +178,16 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
 
         law.update = recording_update  # type: ignore[method-assign]
         _, both_s, n, start = run_master(LoopbackBus(drive_answer, True), tmp / "a", law)
-        digest = hashlib.sha256(repr((sent, answers)).encode()).hexdigest()[:16]
+        finish()
+        # What the run gave: every frame both ways and both records' columns.
+        sha = hashlib.sha256(repr((sent, answers)).encode())
+        for path in sorted((tmp / "a").glob("*.rec/*.npy")):
+            sha.update(path.name.encode() + path.read_bytes())
+        digest = sha.hexdigest()[:16]
 
         # (2) The drive alone: the same frames into a fresh node, its spill included.
         (tmp / "b").mkdir()
-        node, spill = new_drive(tmp / "b")
+        node, spill, _ = new_drive(tmp / "b")
         on_frame = node.on_frame
         for cid, data in sent[:start]:
             on_frame(cid, data)
@@ -296,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         spread = ", ".join(f"{r['drive_us']:.1f}/{r['master_us']:.1f}" for r in rs)
         print(f"{label}: drive/master per repeat: {spread}")
     digests = {r["frames_sha256"] for rs in runs.values() for r in rs}
-    print("frames of every repeat" + (" and tree" if len(runs) > 1 else "")
+    print("frames and records of every repeat" + (" and tree" if len(runs) > 1 else "")
           + (f" identical (sha256 {digests.pop()})" if len(digests) == 1
              else f" DIFFER: {sorted(digests)}"))
     if args.json:

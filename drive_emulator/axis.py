@@ -11,6 +11,9 @@ from drive_emulator.actuator import DEFAULT_DEAD_TIME_S, DeadTime, limit
 from drive_emulator.plant import ArmParams, ThreeMassArm, state_space, zoh
 from drive_emulator.sensors import ARM_COUNTS_PER_REV, MOTOR_COUNTS_PER_REV, Encoder
 
+#: ``numpy.dot`` of a matrix and a vector: the BLAS call of ``@`` at half its cost.
+_dot = np.dot
+
 RATED_TORQUE_NM = 1.27
 PEAK_TORQUE_NM = 3.8
 TS_S = 250e-6
@@ -76,8 +79,13 @@ class Axis:
         if fast:
             a, b = state_space(params)
             ad, bd = zoh(a, b, config.ts_s)
-            self._m = np.hstack([ad, bd[:, :1]])
+            # [x', 0] = M [x, tau] with M = [[Ad, Bd_tau], [0, 0]]: the product's result
+            # is the next cycle's [x, tau] once that cycle's torque is written in, so a
+            # cycle allocates nothing but the product (its first six rows give the same
+            # bits as [Ad, Bd_tau] alone; tested).
+            self._m = np.vstack([np.hstack([ad, bd[:, :1]]), np.zeros((1, 7))])
             self._z = np.zeros(7)
+            self._x: np.ndarray | None = None  # the view of _z that arm.x is
             self._line = [0.0] * (whole or 0)
         self.params, self.config = params, config
         self._delay, self.arm, self._fast = delay, arm, fast
@@ -111,9 +119,11 @@ class Axis:
             line.append(tau)
             rest = line.pop(0)
             z = self._z
-            z[:6] = arm.x
+            if arm.x is not self._x:
+                z[:6] = arm.x  # the state was set from outside since the last cycle
             z[6] = rest
-            arm.x = self._m @ z
+            self._z = z = _dot(self._m, z)
+            arm.x = self._x = z[:6]
         else:
             delay = self._delay
             for _ in range(self.config.substeps):
@@ -151,6 +161,11 @@ class Axis:
         self.tau_applied_nm = rest
         self.cycles += 1
         self.time_s += substeps * self.config.ts_s / self.config.substeps
+
+    def counts(self) -> tuple[int, int]:
+        """(:attr:`motor_counts`, :attr:`arm_counts`) in one call."""
+        x = self.arm.x
+        return self.motor_encoder.counts(x.item(0)), self.arm_encoder.counts(x.item(2))
 
     @property
     def motor_counts(self) -> int:

@@ -115,7 +115,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 
 from drive_emulator import pdo_engine
@@ -280,6 +280,8 @@ class DriveNode:
         self.sdo = SdoServer(self.od, node_id, timeout_s=sdo_timeout_s)
         self.stats: Counter[str] = Counter()
         self.record = CycleRecord() if record else None
+        self._appends: tuple[Callable[[object], None], ...] = ()
+        self._appends_of: CycleRecord | None = None
         self.rpdo_miss_limit = 10  # consecutive missed cycles that raise an EMCY
         self.nmt_state = NmtState.BOOT_UP
         self.error_register = 0
@@ -632,12 +634,11 @@ class DriveNode:
 
     def _sample(self, substeps: int | None = None) -> None:
         axis = self.axis
-        motor = axis.motor_counts
+        motor, self._arm_counts = axis.counts()
         delta = motor - self._motor_counts
         if not -(2**31) <= delta < 2**31:
             delta = wrap_int32(delta)
         self._motor_counts = motor
-        self._arm_counts = axis.arm_counts
         per_cycle = axis.config.substeps
         if substeps is None or substeps == per_cycle:
             per_ts, rad_per_count_ts = self._per_ts, self._rad_per_count_ts
@@ -667,20 +668,27 @@ class DriveNode:
     def _record(self) -> None:
         r, axis = self.record, self.axis
         assert r is not None
-        x = axis.arm.x
-        r.time_s.append(axis.time_s)
-        r.theta_m.append(float(x[0]))
-        r.w_m.append(float(x[1]))
-        r.theta_a.append(float(x[2]))
-        r.w_a.append(float(x[3]))
-        r.theta_l.append(float(x[4]))
-        r.w_l.append(float(x[5]))
-        r.tau_cmd_nm.append(self._tau_cmd_nm)
-        r.tau_applied_nm.append(axis.tau_applied_nm)
-        r.motor_counts.append(self._motor_counts)
-        r.arm_counts.append(self._arm_counts)
-        r.statusword.append(self.statusword)  # the one sampled at this SYNC
-        r.state.append(int(self.drive.sm.state))
+        if self._appends_of is not r:
+            # The columns' append methods, once per record (its lists are emptied in
+            # place as they go to disk, never replaced).
+            self._appends = tuple(getattr(r, f.name).append for f in fields(r))
+            self._appends_of = r
+        (time_s, theta_m, w_m, theta_a, w_a, theta_l, w_l, tau_cmd, tau_applied, motor,
+         arm, status, state) = self._appends
+        x0, x1, x2, x3, x4, x5 = axis.arm.x.tolist()
+        time_s(axis.time_s)
+        theta_m(x0)
+        w_m(x1)
+        theta_a(x2)
+        w_a(x3)
+        theta_l(x4)
+        w_l(x5)
+        tau_cmd(self._tau_cmd_nm)
+        tau_applied(axis.tau_applied_nm)
+        motor(self._motor_counts)
+        arm(self._arm_counts)
+        status(self.statusword)  # the one sampled at this SYNC
+        state(int(self.drive.sm.state))
 
     # -- timers --------------------------------------------------------------
 

@@ -30,7 +30,10 @@ class Encoder:
 
     def counts(self, angle_rad: float) -> int:
         """Counts for ``angle_rad`` (rad): floor, then wrapped to INTEGER32."""
-        return wrap_int32(math.floor(angle_rad * self._scale))
+        value = math.floor(angle_rad * self._scale)
+        if -2147483648 <= value <= 2147483647:
+            return value  # what wrap_int32 leaves as it is, without the call
+        return wrap_int32(value)
 
     def angle(self, counts: int) -> float:
         """Angle (rad) of the lower edge of a count."""

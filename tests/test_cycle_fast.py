@@ -11,6 +11,8 @@ PDO remapped by SDO packs the new objects from the next SYNC on).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,9 @@ from bench.controller.laws import CascadeLaw, ControllerSpec
 from bench.design import catalog
 from bench.design.discrete import DiscreteSS, Stepper
 from bench.design.names import LAWS
-from drive_emulator.plant import Load
+from drive_emulator.axis import Axis
+from drive_emulator.plant import Load, arm_params, state_space, zoh
+from drive_emulator.sensors import Encoder, wrap_int32
 
 N_INPUTS = 10_000
 
@@ -105,3 +109,32 @@ def test_a_pure_gain_steps_as_a_product() -> None:
     assert st.step_scalar(3.0) == 7.5
     assert st.step_scalar(-1.0) == -2.5
     assert len(st.x) == 0
+
+
+@pytest.mark.parametrize("load", list(Load))
+def test_the_plant_s_cycle_equals_the_plain_product_bit_for_bit(load: Load) -> None:
+    axis = Axis(arm_params(load))
+    assert axis._fast
+    a, b = state_space(axis.params)
+    ad, bd = zoh(a, b, axis.config.ts_s)
+    m = np.hstack([ad, bd[:, :1]])
+    x, line = np.zeros(6), [0.0]  # one cycle of dead time
+    rng = np.random.default_rng(3)
+    for k, tau in enumerate((rng.standard_normal(N_INPUTS) * 2.0).tolist()):
+        if k == N_INPUTS // 2:
+            # A state set from outside between two cycles is the one integrated.
+            x = rng.standard_normal(6)
+            axis.arm.x = x.copy()
+        axis.cycle(tau)
+        line.append(max(-3.8, min(3.8, tau)))
+        x = m @ np.append(x, line.pop(0))
+        assert axis.arm.x.tobytes() == x.tobytes(), f"cycle {k}"
+    assert axis.counts() == (axis.motor_counts, axis.arm_counts)
+
+
+def test_encoder_counts_wrap_as_a_32_bit_counter() -> None:
+    enc = Encoder(2**20)
+    turn = 2.0 * math.pi
+    for revs in (0.0, 1e-9, -1e-9, 2047.999, 2048.0, 2048.5, -2048.0, -2048.001, 1e6, -1e6):
+        angle = revs * turn
+        assert enc.counts(angle) == wrap_int32(math.floor(angle * (2**20 / turn)))
