@@ -339,6 +339,12 @@ class Master:
         #: The master's heartbeat period in SYNCs (0: it sends none).
         self._beat_every = (max(1, round(self.cfg.heartbeat_ms * 1e-3 / self.cfg.ts_s))
                             if self.cfg.heartbeat_ms else 0)
+        # A lockstep cycle's waits (s), from the config and the machine's slack, once.
+        slack = timing_slack()
+        self._frame_limit_s = min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * slack)
+        self._probe_after_s = (self.cfg.probe_after_s * slack
+                               if self.cfg.probe_after_s is not None else None)
+        self._rpdo1_pack = self._rpdo1_map.pack
 
     def due(self, cycle: int) -> int:
         """The TPDOs that answer the master's SYNC ``cycle`` (see :attr:`sync_skew`)."""
@@ -365,6 +371,20 @@ class Master:
         if self.log_frames:
             self.record.frames.extend((cycle, "tx", cob_id, bytes(data))
                                       for cob_id, data, cycle in frames)
+
+    def _send_cycle(self, rpdo: bytes) -> None:
+        """RPDO1 (logged under this cycle) and the next SYNC in one burst: the
+        lockstep cycle's :meth:`_send`, without its generic packing."""
+        cycle = self._cycle
+        send_frames = self._send_frames
+        if send_frames is None:
+            self._send((self._rpdo1, rpdo, cycle), (cob.SYNC_ID, b"", cycle + 1))
+            return
+        send_frames([(self._rpdo1, rpdo), _SYNC_FRAME], self.cfg.fd)
+        if self.log_frames:
+            log_frame = self.record.frames.append
+            log_frame((cycle, "tx", self._rpdo1, rpdo))
+            log_frame((cycle + 1, "tx", cob.SYNC_ID, b""))
 
     def _dispatch(self, msg: can.Message) -> None:
         cid, data = msg.arbitration_id, bytes(msg.data)
@@ -488,10 +508,10 @@ class Master:
         """
         if self.lost_cycles:
             self._drop_stale()  # what comes after its cycle is never used as fresh
-        rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
-        self._send((self._rpdo1, rpdo, self._cycle), (cob.SYNC_ID, b"", self._cycle + 1))
+        self._send_cycle(self._rpdo1_pack(controlword, torque_per_mille))
         self._cycle += 1
-        self._beat()
+        if self._beat_every:
+            self._beat()
         self._have = 0
         due = self.due(self._cycle)
         # Awaiting TPDO2 in a new phase (see phase_shifted): wanted, not required;
@@ -500,9 +520,9 @@ class Master:
         want = due | (2 if waiting else 0)
         bus = self.bus
         start = time.monotonic()
-        limit = start + min(self.cfg.frame_timeout_s, self.cfg.loss_timeout_s * timing_slack())
-        probe_at = (start + (0.0 if waiting else self.cfg.probe_after_s * timing_slack())
-                    if self.cfg.probe_after_s is not None else math.inf)
+        limit = start + self._frame_limit_s
+        probe_at = (start + (0.0 if waiting else self._probe_after_s)
+                    if self._probe_after_s is not None else math.inf)
         probing = False
         while self._have & want != want and not self._reboot_pending:
             now = time.monotonic()
@@ -634,9 +654,25 @@ class Master:
             self.scheduling = rtsched.apply(cfg.scheduling)
             for why in self.scheduling.refused:
                 log.warning("real-time scheduling refused, running without: %s", why)
+        ts_s, gear_ratio, units = cfg.ts_s, cfg.gear_ratio, self.units
+        motor_scale, arm_scale = self._motor_scale, self._arm_scale
+        to_per_mille, to_nm = units.nm_to_per_mille, units.per_mille_to_nm
+        degrees, update, acc_update = math.degrees, law.update, acc.update
+        # The columns' append methods (the lists are emptied in place as they go to
+        # disk, never replaced).
+        (add_time, add_ref, add_ref_ff, add_motor, add_arm, add_w_m, add_tau_cmd,
+         add_tau_actual, add_status, add_late) = (
+            rec.time_s.append, rec.ref_deg.append, rec.ref_ff_deg.append,
+            rec.motor_counts.append, rec.arm_counts.append, rec.w_m_rad_s.append,
+            rec.tau_cmd_nm.append, rec.tau_actual_nm.append, rec.statusword.append,
+            rec.late.append)
+        # The statusword check_cycle last passed in lockstep (it depends on nothing
+        # else while no reboot is pending or being handled): a cycle that brings the
+        # same one passes again without the call.
+        passed: int | None = None
         loop_start = t0 = time.perf_counter()
         for k in range(cycles):
-            t = k * cfg.ts_s
+            t = k * ts_s
             # The samples of this SYNC pair with the reference at the same instant.
             r = ref(t)
             held = not self._fresh
@@ -650,44 +686,49 @@ class Master:
             elif not held:
                 # Backward difference over the cycles since the last sample
                 # (more than one after late cycles in real time).
-                dm = wrap_int32(self._motor - prev_motor)
-                prev_motor = self._motor
-                w_m = dm * self._motor_scale / (cfg.ts_s * (self._cycle - sample_cycle))
+                motor, arm = self._motor, self._arm
+                dm = motor - prev_motor
+                if not -2147483648 <= dm <= 2147483647:
+                    dm = wrap_int32(dm)
+                prev_motor = motor
+                w_m = dm * motor_scale / (ts_s * (self._cycle - sample_cycle))
                 sample_cycle = self._cycle
                 self._fresh = False
-                tau_cmd = law.update(t, r, self._arm * self._arm_scale, w_m,
-                                     acc.update(self._arm))
-                torque = self.units.nm_to_per_mille(tau_cmd)
+                torque = to_per_mille(update(t, r, arm * arm_scale, w_m, acc_update(arm)))
             else:
                 # Real time, no counts for this SYNC: hold the last command.
                 self.held_cycles += 1
-            rec.time_s.append(t)
-            rec.ref_deg.append(math.degrees(r / cfg.gear_ratio))
-            rec.ref_ff_deg.append(math.degrees(law.r_arm / cfg.gear_ratio))
-            rec.motor_counts.append(self._motor)
-            rec.arm_counts.append(self._arm)
-            rec.w_m_rad_s.append(w_m)
-            rec.tau_cmd_nm.append(self.units.per_mille_to_nm(torque))
-            rec.tau_actual_nm.append(self.units.per_mille_to_nm(self._torque_actual))
-            rec.statusword.append(self.statusword)
+            add_time(t)
+            add_ref(degrees(r / gear_ratio))
+            add_ref_ff(degrees(law.r_arm / gear_ratio))
+            add_motor(self._motor)
+            add_arm(self._arm)
+            add_w_m(w_m)
+            add_tau_cmd(to_nm(torque))
+            add_tau_actual(to_nm(self._torque_actual))
+            add_status(self.statusword)
             tick += 1
             if realtime:
                 on_time = self._exchange_realtime(
-                    controlword, None if held else torque, t0 + tick * cfg.ts_s)
+                    controlword, None if held else torque, t0 + tick * ts_s)
             else:
                 try:
                     on_time = self._exchange(controlword, torque)
                 except TpdoLossError:
-                    rec.late.append(1)  # the cycle that reached the limit was lost too
+                    add_late(1)  # the cycle that reached the limit was lost too
                     raise
-            rec.late.append(0 if on_time else 1)
+            add_late(0 if on_time else 1)
             if not on_time:
                 self.late_cycles += 1
             if self.on_cycle is not None:
                 self.on_cycle(self._cycle)
             if self.fault_hook is not None:
                 self.fault_hook(self._cycle)
-            check_cycle(self)
+            if (realtime or self._reboot_pending or self._reenabling
+                    or self.statusword != passed):
+                check_cycle(self)
+                if not (realtime or self._reboot_pending or self._reenabling):
+                    passed = self.statusword
         rec.loop_wall_s = time.perf_counter() - loop_start
         # Leave the drive safe: disable operation, and stop the node.
         if realtime:
@@ -891,6 +932,7 @@ def _enable_step(state: State, previous: int) -> int:
 # as the bus still takes frames.
 
 _BOOT_UP = nmt.encode_heartbeat(NmtState.BOOT_UP)
+_SYNC_FRAME = (cob.SYNC_ID, b"")
 
 
 class TpdoLossError(DriveTimeoutError):
