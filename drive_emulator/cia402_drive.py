@@ -61,6 +61,11 @@ from dataclasses import dataclass, field
 from protocols import cia402
 from protocols.cia402 import Mode, Ramp, State, StateMachine, Transition
 
+# Enum members read on every SYNC, as module constants (a member's lookup on its
+# class costs more than the comparison).
+_ENABLED = State.OPERATION_ENABLED
+_CST = Mode.CYCLIC_SYNC_TORQUE
+
 #: Motor velocity (rad/s) below which a braking reaction has ended.
 STANDSTILL_RAD_S = 0.5
 
@@ -211,6 +216,12 @@ class Cia402Drive:
                 and self.mode is Mode.CYCLIC_SYNC_TORQUE and self.held is None
                 and not self.last_controlword & cia402.CW_HALT)
 
+    def repeats(self, controlword: int) -> bool:
+        """True when :meth:`controlword` would take ``controlword`` as a cyclic
+        repetition: no transition, no fault-reset edge, nothing changed."""
+        return (controlword == self.last_controlword and self.held is None
+                and self.sm.state is self._settled)
+
     def controlword(self, controlword: int, standstill: bool) -> tuple[Transition | None, bool]:
         """Apply a controlword (0x6040).
 
@@ -273,9 +284,11 @@ class Cia402Drive:
     def end_reactions(self, standstill: bool) -> list[Transition]:
         """Take the transitions that wait for the end of a reaction (12, 13, 5, 8)."""
         self._standstill = standstill
-        taken: list[Transition] = []
         sm = self.sm
         state = sm.state
+        if state is _ENABLED and self.held is None:
+            return []  # nothing waits (every cycle of a run)
+        taken: list[Transition] = []
         if state == State.FAULT_REACTION_ACTIVE:
             if standstill or cia402.fault_reaction_ramp(self.options.fault_reaction) == Ramp.COAST:
                 row = sm.fault_reaction_done()
@@ -368,8 +381,8 @@ class Cia402Drive:
             The torque limit (0x6072), for anti-windup and the ramps (Nm).
         """
         state = self.sm.state
-        if state is State.OPERATION_ENABLED:
-            if (self.mode is Mode.CYCLIC_SYNC_TORQUE and self.held is None
+        if state is _ENABLED:
+            if (self.mode is _CST and self.held is None
                     and not self.last_controlword & cia402.CW_HALT):
                 tau = target * _RATED_TORQUE_NM / 1000.0
             elif self.held is not None:

@@ -190,6 +190,19 @@ _EMCY_QUEUE = 8
 _TARGETS = {0x6071: "_target_torque", 0x607A: "_target_position", 0x60FF: "_target_velocity"}
 #: Statusword bits of each state, with "remote" (the controlword is obeyed).
 _STATE_WORD = {s: cia402.statusword_bits(s) | cia402.SW_REMOTE for s in State}
+# Enum members read on every SYNC, as module constants (a member's lookup on its
+# class costs more than the comparison).
+_OPERATIONAL = NmtState.OPERATIONAL
+_ENABLED = State.OPERATION_ENABLED
+_CST = Mode.CYCLIC_SYNC_TORQUE
+#: The live objects (the ``live`` getters of ``DriveNode._install_hooks``) as the
+#: node's attributes that hold them.
+_LIVE_FIELDS = {
+    (0x1001, 0): "error_register", (0x603F, 0): "error_code", (0x6041, 0): "statusword",
+    (0x6061, 0): "_mode_code", (0x6064, 0): "_motor_counts",
+    (0x606C, 0): "_velocity_counts_s", (0x6077, 0): "_torque_actual",
+    (0x60E4, 1): "_arm_counts",
+}
 #: The controlword a master repeats in each state: normal cyclic traffic.
 _HOLD_COMMANDS: dict[State, tuple[int, ...]] = {
     State.SWITCH_ON_DISABLED: (0x0000, 0x0080),
@@ -335,6 +348,7 @@ class DriveNode:
         self._monitored_rpdos: list[Rpdo] = []
         self._timed_services = False
         self._live: dict[tuple[int, int], Getter] = {}
+        self._live_fields: dict[tuple[int, int], str] = {}
         self.drive = self._new_drive()
         self._install_hooks()
         self._load_communication()
@@ -381,7 +395,7 @@ class DriveNode:
             word |= cia402.SW_INTERNAL_LIMIT
         if self.error_register:
             word |= cia402.SW_WARNING
-        if (state is State.OPERATION_ENABLED and drive.mode is Mode.CYCLIC_SYNC_TORQUE
+        if (state is _ENABLED and drive.mode is _CST
                 and drive.held is None and not drive.last_controlword & cia402.CW_HALT):
             # CST running (every SYNC of a run): target reached = not limited.
             if not limited:
@@ -421,7 +435,7 @@ class DriveNode:
             handler(data)
         if self._realtime:
             self._timers(self._wall_s)
-        elif self._event_tpdos and self.nmt_state == NmtState.OPERATIONAL:
+        elif self._event_tpdos and self.nmt_state == _OPERATIONAL:
             self._events(self.axis.time_s)
         out = self._out
         self._out = []
@@ -562,7 +576,7 @@ class DriveNode:
         else:
             axis.cycle(self._tau_cmd_nm)
         out = self._out
-        operational = self.nmt_state == NmtState.OPERATIONAL
+        operational = self.nmt_state == _OPERATIONAL
         if operational:
             latched = False
             for rp in self._sync_rpdos:
@@ -574,7 +588,7 @@ class DriveNode:
             if latched:
                 self._missed_streak = 0
                 self._take_commands()
-            elif self._rpdo_seen and self.drive.state == State.OPERATION_ENABLED:
+            elif self._rpdo_seen and self.drive.state == _ENABLED:
                 # The old value stays in force (DESIGN "Time", real time).
                 self.stats["rpdo_missed"] += 1
                 self._missed_streak += 1
@@ -755,7 +769,7 @@ class DriveNode:
 
     def _rpdo_handler(self, rp: Rpdo) -> Callable[[bytes], None]:
         def handle(data: bytes) -> None:
-            if self.nmt_state != NmtState.OPERATIONAL:
+            if self.nmt_state != _OPERATIONAL:
                 self.stats["rpdo_not_operational"] += 1
                 return
             try:
@@ -832,6 +846,19 @@ class DriveNode:
                     self.stats["rpdo_value_refused"] += 1
         return store_checked
 
+    def _field(self, index: int, sub: int) -> str | None:
+        return self._live_fields.get((index, sub))
+
+    @property
+    def _mode_code(self) -> int:
+        """0x6061 as read."""
+        return int(self.drive.mode)
+
+    @property
+    def _torque_actual(self) -> int:
+        """0x6077 as read (per mille of rated torque)."""
+        return nm_to_per_mille(self.axis.tau_applied_nm)
+
     def _getter(self, index: int, sub: int) -> Getter:
         live = self._live.get((index, sub))
         if live is not None:
@@ -852,7 +879,7 @@ class DriveNode:
         self._emcy_next_s = -math.inf
         self._hb_period_s = self.heartbeat_ms / 1000.0
         self._load_consumer()
-        self._tpdos = {n: pdo_engine.compile_tpdo(od, n, self._getter)
+        self._tpdos = {n: pdo_engine.compile_tpdo(od, n, self._getter, self._field, self)
                        for n in pdo_engine.pdo_numbers(od, pdo_engine.TPDO_COMM)}
         self._rpdos = {n: pdo_engine.compile_rpdo(od, n, self._setter)
                        for n in pdo_engine.pdo_numbers(od, pdo_engine.RPDO_COMM)}
@@ -904,6 +931,14 @@ class DriveNode:
 
     def _command(self, controlword: int) -> None:
         drive = self.drive
+        if drive.repeats(controlword):
+            # Cyclic traffic (every SYNC of a run): what the general path below does
+            # for a repetition, without the standstill it does not need.
+            if drive.held is None and self._is_command_change(controlword):
+                self.stats["controlword_ignored"] += 1
+            if drive.braking:
+                drive.end_reactions(self._standstill())
+            return
         standstill = self._standstill()
         row, reset_edge = drive.controlword(controlword, standstill)
         if row is None and drive.held is None and self._is_command_change(controlword):
@@ -1049,6 +1084,8 @@ class DriveNode:
         self._live = {k: fn for k, fn in live.items() if k[0] in od and k[1] in od[k[0]]}
         for (index, sub), fn in self._live.items():
             od.on_read(index, sub, _read_hook(fn))
+        # The same values as attributes, for the TPDOs' plans (pdo_engine.compile_tpdo).
+        self._live_fields = {k: name for k, name in _LIVE_FIELDS.items() if k in self._live}
         hooks: dict[int, Callable[[Entry, Value], None]] = {
             0x1005: self._w_sync_cob_id,
             0x1014: self._w_emcy_cob_id,
@@ -1109,7 +1146,8 @@ class DriveNode:
         if tpdo:
             if pdo_engine.TPDO_COMM + number - 1 not in self.od:
                 return
-            channel = pdo_engine.compile_tpdo(self.od, number, self._getter)
+            channel = pdo_engine.compile_tpdo(self.od, number, self._getter, self._field,
+                                              self)
             if self.nmt_state == NmtState.OPERATIONAL:
                 channel.restart(self.now_s)
             self._tpdos[number] = channel

@@ -28,6 +28,7 @@ EMCY 0x8250.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -191,9 +192,17 @@ def _applier(setters: Sequence[Setter]) -> Callable[[Sequence[int]], None]:
     return apply
 
 
-def _sampler(layout: pdo.PdoMap, getters: Sequence[Getter]) -> Callable[[], bytes]:
+def _sampler(layout: pdo.PdoMap, getters: Sequence[Getter],
+             names: Sequence[str | None] = (), source: object = None) -> Callable[[], bytes]:
     # Unrolled for the usual one- and two-object maps: this runs every SYNC.
-    pack = layout.pack
+    pack = layout.codec.pack
+    if names and source is not None and all(names):
+        # Every mapped object is an attribute of the source: one attrgetter call reads
+        # them all (the same values the getters read).
+        read = operator.attrgetter(*names)  # type: ignore[arg-type]
+        if len(names) == 1:
+            return lambda: pack(read(source))
+        return lambda: pack(*read(source))
     if len(getters) == 1:
         (g0,) = getters
         return lambda: pack(g0())
@@ -212,7 +221,8 @@ def _layout(od: ObjectDictionary, map_index: int) -> pdo.PdoMap:
 
 
 def compile_tpdo(
-    od: ObjectDictionary, number: int, getter: Callable[[int, int], Getter]
+    od: ObjectDictionary, number: int, getter: Callable[[int, int], Getter],
+    field: Callable[[int, int], str | None] | None = None, source: object = None,
 ) -> Tpdo:
     """Build TPDO ``number`` (1-based) from the dictionary.
 
@@ -221,6 +231,11 @@ def compile_tpdo(
     getter : callable
         ``getter(index, sub)`` gives the function that reads the live value
         of a mapped object.
+    field, source : optional
+        ``field(index, sub)`` names the attribute of ``source`` that holds the
+        value ``getter`` reads, or None; when every mapped object has one, the
+        TPDO reads them in one call (a plan, rebuilt with the TPDO whenever its
+        mapping or the dictionary is reset).
 
     Raises
     ------
@@ -231,6 +246,7 @@ def compile_tpdo(
     cob = _int(od.get(comm, 1))
     layout = _layout(od, mapping)
     getters = [getter(e.index, e.subindex) for e in layout.entries]
+    names = [field(e.index, e.subindex) for e in layout.entries] if field is not None else []
     return Tpdo(
         number=number,
         cob_id=cob & COB_ID_MASK,
@@ -239,7 +255,7 @@ def compile_tpdo(
         inhibit_s=_int(od.get(comm, 3)) * 100e-6 if 3 in od[comm] else 0.0,
         event_s=_int(od.get(comm, 5)) * 1e-3 if 5 in od[comm] else 0.0,
         layout=layout,
-        sample=_sampler(layout, getters),
+        sample=_sampler(layout, getters, names, source),
     )
 
 

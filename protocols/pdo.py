@@ -56,6 +56,12 @@ class PdoMap:
         """Payload length in bytes."""
         return self._struct.size
 
+    @property
+    def codec(self) -> struct.Struct:
+        """The compiled layout: its ``pack`` / ``unpack`` without :meth:`unpack`'s
+        length check (for a caller that compiles its own plan)."""
+        return self._struct
+
     def pack(self, *values: int) -> bytes:
         """Pack one value per entry into the payload."""
         return self._struct.pack(*values)

@@ -12,11 +12,13 @@ PDO remapped by SDO packs the new objects from the next SYNC on).
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
 
 from bench.controller.laws import CascadeLaw, ControllerSpec
+from bench.controller.master import ArmAccelerationEstimator
 from bench.design import catalog
 from bench.design.discrete import DiscreteSS, Stepper
 from bench.design.names import LAWS
@@ -61,11 +63,20 @@ class ReferenceLaw:
         return clamped, float(r_arm), float(w_ref), float(tau_ff)
 
 
+def _bits(*values: float) -> bytes:
+    """The values' IEEE bits: ``==`` would take -0.0 for 0.0."""
+    return struct.pack(f"<{len(values)}d", *values)
+
+
 def _inputs(seed: int) -> np.ndarray:
-    """Random law inputs over many decades, with runs that saturate the torque."""
+    """Random law inputs over many decades, with runs that saturate the torque and
+    a start at rest, where signed zeros go through the law."""
     rng = np.random.default_rng(seed)
     x = rng.standard_normal((N_INPUTS, 4)) * 10.0 ** rng.integers(-4, 3, (N_INPUTS, 1))
     x[N_INPUTS // 2: N_INPUTS // 2 + 300] *= 1e4  # a stretch at the torque limit
+    zeros = rng.random((200, 4))
+    x[:200][zeros < 0.4] = 0.0
+    x[:200][zeros > 0.7] = -0.0
     return x
 
 
@@ -78,7 +89,7 @@ def test_a_law_s_fast_step_equals_its_reference_step_bit_for_bit(
     for k, (r, n_theta_a, w_m, n_acc_a) in enumerate(_inputs(LAWS.index(law)).tolist()):
         tau = fast.update(k * 250e-6, r, n_theta_a, w_m, n_acc_a)
         want = ref.update(r, n_theta_a, w_m, n_acc_a)
-        assert (tau, fast.r_arm, fast.w_ref, fast.tau_ff) == want, f"cycle {k}"
+        assert _bits(tau, fast.r_arm, fast.w_ref, fast.tau_ff) == _bits(*want), f"cycle {k}"
         clamped += abs(tau) == 3.8
     for name in ("cp", "cv", "ff"):
         a, b = getattr(fast, f"_{name}"), getattr(ref, name)
@@ -92,10 +103,13 @@ def test_step_scalar_and_undo_match_step_and_a_restored_state() -> None:
     sys = DiscreteSS(rng.standard_normal((4, 4)) * 0.3, rng.standard_normal((4, 1)),
                      rng.standard_normal((1, 4)), rng.standard_normal((1, 1)), 1e-3)
     fast, ref = Stepper(sys), Stepper(sys)
-    for k, u in enumerate(rng.standard_normal(N_INPUTS).tolist()):
+    inputs = rng.standard_normal(N_INPUTS)
+    inputs[::50] = 0.0
+    inputs[::70] = -0.0
+    for k, u in enumerate(inputs.tolist()):
         y = fast.step_scalar(u)
         saved = ref.x
-        assert y == float(ref.step(np.array([u]))[0])
+        assert _bits(y) == _bits(float(ref.step(np.array([u]))[0]))
         if k % 7 == 0:
             fast.undo()
             ref.x = saved
@@ -109,6 +123,12 @@ def test_a_pure_gain_steps_as_a_product() -> None:
     assert st.step_scalar(3.0) == 7.5
     assert st.step_scalar(-1.0) == -2.5
     assert len(st.x) == 0
+    ref = Stepper(gain)
+    for d in (2.5, -2.5, 0.0, -0.0, 1e-300):
+        st._gain = d  # the same product as the array step's, signed zeros included
+        ref._m[0, 0] = d
+        for u in (0.0, -0.0, 1.0, -1e-310, 3.3e-5, 1e300):
+            assert _bits(st.step_scalar(u)) == _bits(float(ref.step(np.array([u]))[0]))
 
 
 @pytest.mark.parametrize("load", list(Load))
@@ -129,6 +149,9 @@ def test_the_plant_s_cycle_equals_the_plain_product_bit_for_bit(load: Load) -> N
         line.append(max(-3.8, min(3.8, tau)))
         x = m @ np.append(x, line.pop(0))
         assert axis.arm.x.tobytes() == x.tobytes(), f"cycle {k}"
+        if k == 100:
+            x = np.array([0.0, -0.0, 0.0, -0.0, 0.0, -0.0])  # at rest: signed zeros
+            axis.arm.x = x.copy()
     assert axis.counts() == (axis.motor_counts, axis.arm_counts)
 
 
@@ -138,3 +161,20 @@ def test_encoder_counts_wrap_as_a_32_bit_counter() -> None:
     for revs in (0.0, 1e-9, -1e-9, 2047.999, 2048.0, 2048.5, -2048.0, -2048.001, 1e6, -1e6):
         angle = revs * turn
         assert enc.counts(angle) == wrap_int32(math.floor(angle * (2**20 / turn)))
+
+
+def test_the_acceleration_estimate_equals_its_steps() -> None:
+    # update() inlines lowpass_step: the same estimate, bit for bit, wrap-around included.
+    fast = ArmAccelerationEstimator(250e-6, 50.0, 2**20)
+    ref = ArmAccelerationEstimator(250e-6, 50.0, 2**20)
+    fast.reset(2**31 - 50)
+    ref.reset(2**31 - 50)
+    last, last_step = 2**31 - 50, 0
+    rng = np.random.default_rng(5)
+    counts = 2**31 - 50
+    for step in rng.integers(-40, 41, N_INPUTS).tolist():
+        counts = wrap_int32(counts + step)
+        d = wrap_int32(counts - last)
+        want = ref.lowpass_step((d - last_step) * ref._scale)
+        last, last_step = counts, d
+        assert fast.update(counts) == want

@@ -221,10 +221,17 @@ class ArmAccelerationEstimator:
 
     def update(self, counts: int) -> float:
         """The estimate for this cycle's arm counts (rad/s^2, motor side)."""
-        step = wrap_int32(counts - self._last)
+        step = counts - self._last
+        if not -2147483648 <= step <= 2147483647:
+            step = wrap_int32(step)
         x = (step - self._last_step) * self._scale
         self._last, self._last_step = counts, step
-        return self.lowpass_step(x)
+        # lowpass_step, inline (the same operations in the same order).
+        (b0, b1, b2), (_, a1, a2) = self.lowpass
+        y = b0 * x + self._z1
+        self._z1 = b1 * x - a1 * y + self._z2
+        self._z2 = b2 * x - a2 * y
+        return y
 
     def lowpass_step(self, x: float) -> float:
         """One step of the low-pass on a raw second difference ``x`` (rad/s^2)."""
@@ -345,6 +352,7 @@ class Master:
         self._probe_after_s = (self.cfg.probe_after_s * slack
                                if self.cfg.probe_after_s is not None else None)
         self._rpdo1_pack = self._rpdo1_map.pack
+        self._realtime = self.cfg.clock == Clock.REALTIME
 
     def due(self, cycle: int) -> int:
         """The TPDOs that answer the master's SYNC ``cycle`` (see :attr:`sync_skew`)."""
@@ -399,7 +407,7 @@ class Master:
         elif cid == self._tpdo2:
             self.statusword, self._torque_actual = self._tpdo2_map.unpack(data)
             self._have |= 2
-            if not self.due(self._cycle) & 2 and self.cfg.clock != Clock.REALTIME:
+            if not self.due(self._cycle) & 2 and not self._realtime:
                 # Lockstep: frames of an older SYNC never get here (dropped before
                 # the next SYNC), so this answers this SYNC: the drive counts
                 # SYNCs differently (it missed one).

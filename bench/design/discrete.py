@@ -65,8 +65,10 @@ class DiscreteSS:
         return cls(a, b, c, d, float(data["ts_s"]))
 
 
-#: ``numpy.dot`` of a matrix and a vector: the same BLAS call (gemv) as ``@``, at less
-#: than half of ``@``'s per-call cost for these small controllers (a ufunc's dispatch).
+#: ``numpy.dot`` of a matrix and a vector: the same BLAS call (gemv) as ``@`` for a
+#: matrix of more than one row, at less than half of ``@``'s per-call cost for these
+#: small controllers (a ufunc's dispatch). (``@`` of a 1 x 1 matrix is a dot product
+#: instead, whose zero can have the other sign: see ``Stepper._gain``.)
 _dot = np.dot
 
 
@@ -94,6 +96,10 @@ class Stepper:
         self._z = np.zeros(nx + self._nu)
         #: The stacked vector before the last scalar step (see :meth:`undo`).
         self._prev = self._z
+        #: A pure gain (no state, one input, one output): ``@`` takes its product as
+        #: a dot product summed from +0.0, which Python does as ``0.0 + gain * u``
+        #: (the same bits, signed zeros included; tested).
+        self._gain = float(self._m[0, 0]) if self._m.shape == (1, 1) else None
 
     @property
     def x(self) -> np.ndarray:
@@ -115,6 +121,8 @@ class Stepper:
 
     def step_scalar(self, u: float) -> float:
         """:meth:`step` of a system with one input and one output, in floats."""
+        if self._gain is not None:
+            return 0.0 + self._gain * u
         z = self._z
         nx = self._nx
         z[nx] = u
