@@ -23,8 +23,10 @@ from bench.design import catalog
 from bench.design.discrete import DiscreteSS, Stepper
 from bench.design.names import LAWS
 from drive_emulator.axis import Axis
+from drive_emulator.node import DriveNode
 from drive_emulator.plant import Load, arm_params, state_space, zoh
 from drive_emulator.sensors import Encoder, wrap_int32
+from protocols import sdo
 
 N_INPUTS = 10_000
 
@@ -178,3 +180,71 @@ def test_the_acceleration_estimate_equals_its_steps() -> None:
         want = ref.lowpass_step((d - last_step) * ref._scale)
         last, last_step = counts, d
         assert fast.update(counts) == want
+
+
+# -- the drive's TPDO plans follow the mapping ------------------------------
+
+SDO_RX, SDO_TX, SYNC_ID, TPDO1 = 0x601, 0x581, 0x080, 0x181
+
+
+def _sdo(node: DriveNode, frame: bytes) -> bytes:
+    answers = [d for c, d in node.on_frame(SDO_RX, frame) if c == SDO_TX]
+    assert len(answers) == 1, answers
+    return answers[0]
+
+
+def _write(node: DriveNode, index: int, sub: int, value: int, size: int) -> None:
+    answer = _sdo(node, sdo.encode_expedited_download(index, sub, value.to_bytes(size, "little")))
+    assert answer[0] == 0x60, f"0x{index:04X}:{sub} refused: {answer.hex()}"
+
+
+def _read(node: DriveNode, index: int, sub: int, size: int, signed: bool) -> int:
+    decoded = sdo.decode_response(_sdo(node, sdo.encode_upload_request(index, sub)))
+    assert isinstance(decoded, sdo.UploadResponse)
+    return int.from_bytes(decoded.data[:size], "little", signed=signed)
+
+
+def _tpdo1_at_sync(node: DriveNode) -> bytes:
+    payloads = [d for c, d in node.on_frame(SYNC_ID, b"") if c == TPDO1]
+    assert len(payloads) == 1
+    return payloads[0]
+
+
+def test_a_tpdo_remapped_by_sdo_packs_its_new_objects_from_the_next_sync() -> None:
+    node = DriveNode(1, Axis(arm_params()), record=False)
+    node.boot()
+    node.on_frame(0x000, bytes((0x01, 1)))  # NMT start
+    for cw in (0x06, 0x07, 0x0F):
+        _write(node, 0x6040, 0, cw, 2)
+    _write(node, 0x6071, 0, 300, 2)  # the arm moves: counts and velocity change
+    for _ in range(20):
+        node.on_frame(SYNC_ID, b"")
+    default = _tpdo1_at_sync(node)
+    assert default == struct.pack("<ii", _read(node, 0x6064, 0, 4, True),
+                                  _read(node, 0x60E4, 1, 4, True))
+
+    # CiA 301 remap in PRE-OPERATIONAL: statusword, velocity (live) and the torque
+    # limit 0x6072 (a plain dictionary value), then started again.
+    node.on_frame(0x000, bytes((0x80, 1)))
+    _write(node, 0x1800, 1, 0x80000181, 4)
+    _write(node, 0x1A00, 0, 0, 1)
+    _write(node, 0x1A00, 1, 0x60410010, 4)
+    _write(node, 0x1A00, 2, 0x606C0020, 4)
+    _write(node, 0x1A00, 3, 0x60720010, 4)
+    _write(node, 0x1A00, 0, 3, 1)
+    _write(node, 0x1800, 1, 0x00000181, 4)
+    _write(node, 0x6072, 0, 1234, 2)
+    node.on_frame(0x000, bytes((0x01, 1)))
+    remapped = _tpdo1_at_sync(node)
+    assert remapped == struct.pack("<HiH", _read(node, 0x6041, 0, 2, False),
+                                   _read(node, 0x606C, 0, 4, True), 1234)
+    _write(node, 0x6072, 0, 2000, 2)  # a plain object's new value, at the next SYNC
+    assert _tpdo1_at_sync(node)[-2:] == struct.pack("<H", 2000)
+
+    # Reset communication: the default mapping again, from the next SYNC on.
+    node.on_frame(0x000, bytes((0x82, 1)))
+    node.on_frame(0x000, bytes((0x01, 1)))
+    again = _tpdo1_at_sync(node)
+    assert len(again) == 8
+    assert again == struct.pack("<ii", _read(node, 0x6064, 0, 4, True),
+                                _read(node, 0x60E4, 1, 4, True))
