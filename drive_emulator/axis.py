@@ -180,7 +180,7 @@ class Axis:
     @property
     def motor_velocity_rad_s(self) -> float:
         """True motor velocity (rad/s)."""
-        return float(self.arm.x[1])
+        return self.arm.x.item(1)
 
 
 def per_mille_to_nm(value: int) -> float:

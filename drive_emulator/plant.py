@@ -215,17 +215,17 @@ class ThreeMassArm:
     @property
     def theta_m(self) -> float:
         """Motor angle at the motor shaft (rad)."""
-        return float(self.x[0])
+        return self.x.item(0)
 
     @property
     def theta_a(self) -> float:
         """Gear output angle (rad)."""
-        return float(self.x[2])
+        return self.x.item(2)
 
     @property
     def theta_l(self) -> float:
         """Load (arm tip) angle (rad)."""
-        return float(self.x[4])
+        return self.x.item(4)
 
 
 def natural_frequencies(p: ArmParams) -> tuple[float, float]:
