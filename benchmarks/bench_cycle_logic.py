@@ -12,7 +12,10 @@ of the two processes. Each repeat (a fresh interpreter) runs:
    once, the frames the node returns wait for the master's ``recv`` (as
    ``can.Message``, as a bus would hand them over);
 2. **drive**: the frames the master sent in (1) into a fresh node, with the
-   record's spill (plant step, encoders, CiA 402, PDOs, record);
+   record's spill (plant step, encoders, CiA 402, PDOs, record); and
+   **drive_loop**: the drive process's loop (``drive_emulator.runner.serve``:
+   the frame checks, the wire log, the SYNC periods, the node, the spill) on
+   a bus that hands over the same frames as messages built beforehand;
 3. **master**: a fresh master whose bus hands over the node's answers of (1),
    built as messages beforehand, frame for frame (PDO unpack and pack, law,
    bookkeeping, frame log, record, spill);
@@ -43,6 +46,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -69,7 +73,7 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
     from drive_emulator.axis import Axis, AxisConfig
     from drive_emulator.node import DriveNode
     from drive_emulator.plant import Load, arm_params
-    from drive_emulator.runner import _columns
+    from drive_emulator.runner import _columns, serve
 
     Frame = tuple[int, bytes]
 
@@ -198,6 +202,34 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
             spill()
         drive_s = time.thread_time() - t0
 
+        # (2b) The drive process's loop: drive_emulator.runner.serve on a bus that
+        # hands over the same frames (built as messages beforehand) and takes what
+        # the node sends without a look.
+        (tmp / "s").mkdir()
+        loop_node = DriveNode(1, Axis(arm_params(Load.KG15), AxisConfig()), heartbeat_ms=100,
+                              record=True)
+        stop = threading.Event()
+        feed = deque(can.Message(arbitration_id=c, data=d, is_extended_id=False, is_fd=True,
+                                 bitrate_switch=True) for c, d in sent)
+        loop_cpu: list[float] = []
+        first_timed = len(sent) - start
+
+        class FeedBus(LoopbackBus):
+            def send_frames(self, frames: Sequence[Frame], fd: bool = False,
+                            timeout: float | None = None) -> None:
+                pass
+
+            def recv(self, timeout: float | None = None) -> can.Message | None:
+                if len(feed) == first_timed or not feed:
+                    loop_cpu.append(time.thread_time())
+                if not feed:
+                    stop.set()
+                    return None
+                return feed.popleft()
+
+        serve(FeedBus(None, True), loop_node, tmp / "s" / "drive.rec", stop=stop, fd=True)
+        loop_s = loop_cpu[-1] - loop_cpu[0]
+
         # (3) The master alone: the node's answers of (1), messages built beforehand,
         # handed over frame for frame as the node gave them.
         (tmp / "c").mkdir()
@@ -225,7 +257,8 @@ def _one(tree: Path, cycles: int, law_name: str, law_calls: int) -> dict[str, An
                 step(*args)
             laws[law_id] = (time.thread_time() - t0) / len(feed) * 1e6
     return {"tree": str(tree), "module": str(Path(bench.__file__).parent.parent),
-            "cycles": n, "drive_us": drive_s / n * 1e6, "master_us": master_s / n_c * 1e6,
+            "cycles": n, "drive_us": drive_s / n * 1e6, "drive_loop_us": loop_s / n * 1e6,
+            "master_us": master_s / n_c * 1e6,
             "both_us": both_s / n * 1e6, "laws_us": laws, "frames_sha256": digest,
             "frames": len(sent)}
 
@@ -287,10 +320,10 @@ def main(argv: list[str] | None = None) -> int:
     med: dict[str, dict[str, float]] = {}
     for label, rs in runs.items():
         med[label] = {k: statistics.median(r[k] for r in rs)
-                      for k in ("drive_us", "master_us", "both_us")}
+                      for k in ("drive_us", "drive_loop_us", "master_us", "both_us")}
         for name in LAWS:
             med[label][f"law {name}"] = statistics.median(r["laws_us"][name] for r in rs)
-    keys = ["drive_us", "master_us", "both_us",
+    keys = ["drive_us", "drive_loop_us", "master_us", "both_us",
             *(f"law {name}" for name in LAWS)]
     header = f"{'us per cycle (median)':28}" + "".join(f"{label:>14}" for label in med)
     if len(med) == 2:

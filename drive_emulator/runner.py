@@ -168,6 +168,8 @@ def serve(
         if ready_file is not None:
             ready_file.touch()
         last_sync = time.monotonic()
+        # Read once, not per frame (the SYNC COB-ID is the master's, CiA 301's default).
+        sync_id, enabled, on_frame = cob.SYNC_ID, State.OPERATION_ENABLED, node.on_frame
         while True:
             if realtime:
                 now = clock()
@@ -187,33 +189,34 @@ def serve(
                     code = 3
                     break
             limit = idle_timeout_s if wire.sync_rx_s else start_timeout_s
-            if limit is not None and time.monotonic() - last_sync > limit:
+            if limit is not None and clock() - last_sync > limit:
                 wire.stop = "idle"
                 log.error("no SYNC on the bus for %g s; stopping", limit)
                 code = 6
                 break
             if msg is None:
                 continue
-            arrived = time.monotonic()
-            wire.on_frame(msg.arbitration_id, arrived)
-            if msg.arbitration_id == cob.SYNC_ID:
+            arrived = clock()
+            cid = msg.arbitration_id
+            is_sync = cid == sync_id
+            wire.on_frame(cid, arrived)
+            if is_sync:
                 last_sync = arrived
             if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                 node.stats["ignored_frames"] += 1
                 continue
-            if msg.arbitration_id == cob.SYNC_ID:
+            if is_sync:
                 # A SYNC counts from when it was on the bus, as a drive's CAN
                 # controller stamps it, not from when this process got to it.
                 arrived = last_sync_bus = _bus_time(msg.timestamp, epoch_offset, arrived,
                                                     last_sync_bus)
-                if node.drive.state == State.OPERATION_ENABLED:
+                if node.drive.state == enabled:
                     sync.arrival(arrived)
-            if faults is not None and msg.arbitration_id == cob.SYNC_ID:
-                for cob_id, data in faults.before_sync(node):
-                    send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
+                if faults is not None:
+                    for cob_id, data in faults.before_sync(node):
+                        send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             # One reading for both: the plant advances by the period the drive timed.
-            frames = node.on_frame(msg.arbitration_id, bytes(msg.data),
-                                   arrived if realtime else None)
+            frames = on_frame(cid, bytes(msg.data), arrived if realtime else None)
             if send_frames is not None:
                 # One system call for the TPDOs of a SYNC, no messages built (the
                 # embedded bus has it).
@@ -229,7 +232,7 @@ def serve(
                 tap.poll()
             if spill is not None and len(time_s) >= SPILL_ROWS:
                 spill()
-            if run_for_s is not None and msg.arbitration_id == cob.SYNC_ID:
+            if run_for_s is not None and is_sync:
                 if enabled_at_s is None and node.drive.state == State.OPERATION_ENABLED:
                     enabled_at_s = node.axis.time_s
                 if (enabled_at_s is not None
@@ -343,7 +346,10 @@ class SyncPeriods:
         if len(dev):
             self._max_us = max(self._max_us, float(dev.max()))
             idx = np.minimum((dev / self._BIN_US).astype(np.int64), self._BINS)
-            self._counts += np.bincount(idx, minlength=self._BINS + 1)
+            # Only the bins hit: a bincount over every bin would write the whole
+            # histogram (8 MB) for each fold.
+            bins, hits = np.unique(idx, return_counts=True)
+            self._counts[bins] += hits
 
     def summary(self) -> dict[str, float | int]:
         """``count``, ``p50_us``, ``p99_us``, ``max_us`` (0 without periods)."""

@@ -17,6 +17,7 @@ import struct
 import numpy as np
 import pytest
 
+from bench.controller.__main__ import CycleTimer
 from bench.controller.laws import CascadeLaw, ControllerSpec
 from bench.controller.master import ArmAccelerationEstimator
 from bench.design import catalog
@@ -25,6 +26,7 @@ from bench.design.names import LAWS
 from drive_emulator.axis import Axis
 from drive_emulator.node import DriveNode
 from drive_emulator.plant import Load, arm_params, state_space, zoh
+from drive_emulator.runner import SyncPeriods
 from drive_emulator.sensors import Encoder, wrap_int32
 from protocols import sdo
 
@@ -248,3 +250,27 @@ def test_a_tpdo_remapped_by_sdo_packs_its_new_objects_from_the_next_sync() -> No
     assert len(again) == 8
     assert again == struct.pack("<ii", _read(node, 0x6064, 0, 4, True),
                                 _read(node, 0x60E4, 1, 4, True))
+
+
+# -- the loops' timing histograms ------------------------------------------------
+
+
+def test_the_histograms_fold_what_a_bincount_over_every_bin_would() -> None:
+    rng = np.random.default_rng(13)
+    periods = SyncPeriods(250e-6)
+    timer = CycleTimer()
+    arrivals = np.cumsum(250e-6 + rng.exponential(20e-6, 10_000) * rng.integers(0, 2, 10_000))
+    arrivals[5000] += 0.5  # one beyond the last bin
+    for t in arrivals.tolist():
+        periods.arrival(t)
+    dev_us = np.abs(np.diff(arrivals)[1:] - 250e-6) * 1e6
+    want = np.bincount(np.minimum((dev_us / 0.1).astype(np.int64), SyncPeriods._BINS),
+                       minlength=SyncPeriods._BINS + 1)
+    periods._fold()
+    assert np.array_equal(periods._counts, want)
+    intervals = rng.exponential(300e-6, 9000)
+    timer._pending = intervals.tolist()
+    timer._fold()
+    want = np.bincount(np.minimum((intervals * 1e6).astype(np.int64), CycleTimer._BINS),
+                       minlength=CycleTimer._BINS + 1)
+    assert np.array_equal(timer._counts, want)

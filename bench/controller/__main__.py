@@ -136,8 +136,11 @@ class CycleTimer:
             self._n += len(x)
             self._sum_us += float(x.sum())
             self._max_us = max(self._max_us, float(x.max()))
-            self._counts += np.bincount(np.minimum(x.astype(np.int64), self._BINS),
-                                        minlength=self._BINS + 1)
+            # Only the bins hit: a bincount over every bin would write the whole
+            # histogram (8 MB) for each fold.
+            bins, hits = np.unique(np.minimum(x.astype(np.int64), self._BINS),
+                                   return_counts=True)
+            self._counts[bins] += hits
 
     def summary(self) -> dict[str, float]:
         """Interval mean, median, 99th percentile and maximum (us); CPU per cycle (us) of
