@@ -205,6 +205,10 @@ class JointAxis:
         """True motor velocity ``n q'`` (rad/s)."""
         return self._gear * self.w_rad_s
 
+    def counts(self) -> tuple[int, int]:
+        """(:attr:`motor_counts`, :attr:`arm_counts`) in one call."""
+        return self.motor_counts, self.arm_counts
+
 
 class JointNode(DriveNode):
     """A :class:`DriveNode` on a :class:`JointAxis` (see the module docstring)."""
