@@ -115,7 +115,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 
 from drive_emulator import pdo_engine
@@ -190,6 +190,19 @@ _EMCY_QUEUE = 8
 _TARGETS = {0x6071: "_target_torque", 0x607A: "_target_position", 0x60FF: "_target_velocity"}
 #: Statusword bits of each state, with "remote" (the controlword is obeyed).
 _STATE_WORD = {s: cia402.statusword_bits(s) | cia402.SW_REMOTE for s in State}
+# Enum members read on every SYNC, as module constants (a member's lookup on its
+# class costs more than the comparison).
+_OPERATIONAL = NmtState.OPERATIONAL
+_ENABLED = State.OPERATION_ENABLED
+_CST = Mode.CYCLIC_SYNC_TORQUE
+#: The live objects (the ``live`` getters of ``DriveNode._install_hooks``) as the
+#: node's attributes that hold them.
+_LIVE_FIELDS = {
+    (0x1001, 0): "error_register", (0x603F, 0): "error_code", (0x6041, 0): "statusword",
+    (0x6061, 0): "_mode_code", (0x6064, 0): "_motor_counts",
+    (0x606C, 0): "_velocity_counts_s", (0x6077, 0): "_torque_actual",
+    (0x60E4, 1): "_arm_counts",
+}
 #: The controlword a master repeats in each state: normal cyclic traffic.
 _HOLD_COMMANDS: dict[State, tuple[int, ...]] = {
     State.SWITCH_ON_DISABLED: (0x0000, 0x0080),
@@ -280,6 +293,8 @@ class DriveNode:
         self.sdo = SdoServer(self.od, node_id, timeout_s=sdo_timeout_s)
         self.stats: Counter[str] = Counter()
         self.record = CycleRecord() if record else None
+        self._appends: tuple[Callable[[object], None], ...] = ()
+        self._appends_of: CycleRecord | None = None
         self.rpdo_miss_limit = 10  # consecutive missed cycles that raise an EMCY
         self.nmt_state = NmtState.BOOT_UP
         self.error_register = 0
@@ -333,6 +348,7 @@ class DriveNode:
         self._monitored_rpdos: list[Rpdo] = []
         self._timed_services = False
         self._live: dict[tuple[int, int], Getter] = {}
+        self._live_fields: dict[tuple[int, int], str] = {}
         self.drive = self._new_drive()
         self._install_hooks()
         self._load_communication()
@@ -379,7 +395,7 @@ class DriveNode:
             word |= cia402.SW_INTERNAL_LIMIT
         if self.error_register:
             word |= cia402.SW_WARNING
-        if (state is State.OPERATION_ENABLED and drive.mode is Mode.CYCLIC_SYNC_TORQUE
+        if (state is _ENABLED and drive.mode is _CST
                 and drive.held is None and not drive.last_controlword & cia402.CW_HALT):
             # CST running (every SYNC of a run): target reached = not limited.
             if not limited:
@@ -419,7 +435,7 @@ class DriveNode:
             handler(data)
         if self._realtime:
             self._timers(self._wall_s)
-        elif self._event_tpdos and self.nmt_state == NmtState.OPERATIONAL:
+        elif self._event_tpdos and self.nmt_state == _OPERATIONAL:
             self._events(self.axis.time_s)
         out = self._out
         self._out = []
@@ -560,7 +576,7 @@ class DriveNode:
         else:
             axis.cycle(self._tau_cmd_nm)
         out = self._out
-        operational = self.nmt_state == NmtState.OPERATIONAL
+        operational = self.nmt_state == _OPERATIONAL
         if operational:
             latched = False
             for rp in self._sync_rpdos:
@@ -572,7 +588,7 @@ class DriveNode:
             if latched:
                 self._missed_streak = 0
                 self._take_commands()
-            elif self._rpdo_seen and self.drive.state == State.OPERATION_ENABLED:
+            elif self._rpdo_seen and self.drive.state == _ENABLED:
                 # The old value stays in force (DESIGN "Time", real time).
                 self.stats["rpdo_missed"] += 1
                 self._missed_streak += 1
@@ -632,12 +648,11 @@ class DriveNode:
 
     def _sample(self, substeps: int | None = None) -> None:
         axis = self.axis
-        motor = axis.motor_counts
+        motor, self._arm_counts = axis.counts()
         delta = motor - self._motor_counts
         if not -(2**31) <= delta < 2**31:
             delta = wrap_int32(delta)
         self._motor_counts = motor
-        self._arm_counts = axis.arm_counts
         per_cycle = axis.config.substeps
         if substeps is None or substeps == per_cycle:
             per_ts, rad_per_count_ts = self._per_ts, self._rad_per_count_ts
@@ -667,20 +682,27 @@ class DriveNode:
     def _record(self) -> None:
         r, axis = self.record, self.axis
         assert r is not None
-        x = axis.arm.x
-        r.time_s.append(axis.time_s)
-        r.theta_m.append(float(x[0]))
-        r.w_m.append(float(x[1]))
-        r.theta_a.append(float(x[2]))
-        r.w_a.append(float(x[3]))
-        r.theta_l.append(float(x[4]))
-        r.w_l.append(float(x[5]))
-        r.tau_cmd_nm.append(self._tau_cmd_nm)
-        r.tau_applied_nm.append(axis.tau_applied_nm)
-        r.motor_counts.append(self._motor_counts)
-        r.arm_counts.append(self._arm_counts)
-        r.statusword.append(self.statusword)  # the one sampled at this SYNC
-        r.state.append(int(self.drive.sm.state))
+        if self._appends_of is not r:
+            # The columns' append methods, once per record (its lists are emptied in
+            # place as they go to disk, never replaced).
+            self._appends = tuple(getattr(r, f.name).append for f in fields(r))
+            self._appends_of = r
+        (time_s, theta_m, w_m, theta_a, w_a, theta_l, w_l, tau_cmd, tau_applied, motor,
+         arm, status, state) = self._appends
+        x0, x1, x2, x3, x4, x5 = axis.arm.x.tolist()
+        time_s(axis.time_s)
+        theta_m(x0)
+        w_m(x1)
+        theta_a(x2)
+        w_a(x3)
+        theta_l(x4)
+        w_l(x5)
+        tau_cmd(self._tau_cmd_nm)
+        tau_applied(axis.tau_applied_nm)
+        motor(self._motor_counts)
+        arm(self._arm_counts)
+        status(self.statusword)  # the one sampled at this SYNC
+        state(int(self.drive.sm.state))
 
     # -- timers --------------------------------------------------------------
 
@@ -747,7 +769,7 @@ class DriveNode:
 
     def _rpdo_handler(self, rp: Rpdo) -> Callable[[bytes], None]:
         def handle(data: bytes) -> None:
-            if self.nmt_state != NmtState.OPERATIONAL:
+            if self.nmt_state != _OPERATIONAL:
                 self.stats["rpdo_not_operational"] += 1
                 return
             try:
@@ -824,6 +846,19 @@ class DriveNode:
                     self.stats["rpdo_value_refused"] += 1
         return store_checked
 
+    def _field(self, index: int, sub: int) -> str | None:
+        return self._live_fields.get((index, sub))
+
+    @property
+    def _mode_code(self) -> int:
+        """0x6061 as read."""
+        return int(self.drive.mode)
+
+    @property
+    def _torque_actual(self) -> int:
+        """0x6077 as read (per mille of rated torque)."""
+        return nm_to_per_mille(self.axis.tau_applied_nm)
+
     def _getter(self, index: int, sub: int) -> Getter:
         live = self._live.get((index, sub))
         if live is not None:
@@ -844,7 +879,7 @@ class DriveNode:
         self._emcy_next_s = -math.inf
         self._hb_period_s = self.heartbeat_ms / 1000.0
         self._load_consumer()
-        self._tpdos = {n: pdo_engine.compile_tpdo(od, n, self._getter)
+        self._tpdos = {n: pdo_engine.compile_tpdo(od, n, self._getter, self._field, self)
                        for n in pdo_engine.pdo_numbers(od, pdo_engine.TPDO_COMM)}
         self._rpdos = {n: pdo_engine.compile_rpdo(od, n, self._setter)
                        for n in pdo_engine.pdo_numbers(od, pdo_engine.RPDO_COMM)}
@@ -896,6 +931,14 @@ class DriveNode:
 
     def _command(self, controlword: int) -> None:
         drive = self.drive
+        if drive.repeats(controlword):
+            # Cyclic traffic (every SYNC of a run): what the general path below does
+            # for a repetition, without the standstill it does not need.
+            if drive.held is None and self._is_command_change(controlword):
+                self.stats["controlword_ignored"] += 1
+            if drive.braking:
+                drive.end_reactions(self._standstill())
+            return
         standstill = self._standstill()
         row, reset_edge = drive.controlword(controlword, standstill)
         if row is None and drive.held is None and self._is_command_change(controlword):
@@ -1041,6 +1084,8 @@ class DriveNode:
         self._live = {k: fn for k, fn in live.items() if k[0] in od and k[1] in od[k[0]]}
         for (index, sub), fn in self._live.items():
             od.on_read(index, sub, _read_hook(fn))
+        # The same values as attributes, for the TPDOs' plans (pdo_engine.compile_tpdo).
+        self._live_fields = {k: name for k, name in _LIVE_FIELDS.items() if k in self._live}
         hooks: dict[int, Callable[[Entry, Value], None]] = {
             0x1005: self._w_sync_cob_id,
             0x1014: self._w_emcy_cob_id,
@@ -1101,7 +1146,8 @@ class DriveNode:
         if tpdo:
             if pdo_engine.TPDO_COMM + number - 1 not in self.od:
                 return
-            channel = pdo_engine.compile_tpdo(self.od, number, self._getter)
+            channel = pdo_engine.compile_tpdo(self.od, number, self._getter, self._field,
+                                              self)
             if self.nmt_state == NmtState.OPERATIONAL:
                 channel.restart(self.now_s)
             self._tpdos[number] = channel

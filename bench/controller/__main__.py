@@ -123,15 +123,19 @@ class CycleTimer:
         """Per-cycle hook (``Master.on_cycle``)."""
         now = time.perf_counter()
         if self._last is not None:
-            x = (now - self._last) * 1e6
-            self._n += 1
-            self._sum_us += x
-            if x > self._max_us:
-                self._max_us = x
-            self._counts[min(int(x), self._BINS)] += 1
+            self.add(now - self._last)
         else:
             self._cpu0 = (time.thread_time(), time.process_time())
         self._last = now
+
+    def add(self, interval_s: float) -> None:
+        """One interval between cycles (s)."""
+        x = interval_s * 1e6
+        self._n += 1
+        self._sum_us += x
+        if x > self._max_us:
+            self._max_us = x
+        self._counts[min(int(x), self._BINS)] += 1
 
     def summary(self) -> dict[str, float]:
         """Interval mean, median, 99th percentile and maximum (us); CPU per cycle (us) of
