@@ -15,6 +15,7 @@ import contextlib
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -63,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="detach; succeed at once if a broker already serves the channel",
     )
     mode.add_argument("--ready", action="store_true", help="print 'ready <pid>' when listening")
+    p.add_argument("--owned", action="store_true",
+                   help="started by a process that stops it (SIGTERM): a Ctrl-C in the "
+                   "terminal (SIGINT to the whole process group) is left to that owner, "
+                   "which stops its clients first and the bus last")
     p.add_argument("-v", "--verbose", action="store_true", help="log client joins and leaves")
     p.add_argument("--debug", action="store_true", help="tracebacks on errors")
     return p
@@ -133,8 +138,14 @@ def _daemon(config: BrokerConfig) -> int:
     return code
 
 
-def _serve(broker: Broker) -> int:
+def _signals(broker: Broker, owned: bool) -> None:
     install_signal_handlers(broker)
+    if owned:  # the owner stops the bus (SIGTERM) once its clients are stopped
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _serve(broker: Broker, owned: bool = False) -> int:
+    _signals(broker, owned)
     try:
         broker.serve_forever()
     finally:
@@ -159,9 +170,10 @@ def main(argv: list[str] | None = None) -> int:
         except BrokerRunningError:
             broker.close()
             raise
+        _signals(broker, args.owned)  # before "ready": a signal right after it stops cleanly
         if args.ready:
             print(f"ready {os.getpid()} {broker.socket_path}", flush=True)
-        return _serve(broker)
+        return _serve(broker, owned=args.owned)
     except BrokerRunningError as err:
         if args.ready:
             print(f"error {err}", flush=True)

@@ -100,7 +100,7 @@ class BrokerProcess:
         """
         if self._proc is not None:
             raise BusError("broker already started")
-        extra = ["--ready"] + (["--verbose"] if self._verbose else [])
+        extra = ["--ready", "--owned"] + (["--verbose"] if self._verbose else [])
         log = open(self._log_path, "ab") if self._log_path is not None else None  # noqa: SIM115
         try:
             proc = subprocess.Popen(
