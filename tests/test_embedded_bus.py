@@ -652,7 +652,9 @@ def test_stats_per_sync_cycle(buses: Callable[..., can.BusABC], rt: str) -> None
 def test_arbitration_of_frames_pending_together(
     broker: BrokerProcess, buses: Callable[..., can.BusABC]
 ) -> None:
-    a, b, rx = buses(), buses(), buses()
+    # Frames wait in the broker's sockets only on the socket path; on the ring
+    # the order in which senders take its lock is the bus order.
+    a, b, rx = buses(data_path="socket"), buses(data_path="socket"), buses(data_path="socket")
     os.kill(broker.pid, signal.SIGSTOP)
     try:
         assert _state_within(broker.pid, "T", 5.0), "broker did not stop"

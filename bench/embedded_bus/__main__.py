@@ -22,7 +22,13 @@ from pathlib import Path
 from protocols.errors import BusError, ConfigError
 
 from . import framing as fr
-from .broker import Broker, BrokerConfig, BrokerRunningError, install_signal_handlers
+from .broker import (
+    Broker,
+    BrokerConfig,
+    BrokerRunningError,
+    default_data_path,
+    install_signal_handlers,
+)
 from .faults import FaultConfig
 
 EXIT_RUNNING = 3
@@ -53,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sync-id", type=lambda s: int(s, 0), default=0x080, help="SYNC COB-ID")
     p.add_argument("--max-queue-bytes", type=int, default=64 << 20)
     p.add_argument("--max-cycles", type=int, default=1_000_000)
+    p.add_argument("--data-path", choices=("socket", "ring"), default=None,
+                   help="frames through the broker's sockets or a shared ring"
+                   " (default: $HILBENCH_BUS_PATH, else socket)")
+    p.add_argument("--ring-records", type=int, default=1 << 18,
+                   help="ring capacity in records, a power of two (262144)")
     faults = p.add_mutually_exclusive_group()
     faults.add_argument("--faults", type=Path, metavar="FILE", help="fault config (JSON)")
     faults.add_argument("--faults-json", metavar="JSON", help="fault config inline")
@@ -91,6 +102,8 @@ def _config(args: argparse.Namespace) -> BrokerConfig:
         max_queue_bytes=args.max_queue_bytes,
         max_cycles=args.max_cycles,
         faults=faults,
+        ring_records=args.ring_records,
+        data_path=args.data_path or default_data_path(),
     )
 
 

@@ -83,6 +83,7 @@ from typing import Any
 from protocols.errors import BusError, ConfigError
 
 from . import framing as fr
+from . import ring as rg
 from .faults import FaultConfig, FaultRule
 from .wire import ERROR_FRAME_BITS, INTERFRAME_BITS, Stuffing, fd_dlc, wire_bits
 
@@ -110,6 +111,9 @@ _PEERCRED = struct.Struct("3i")
 _SCAN = struct.Struct("<Q8s64x").iter_unpack
 _TS_LIMIT = struct.unpack("<Q", struct.pack("<d", 1e12))[0]
 _GOOD_HEADERS_MAX = 4096
+_RING_TICK_S = 0.02
+"""How often a broker with only ring clients reads the ring behind them (s)."""
+_PUMP_MAX = 1 << 16
 _LINE_MAX = 1 << 20
 """Longest request line (bytes): a hello with a thousand filters fits."""
 _PENDING_MAX = 64
@@ -123,7 +127,8 @@ _NAME_MAX = 128
 _FAULT_RULES_MAX = 4096
 _DURATION_MAX_S = 86_400.0
 _HELLO_KEYS = frozenset(
-    ("op", "version", "name", "pid", "fd", "receive_own", "bitrate", "data_bitrate", "filters")
+    ("op", "version", "name", "pid", "fd", "receive_own", "bitrate", "data_bitrate", "filters",
+     "data_path")
 )
 _FILTER_KEYS = frozenset(("can_id", "can_mask", "extended"))
 _OP_KEYS: dict[str, frozenset[str]] = {
@@ -203,6 +208,24 @@ def parse_filters(raw: Any) -> list[tuple[int, int, bool | None]] | None:
     return out
 
 
+DATA_PATHS = ("socket", "ring")
+ENV_PATH = "HILBENCH_BUS_PATH"
+
+
+def default_data_path() -> str:
+    """``$HILBENCH_BUS_PATH`` (``socket`` or ``ring``), else ``socket``.
+
+    Raises
+    ------
+    ConfigError
+        If the variable has another value.
+    """
+    value = os.environ.get(ENV_PATH) or "socket"
+    if value not in DATA_PATHS:
+        raise ConfigError(f"${ENV_PATH}={value!r}: use 'socket' or 'ring'")
+    return value
+
+
 class BrokerRunningError(BusError):
     """Another broker already serves (or is starting for) this channel."""
 
@@ -235,6 +258,15 @@ class BrokerConfig:
         Completed cycles kept for :func:`~bench.embedded_bus.control.bus_stats`.
     faults : FaultConfig
         Faults injected from the start.
+    data_path : {"socket", "ring"}
+        How frames travel between clients: through the broker's sockets, or
+        through a shared ring in the bus directory (:mod:`.ring`), with the
+        broker off the frames' path. Default: ``$HILBENCH_BUS_PATH``, else
+        ``"socket"``. Clients of the old protocol are served either way.
+    ring_records : int
+        Capacity of the ring (records, a power of two): where its senders
+        block for the slowest reader. At most ``max_queue_bytes`` worth
+        (rounded up to a power of two) is used.
     """
 
     channel: str = "hb0"
@@ -247,9 +279,15 @@ class BrokerConfig:
     max_queue_bytes: int = 64 << 20
     max_cycles: int = 1_000_000
     faults: FaultConfig = field(default_factory=FaultConfig)
+    data_path: str = field(default_factory=lambda: default_data_path())
+    ring_records: int = rg.DEFAULT_RECORDS
 
     def __post_init__(self) -> None:
         fr.check_channel(self.channel)
+        if self.data_path not in DATA_PATHS:
+            raise ConfigError(f"data_path {self.data_path!r}: use 'socket' or 'ring'")
+        if self.ring_records < 1024 or self.ring_records & (self.ring_records - 1):
+            raise ConfigError(f"ring_records {self.ring_records}: use a power of two >= 1024")
         if self.bitrate <= 0 or (self.data_bitrate is not None and self.data_bitrate <= 0):
             raise ConfigError("bit rates must be positive")
         if self.stuffing not in ("exact", "worst"):
@@ -278,6 +316,7 @@ class BrokerConfig:
         argv += ["--stuffing", self.stuffing, "--sync-id", hex(self.sync_id)]
         argv += ["--max-queue-bytes", str(self.max_queue_bytes)]
         argv += ["--max-cycles", str(self.max_cycles)]
+        argv += ["--data-path", self.data_path, "--ring-records", str(self.ring_records)]
         if self.faults.rules or self.faults.seed or self.faults.events:
             argv += ["--faults-json", json.dumps(self.faults.to_dict())]
         return argv
@@ -305,6 +344,7 @@ class _Conn:
         "pid",
         "receive_own",
         "received",
+        "ring_slot",
         "sock",
         "tail",
         "want_out",
@@ -332,6 +372,7 @@ class _Conn:
         self.peer = ""
         self.received = 0
         self.good_headers: set[bytes] = set()
+        self.ring_slot = -1
 
 
 def _priority(cid: int) -> int:
@@ -439,6 +480,14 @@ class Broker:
         self._uid = os.getuid()
         soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
         self._conns_max = max(min(soft - 16, 4096), 8) if soft > 0 else 4096
+        self._ring: rg.Ring | None = None
+        self._ring_path = rg.ring_path(self._dir, config.channel)
+        self._ring_r = 0
+        self._ring_pending: deque[bytes] = deque()
+        self._ring_credit: dict[int, int] = {}
+        self._ring_wake: socket.socket | None = None
+        self._waker: socket.socket | None = None
+        self._ring_eager = False
         self._set_faults(config.faults)
         self._reset_stats()
 
@@ -461,11 +510,55 @@ class Broker:
         except BaseException:
             self._release_lock()
             raise
+        if self.config.data_path == "ring":
+            try:
+                self._open_ring()
+            except BaseException:
+                lsock.close()
+                self._close_ring()
+                self._release_lock()
+                raise
         lsock.setblocking(False)
         self._listener = lsock
         self._ep.register(lsock.fileno(), select.EPOLLIN)
         self._ep.register(self._wake_r.fileno(), select.EPOLLIN)
         LOG.info("broker pid %d serves %s", os.getpid(), self.socket_path)
+
+    def _open_ring(self) -> None:
+        """Create the ring, take slot 0 as its lazy reader, bind the wake socket."""
+        # The bound of the socket path (max_queue_bytes per receiver) holds
+        # here too, if it is the smaller one.
+        per_queue = 1 << max(math.ceil(math.log2(max(self.config.max_queue_bytes
+                                                        // fr.RECORD_SIZE, 1))), 10)
+        ring = rg.Ring.create(self._ring_path, min(self.config.ring_records, per_queue))
+        self._ring = ring
+        ring.lock()
+        try:
+            ring.claim(fr.SOURCE_BROKER, os.getpid(), rg.SLOT_LAZY)
+            ring.set_sleeping(0, True)
+            ring.set_flags(0 if self._simple else rg.RING_VIA_BROKER)
+        finally:
+            ring.unlock()
+        self._ring_wake = _bind_wake(rg.wake_path(self._dir, self.config.channel, 0))
+        self._waker = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._waker.setblocking(False)
+        self._ep.register(self._ring_wake.fileno(), select.EPOLLIN)
+
+    def _close_ring(self) -> None:
+        if self._ring_wake is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(rg.wake_path(self._dir, self.config.channel, 0))
+            self._ring_wake.close()
+            self._ring_wake = None
+        if self._waker is not None:
+            self._waker.close()
+            self._waker = None
+        if self._ring is not None:
+            with contextlib.suppress(OSError):
+                if os.stat(self._ring_path).st_ino == os.fstat(self._ring.fd).st_ino:
+                    os.unlink(self._ring_path)
+            self._ring.close()
+            self._ring = None
 
     def _remove_stale_socket(self) -> None:
         """Holding the lock, a socket file at our path is a dead broker's."""
@@ -563,6 +656,7 @@ class Broker:
             self._listener = None
         for conn in list(self._conns.values()):
             self._close(conn)
+        self._close_ring()
         self._release_lock()
         self._ep.close()
         self._wake_r.close()
@@ -597,9 +691,13 @@ class Broker:
         read = self._read_client
         epoll_in = select.EPOLLIN | select.EPOLLHUP | select.EPOLLERR
         epoll_out = select.EPOLLOUT
+        ring_fd = -1 if self._ring_wake is None else self._ring_wake.fileno()
         while not self._stopping:
             busy = self._idle_since is None and not self._timers and not self._deadlines
-            events = poll(-1.0 if busy else self._poll_timeout())
+            timeout = -1.0 if busy else self._poll_timeout()
+            if self._ring is not None:
+                timeout = self._ring_timeout(timeout)
+            events = poll(timeout)
             batches: list[tuple[_Conn, bytes]] = []
             for fd, ev in events:
                 conn = conns.get(fd)
@@ -609,6 +707,10 @@ class Broker:
                     elif fd == wake_fd:
                         with contextlib.suppress(OSError):
                             self._wake_r.recv(4096)
+                    elif fd == ring_fd:
+                        with contextlib.suppress(OSError):
+                            while self._ring_wake is not None:
+                                self._ring_wake.recv(64, socket.MSG_DONTWAIT)
                     continue
                 if ev & epoll_in:
                     if conn.is_client:
@@ -630,11 +732,17 @@ class Broker:
                     sender, data = batches[0]
                     if sender.bus_off:
                         self._faults_hit["bus_off"] += len(data) // fr.RECORD_SIZE
+                    elif self._ring is not None:
+                        self._ring_put(data)
                     else:
                         self._broadcast(data, sender)
                         self._acct.append(data)
                 else:
                     self._transmit(batches)
+                if self._ring is not None:
+                    self._ring_credits(batches)
+            if self._ring is not None:
+                self._ring_service()
             if self._acct:
                 self._account()
             if self._timers:
@@ -779,6 +887,18 @@ class Broker:
         conn.is_client = False
         self._clients = tuple(c for c in self._clients if c is not conn)
         self._timers.pop(conn.client_id, None)
+        if conn.ring_slot >= 0 and self._ring is not None:
+            # Dead or disconnected: its read index no longer holds senders back.
+            self._ring.lock()
+            try:
+                self._ring.release(conn.ring_slot)
+            finally:
+                self._ring.unlock()
+            self._ring_credit.pop(conn.ring_slot, None)
+            conn.ring_slot = -1
+            with contextlib.suppress(OSError):
+                os.unlink(rg.wake_path(self._dir, self.config.channel, conn.client_id))
+        self._ring_eagerness()
         if not self._clients:
             self._idle_since = time.monotonic()
         if self._paused:
@@ -889,6 +1009,9 @@ class Broker:
         bitrate = _opt_int_field(req, "bitrate", 1, 1 << 32)
         data_bitrate = _opt_int_field(req, "data_bitrate", 1, 1 << 32)
         filters = parse_filters(req.get("filters"))
+        data_path = req.get("data_path")
+        if data_path not in (None, *DATA_PATHS):
+            raise _BadRequest(f"'data_path' must be 'socket' or 'ring', got {data_path!r:.40}")
         err = None
         if bitrate not in (None, cfg.bitrate):
             err = (
@@ -916,22 +1039,31 @@ class Broker:
         conn.receive_own = receive_own
         conn.filters = filters
         self._deadlines.pop(conn, None)
+        welcome: dict[str, Any] = {
+            "ok": True,
+            "version": fr.PROTOCOL_VERSION,
+            "client": conn.client_id,
+            "broker_pid": os.getpid(),
+            "bitrate": cfg.bitrate,
+            "data_bitrate": cfg.effective_data_bitrate,
+            "record_size": fr.RECORD_SIZE,
+        }
+        if data_path == "ring" and self._ring is not None:
+            self._ring.lock()
+            try:
+                conn.ring_slot = self._ring.claim(conn.client_id, pid, 0)
+            except BusError as claim_err:
+                LOG.warning("client %d served by socket: %s", conn.client_id, claim_err)
+            finally:
+                self._ring.unlock()
+            if conn.ring_slot >= 0:
+                welcome["ring"] = {"slot": conn.ring_slot, "capacity": self._ring.capacity}
         self._clients = (*self._clients, conn)
+        self._ring_eagerness()
         self._idle_since = None
         if self._paused:
             self._set_reading(conn, False)
-        self._reply(
-            conn,
-            {
-                "ok": True,
-                "version": fr.PROTOCOL_VERSION,
-                "client": conn.client_id,
-                "broker_pid": os.getpid(),
-                "bitrate": cfg.bitrate,
-                "data_bitrate": cfg.effective_data_bitrate,
-                "record_size": fr.RECORD_SIZE,
-            },
-        )
+        self._reply(conn, welcome)
         LOG.info("client %d (%s, pid %d) joined", conn.client_id, conn.name, conn.pid)
 
     def _close(self, conn: _Conn) -> None:
@@ -1101,9 +1233,14 @@ class Broker:
             while held and held[0][0] <= self._tx_count:
                 sent.append(heapq.heappop(held)[2])
         self._simple = not self._rules and not self._delayed and not self._events
+        if self._ring is not None:
+            self._ring_sync_flags()
         if not sent:
             return
         everything = b"".join(sent)
+        if self._ring is not None:
+            self._ring_put(everything)
+            return
         senders = {_SRC.unpack_from(rec, 14)[0] for rec in sent}
         for conn in self._clients:
             if conn.bus_off:
@@ -1193,6 +1330,8 @@ class Broker:
         self._fault_sync = 0
         self._simple = (not self._rules and not self._any_rules and not self._delayed
                         and not self._events)
+        if getattr(self, "_ring", None) is not None:
+            self._ring_sync_flags()
 
     def _find_client(self, node: Any) -> _Conn:
         for conn in self._clients:
@@ -1202,9 +1341,18 @@ class Broker:
 
     def _set_bus_off(self, conn: _Conn, off: bool, duration_s: float | None = None) -> None:
         conn.bus_off = off
-        code = fr.NOTICE_BUS_OFF if off else fr.NOTICE_BUS_ON
-        notice = fr.RECORD.pack(time.time(), code, fr.FLAG_NOTICE, 0, fr.SOURCE_BROKER, b"")
-        self._send(conn, notice)
+        if conn.ring_slot >= 0 and self._ring is not None:
+            # A ring client reads its state from its slot, not from the socket.
+            self._ring.lock()
+            try:
+                flags = self._ring.slot_flags(conn.ring_slot) & ~rg.SLOT_BUS_OFF
+                self._ring.set_slot_flags(conn.ring_slot, flags | (rg.SLOT_BUS_OFF if off else 0))
+            finally:
+                self._ring.unlock()
+        else:
+            code = fr.NOTICE_BUS_OFF if off else fr.NOTICE_BUS_ON
+            notice = fr.RECORD.pack(time.time(), code, fr.FLAG_NOTICE, 0, fr.SOURCE_BROKER, b"")
+            self._send(conn, notice)
         if off and duration_s is not None:
             self._timers[conn.client_id] = time.monotonic() + duration_s
         else:
@@ -1241,6 +1389,7 @@ class Broker:
             return {"ok": True, "pid": os.getpid()}, b""
         if op == "stats":
             since = _int_field(req, "since_cycle", 0, 1 << 62, default=0)
+            self._ring_pump(1 << 62)
             self._account()
             reply, payload = self._stats_reply(since)
             # One reply may exceed the bound (max_cycles bounds it), several not.
@@ -1252,6 +1401,7 @@ class Broker:
                 }, b""
             return reply, payload
         if op == "reset_stats":
+            self._ring_pump(1 << 62)
             self._account()
             self._reset_stats()
             return {"ok": True}, b""
@@ -1301,6 +1451,187 @@ class Broker:
         self.request_stop()
         return {"ok": True}, b""
 
+    # -- the ring -----------------------------------------------------------
+
+    def _queued(self, conn: _Conn) -> int:
+        """Bytes waiting for ``conn``: its socket queue, or its lag in the ring."""
+        if conn.ring_slot >= 0 and self._ring is not None:
+            return (self._ring.write_index - self._ring.read_index(conn.ring_slot)) * fr.RECORD_SIZE
+        return conn.out_bytes
+
+    def _ring_timeout(self, timeout: float) -> float:
+        """The poll timeout with the ring: its own pace, or at once if work waits."""
+        assert self._ring is not None
+        if self._ring_pending:
+            tick = 0.001
+        elif self._ring.write_index != self._ring_r and not self._paused:
+            tick = 0.0
+        elif self._ring_eager:
+            return timeout
+        else:
+            tick = _RING_TICK_S
+        return tick if timeout < 0 else min(timeout, tick)
+
+    def _ring_eagerness(self) -> None:
+        """Slot 0 is woken at every publish only while socket clients need forwarding."""
+        if self._ring is None:
+            return
+        eager = any(c.ring_slot < 0 for c in self._clients)
+        if eager != self._ring_eager:
+            self._ring_eager = eager
+            self._ring.lock()
+            try:
+                self._ring.set_slot_flags(0, 0 if eager else rg.SLOT_LAZY)
+            finally:
+                self._ring.unlock()
+
+    def _ring_sync_flags(self) -> None:
+        """Send through the broker while faults need every frame here."""
+        assert self._ring is not None
+        want = 0 if self._simple else rg.RING_VIA_BROKER
+        if self._ring.flags != want:
+            self._ring.lock()
+            try:
+                self._ring.set_flags(want)
+            finally:
+                self._ring.unlock()
+
+    def _ring_put(self, data: bytes | bytearray) -> None:
+        """Publish records in the ring, or hold them (in order) until it has room."""
+        size = fr.RECORD_SIZE
+        step = 1024 * size
+        for off in range(0, len(data), step):
+            chunk = bytes(data[off : off + step])
+            if self._ring_pending or not self._ring_try(chunk):
+                if not self._ring_pending:
+                    LOG.info("ring full: holding the socket clients' frames")
+                    for c in self._clients:
+                        self._set_reading(c, False)
+                self._ring_pending.append(chunk)
+
+    def _ring_try(self, chunk: bytes) -> bool:
+        ring = self._ring
+        assert ring is not None and self._waker is not None
+        n = len(chunk) // fr.RECORD_SIZE
+        ring.lock()
+        try:
+            free, laggards = ring.room(ring.write_index)
+            if n <= free:
+                wake = ring.publish(chunk, 0)
+            else:
+                wake = [c for c in laggards if c != fr.SOURCE_BROKER]
+        finally:
+            ring.unlock()
+        for client in wake:
+            with contextlib.suppress(OSError):
+                self._waker.sendto(b"\0", os.fspath(
+                    rg.wake_path(self._dir, self.config.channel, client)))
+        if n > free:
+            # It may be ourselves who lag: read behind the others.
+            self._ring_pump(1 << 62)
+        return n <= free
+
+    def _ring_credits(self, batches: list[tuple[_Conn, bytes]]) -> None:
+        """Ring clients that sent through the socket: count what the bus has taken."""
+        for conn, data in batches:
+            if conn.ring_slot >= 0:
+                self._ring_credit[conn.ring_slot] = (
+                    self._ring_credit.get(conn.ring_slot, 0) + len(data) // fr.RECORD_SIZE)
+
+    def _ring_service(self) -> None:
+        """Flush held frames, credit senders, read the ring behind the readers."""
+        ring = self._ring
+        assert ring is not None
+        while self._ring_pending and self._ring_try(self._ring_pending[0]):
+            self._ring_pending.popleft()
+            if not self._ring_pending:
+                LOG.info("ring has room again")
+                for c in self._clients:
+                    self._set_reading(c, not self._paused)
+        if self._ring_credit and not self._ring_pending:
+            ring.lock()
+            try:
+                for slot, n in self._ring_credit.items():
+                    ring.add_done(slot, n)
+            finally:
+                ring.unlock()
+            self._ring_credit.clear()
+        if not self._paused:
+            self._ring_pump(_PUMP_MAX)
+            if not self._ring_eager:
+                ring.set_sleeping(0, True)  # woken only when far behind
+            elif ring.write_index == self._ring_r:
+                ring.lock()
+                try:
+                    if ring.write_index == self._ring_r:
+                        ring.set_sleeping(0, True)
+                finally:
+                    ring.unlock()
+
+    def _ring_pump(self, limit: int) -> None:
+        """Read up to ``limit`` records behind the readers: forward, then account."""
+        ring = self._ring
+        if ring is None:
+            return
+        size = fr.RECORD_SIZE
+        while True:
+            r = self._ring_r
+            w = min(ring.write_index, r + min(limit, 4096))
+            if w <= r:
+                return
+            buf = bytearray((w - r) * size)
+            ring.copy_out(r, w, buf, 0)
+            self._ring_r = w
+            ring.set_read_index(0, w)
+            limit -= w - r
+            data = self._ring_valid(buf)
+            if data:
+                self._ring_forward(data)
+                self._acct.append(data)
+            if limit <= 0:
+                return
+
+    def _ring_valid(self, buf: bytearray) -> bytes:
+        """The records of ``buf`` that can be frames; the others counted and left out."""
+        good = self._ring_good
+        size = fr.RECORD_SIZE
+        if all(head in good for _, head in _SCAN(buf)):
+            return bytes(buf)
+        keep = []
+        before = self._ring_bad
+        for off in range(0, len(buf), size):
+            if rg.bad_record(buf, off):
+                self._ring_bad += 1
+                continue
+            if len(good) >= _GOOD_HEADERS_MAX:
+                good.clear()
+            good.add(bytes(buf[off + 8 : off + 16]))
+            keep.append(bytes(buf[off : off + size]))
+        if self._ring_bad != before:
+            LOG.warning("ring: %d malformed records skipped", self._ring_bad - before)
+        return b"".join(keep)
+
+    def _ring_forward(self, data: bytes) -> None:
+        """Frames of the ring to the clients of the socket protocol."""
+        senders: set[int] | None = None
+        for conn in self._clients:
+            if conn.ring_slot >= 0 or conn.bus_off:
+                continue
+            out = data
+            if not conn.receive_own:
+                if senders is None:
+                    senders = {_SRC.unpack_from(data, off + 14)[0]
+                               for off in range(0, len(data), fr.RECORD_SIZE)}
+                if conn.client_id in senders:
+                    mine = conn.client_id
+                    out = b"".join(data[off : off + fr.RECORD_SIZE]
+                                   for off in range(0, len(data), fr.RECORD_SIZE)
+                                   if _SRC.unpack_from(data, off + 14)[0] != mine)
+            if out and conn.filters is not None:
+                out = self._filtered(out, conn.filters)
+            if out:
+                self._send(conn, out)
+
     # -- statistics -------------------------------------------------------
 
     def _reset_stats(self) -> None:
@@ -1312,6 +1643,8 @@ class Broker:
         self._pre_sync = [0, 0, 0]
         self._error_frames = 0
         self._error_bits = 0
+        self._ring_bad = getattr(self, "_ring_bad", 0)
+        self._ring_good: set[bytes] = getattr(self, "_ring_good", set())
         self._reads = 0
         self._faults_hit = {"drop": 0, "delay": 0, "corrupt": 0, "error": 0, "bus_off": 0}
 
@@ -1402,6 +1735,8 @@ class Broker:
             "error_frames": self._error_frames,
             "error_bits": self._error_bits,
             "reads": self._reads,
+            "data_path": cfg.data_path,
+            "ring_bad_records": self._ring_bad,
             "faults": self._faults_hit,
             "pre_sync": self._pre_sync if self._seen_sync else self._cycle,
             "first_cycle": self._first_cycle + start,
@@ -1413,12 +1748,34 @@ class Broker:
                     "pid": c.pid,
                     "fd": c.is_fd,
                     "bus_off": c.bus_off,
-                    "queued_bytes": c.out_bytes,
+                    "queued_bytes": self._queued(c),
+                    "data_path": "ring" if c.ring_slot >= 0 else "socket",
                 }
                 for c in self._clients
             ],
         }
         return reply, payload
+
+
+def _bind_wake(path: Any) -> socket.socket:
+    """A datagram socket at ``path`` (mode 0600) that senders write to wake its owner."""
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(path)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    old = os.umask(0o177)
+    try:
+        sock.bind(os.fspath(path))
+        os.chmod(path, 0o600)
+    except OSError as err:
+        sock.close()
+        raise BusError(f"cannot bind the wake socket {path}: {err.strerror}") from err
+    finally:
+        os.umask(old)
+    sock.setblocking(False)
+    return sock
+
+
+bind_wake = _bind_wake
 
 
 def install_signal_handlers(broker: Broker) -> None:

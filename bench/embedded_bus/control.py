@@ -27,7 +27,7 @@ from bench.lifeline import child_env
 from protocols.errors import BusError
 
 from . import framing as fr
-from .broker import BrokerConfig, BrokerRunningError
+from .broker import BrokerConfig, BrokerRunningError, default_data_path
 from .faults import FaultConfig
 from .stats import BusStats
 
@@ -181,6 +181,7 @@ def ensure_broker(
     data_bitrate: int | None = None,
     idle_exit_s: float = 2.0,
     timeout_s: float = 10.0,
+    data_path: str | None = None,
 ) -> None:
     """Make sure a broker serves ``channel``, starting a detached one if needed.
 
@@ -201,6 +202,7 @@ def ensure_broker(
         bitrate=bitrate,
         data_bitrate=data_bitrate,
         idle_exit_s=idle_exit_s,
+        data_path=data_path or default_data_path(),
     )
     try:
         proc = subprocess.run(

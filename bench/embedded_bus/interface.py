@@ -54,6 +54,8 @@ from can.typechecking import AutoDetectedConfig, CanFilters
 from protocols.errors import BusError, BusTimeoutError, ConfigError
 
 from . import framing as fr
+from . import ring as rg
+from .broker import DATA_PATHS, ENV_PATH, bind_wake
 from .control import bus_stats, ensure_broker
 from .stats import BusStats
 
@@ -103,6 +105,12 @@ _RX_CHUNK = 1 << 17
 #: asked, so that slightly shorter timeouts after it keep it (see ``_fill``).
 _RCVTIMEO_COARSE_S = 2e-3
 _CAN_ERR_BUSOFF = 0x40
+#: Flags that make a ring record worth a full check (anything but FD + BRS).
+_FLAGS_ODD = ~(fr.FLAG_FD | fr.FLAG_BRS) & 0xFF
+#: Identifier bits a standard frame cannot have.
+_STD_HIGH = fr.ID_MASK & ~0x7FF
+#: Longest wait on the wake socket before the broker's socket is looked at (s).
+_RING_SAFETY_S = 0.1
 _Message = can.Message
 _time = time.time
 
@@ -146,6 +154,12 @@ class EmbeddedBus(can.BusABC):
         ``is_error_frame`` set; off by default, as on SocketCAN.
     connect_timeout_s : float
         How long to wait for a broker to accept the connection (s).
+    data_path : {"ring", "socket"}, optional
+        ``"ring"`` (default, or ``$HILBENCH_BUS_PATH``): send and receive
+        through the channel's shared ring when its broker has one
+        (:mod:`.ring`), else through the broker's socket; ``"socket"``:
+        always through the socket. A broker this bus starts gets the same
+        data path.
     **kwargs
         Other python-can configuration keys are accepted and ignored.
 
@@ -171,9 +185,12 @@ class EmbeddedBus(can.BusABC):
         node_name: str | None = None,
         receive_error_frames: bool = False,
         connect_timeout_s: float = 10.0,
+        data_path: str | None = None,
         **kwargs: Any,
     ) -> None:
         self._sock: socket.socket | None = None
+        self._ring: rg.Ring | None = None
+        self._wake: socket.socket | None = None
         channel = fr.check_channel(str(channel))
         self.channel = channel
         self._runtime_dir = fr.runtime_dir(runtime_dir)
@@ -183,7 +200,7 @@ class EmbeddedBus(can.BusABC):
         self._receive_error_frames = receive_error_frames
         self._bus_off = False
         self._broken: str | None = None
-        self._tx_lock = threading.Lock()
+        self._tx_lock = threading.RLock()
         self._rx_lock = threading.Lock()
         self._rx = bytearray(_RX_CHUNK)
         self._rx_view = memoryview(self._rx)
@@ -192,6 +209,10 @@ class EmbeddedBus(can.BusABC):
         self._rcvtimeo: float | None = None
         if autostart is None:
             autostart = os.environ.get(fr.ENV_AUTOSTART, "1") != "0"
+        if data_path is None:
+            data_path = os.environ.get(ENV_PATH) or None
+        if data_path not in (None, *DATA_PATHS):
+            raise ConfigError(f"embedded bus data_path {data_path!r}: use 'ring' or 'socket'")
         hello = {
             "op": "hello",
             "version": fr.PROTOCOL_VERSION,
@@ -202,6 +223,7 @@ class EmbeddedBus(can.BusABC):
             "bitrate": None if bitrate is None else int(bitrate),
             "data_bitrate": None if data_bitrate is None else int(data_bitrate),
             "filters": _filters_json(can_filters),
+            "data_path": data_path or "ring",
         }
         welcome = self._connect(
             hello,
@@ -212,6 +234,7 @@ class EmbeddedBus(can.BusABC):
                 bitrate=int(bitrate or 1_000_000),
                 data_bitrate=None if data_bitrate is None else int(data_bitrate),
                 idle_exit_s=float(broker_idle_s),
+                data_path=data_path,
             ),
             timeout_s=connect_timeout_s,
         )
@@ -224,7 +247,48 @@ class EmbeddedBus(can.BusABC):
             f" (broker pid {self.broker_pid}, {self._path})"
         )
         self._filters_sent = hello["filters"]
+        self._receive_own = bool(receive_own_messages)
+        self.ring_bad_records = 0
+        """Records of the ring that were not valid frames, skipped (0 on the socket path)."""
+        self.data_path = "socket"
+        """The path this bus's frames take: ``"ring"`` or ``"socket"``."""
+        if "ring" in welcome:
+            try:
+                self._open_ring(welcome["ring"])
+            except BaseException:
+                self._close_ring()
+                assert self._sock is not None
+                self._sock.close()
+                raise
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    def _open_ring(self, info: Any) -> None:
+        try:
+            slot = int(info["slot"])
+            ring = rg.Ring.open(rg.ring_path(self._runtime_dir, self.channel))
+        except (BusError, KeyError, TypeError, ValueError) as err:
+            raise EmbeddedBusInitError(f"embedded bus {self.channel!r}: {err}") from err
+        self._ring = ring
+        if not 0 <= slot < rg.MAX_SLOTS or ring.slot(slot)[1] != self.client_id:
+            raise EmbeddedBusInitError(
+                f"embedded bus {self.channel!r}: ring slot {slot} is not this client's")
+        self._slot = slot
+        self._ring_r = ring.read_index(slot)
+        try:
+            self._wake = bind_wake(rg.wake_path(self._runtime_dir, self.channel, self.client_id))
+        except BusError as err:
+            raise EmbeddedBusInitError(str(err)) from err
+        self._wake.setblocking(True)
+        self._wake_timeo: float | None = None
+        self._waker = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._waker.setblocking(False)
+        self._wake_paths: dict[int, str] = {}
+        self._ring_events: list[can.Message] = []
+        self.data_path = "ring"
+        # Instance attributes: the socket path's methods stay as they are.
+        self._recv_internal = self._ring_recv_internal  # type: ignore[method-assign]
+        self._write = self._ring_write  # type: ignore[method-assign]
+        self._drain = self._ring_drain  # type: ignore[method-assign]
 
     # -- connection -------------------------------------------------------
 
@@ -572,6 +636,9 @@ class EmbeddedBus(can.BusABC):
         return _RECORD.pack(_time(), cid, flags, length, self.client_id, data)
 
     def _write(self, records: bytes, timeout: float | None) -> None:
+        self._sock_write(records, timeout)
+
+    def _sock_write(self, records: bytes, timeout: float | None) -> None:
         sock = self._check_open()
         with self._tx_lock:
             try:
@@ -620,6 +687,270 @@ class EmbeddedBus(can.BusABC):
                     except OSError as err:
                         raise self._lost(err) from err
 
+    # -- the ring -----------------------------------------------------------
+
+    def _ring_bus_off(self) -> None:
+        """Follow the slot's bus-off flag; an error frame on the way off if asked."""
+        assert self._ring is not None
+        off = bool(self._ring.slot_flags(self._slot) & rg.SLOT_BUS_OFF)
+        if off != self._bus_off:
+            self._bus_off = off
+            if off and self._receive_error_frames:
+                self._ring_events.append(can.Message(
+                    timestamp=_time(), arbitration_id=_CAN_ERR_BUSOFF, is_extended_id=False,
+                    is_error_frame=True, channel=self.channel, dlc=8, data=bytes(8)))
+
+    def _ring_recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        with self._rx_lock:
+            while True:
+                pos = self._rx_pos
+                if self._rx_end - pos >= _SIZE:
+                    ts, cid, flags, length, src = _HEADER.unpack_from(self._rx, pos)
+                    self._rx_pos = pos + _SIZE
+                    if (flags & _FLAGS_ODD or length > 8 or (cid & _STD_HIGH
+                            and not cid & _ID_EXTENDED)) and rg.bad_record(self._rx, pos):
+                        self.ring_bad_records += 1
+                        continue
+                    if src == self.client_id and not self._receive_own:
+                        continue
+                    if cid & _ID_ERROR:
+                        if not self._receive_error_frames:
+                            continue
+                    elif flags & _FLAG_FD and not self._fd:
+                        continue
+                    start = pos + _HSIZE
+                    remote = bool(cid & _ID_REMOTE)
+                    msg = _Message(
+                        ts,
+                        cid & _ID_MASK,
+                        bool(cid & _ID_EXTENDED),
+                        remote,
+                        bool(cid & _ID_ERROR),
+                        self.channel,
+                        length,
+                        None if remote else self._rx[start : start + length],
+                        bool(flags & _FLAG_FD),
+                        src != self.client_id,
+                        bool(flags & _FLAG_BRS),
+                        bool(flags & _FLAG_ESI),
+                    )
+                    return msg, self._filters is None
+                if self._ring_events:
+                    return self._ring_events.pop(0), True
+                if not self._ring_fill(timeout):
+                    return None, True
+                if timeout is not None:
+                    timeout = 0.0
+
+    def _ring_take(self, grow: bool) -> bool:
+        """Copy what the ring holds for this bus into the receive buffer."""
+        ring = self._ring
+        if ring is None:
+            return False
+        r = self._ring_r
+        w = ring.write_index
+        if w <= r:
+            return False
+        if self._bus_off:
+            # A node that is bus-off hears nothing.
+            self._ring_r = w
+            ring.set_read_index(self._slot, w)
+            return False
+        if self._rx_pos == self._rx_end:
+            self._rx_pos = self._rx_end = 0
+        elif len(self._rx) - self._rx_end < _RX_CHUNK:
+            self._compact()
+        room = len(self._rx) - self._rx_end
+        if grow and room < _RX_CHUNK:
+            self._rx_view.release()
+            self._rx.extend(bytes(_RX_CHUNK))
+            self._rx_view = memoryview(self._rx)
+            room = len(self._rx) - self._rx_end
+        w = min(w, r + room // _SIZE)
+        if w <= r:
+            return False
+        self._rx_end += ring.copy_out(r, w, self._rx, self._rx_end)
+        self._ring_r = w
+        ring.set_read_index(self._slot, w)
+        return True
+
+    def _ring_fill(self, timeout: float | None) -> bool:
+        """Take records from the ring, waiting up to ``timeout``; False if none came."""
+        self._check_open()
+        ring = self._ring
+        assert ring is not None and self._wake is not None
+        self._ring_bus_off()
+        if self._ring_take(False):
+            return True
+        if timeout is not None and timeout < 1e-6:
+            return False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        slot = self._slot
+        while True:
+            if self._ring is None:
+                raise EmbeddedBusError(f"embedded bus {self.channel!r} is shut down")
+            ring.lock()
+            try:
+                empty = ring.write_index <= self._ring_r
+                if empty:
+                    ring.set_sleeping(slot, True)
+            finally:
+                ring.unlock()
+            if empty:
+                left = _RING_SAFETY_S if deadline is None else min(
+                    deadline - time.monotonic(), _RING_SAFETY_S)
+                woken = False
+                if left > 0:
+                    self._set_wake_timeo(left)
+                    try:
+                        self._wake.recv(64)
+                        woken = True
+                    except (BlockingIOError, InterruptedError, TimeoutError):
+                        pass
+                    except OSError as err:
+                        raise self._lost(err) from err
+                ring.set_sleeping(slot, False)
+                if not woken:
+                    self._ring_drain()
+                    self._ring_bus_off()
+            if self._ring_take(False):
+                return True
+            if self._ring_events:
+                return True
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+
+    def _set_wake_timeo(self, timeout: float) -> None:
+        # As _set_rcvtimeo: a kept kernel timeout instead of poll() + recv().
+        old = self._wake_timeo
+        if old is not None and timeout * 0.5 <= old <= timeout:
+            return
+        if timeout >= _RCVTIMEO_COARSE_S:
+            timeout *= 0.75
+        sec = int(timeout)
+        usec = max(int((timeout - sec) * 1e6), 1)
+        assert self._wake is not None
+        self._wake.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
+        self._wake_timeo = timeout
+
+    def _ring_drain(self) -> bool:
+        """Read the broker socket without blocking: it only says why it drops us.
+
+        Raises
+        ------
+        EmbeddedBusError
+            If the broker is gone or disconnected this bus.
+        """
+        sock = self._check_open()
+        while True:
+            try:
+                data = sock.recv(1 << 16, _DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError as err:
+                raise self._lost(err) from err
+            if not data:
+                raise self._lost(None)
+            for off in range(0, len(data) - _SIZE + 1, _SIZE):
+                _, code, flags, length, _ = _HEADER.unpack_from(data, off)
+                if flags & _FLAG_NOTICE and code == fr.NOTICE_ERROR:
+                    reason = data[off + _HSIZE : off + _HSIZE + min(length, 64)]
+                    self._broken = (
+                        f"embedded bus {self.channel!r}: the broker (pid {self.broker_pid})"
+                        f" disconnected this bus: {reason.decode(errors='replace')}"
+                    )
+                    raise EmbeddedBusError(self._broken)
+
+    def _ring_write(self, records: bytes, timeout: float | None) -> None:
+        """Publish records in the ring (or through the broker while faults are set)."""
+        self._check_open()
+        ring = self._ring
+        assert ring is not None
+        n = len(records) // _SIZE
+        if n > ring.capacity // 2:
+            step = ring.capacity // 2 * _SIZE
+            for off in range(0, len(records), step):
+                self._ring_write(records[off : off + step], timeout)
+            return
+        slot = self._slot
+        deadline = None if timeout is None else time.monotonic() + timeout
+        pause = 0.0002
+        with self._tx_lock:
+            while True:
+                via = False
+                wake: list[int] | None = None
+                laggards: list[int] = []
+                ring.lock()
+                try:
+                    if ring.slot_flags(slot) & rg.SLOT_BUS_OFF:
+                        self._ring_bus_off()
+                        raise BusOffError(f"embedded bus {self.channel!r}: this node is bus-off")
+                    if ring.flags & rg.RING_VIA_BROKER or ring.pending_via_broker(slot):
+                        # Faults are set: the broker applies them, then puts the
+                        # frames in the ring. Counted, so that once they are off
+                        # this sender goes direct only after its last one is on.
+                        ring.add_sent(slot, n)
+                        via = True
+                    else:
+                        free, laggards = ring.room(ring.write_index)
+                        if n <= free:
+                            wake = ring.publish(records, slot)
+                finally:
+                    ring.unlock()
+                if via:
+                    break
+                if wake is not None:
+                    if wake:
+                        self._wake_all(wake)
+                    return
+                # Back-pressure: the slowest reader holds the ring full.
+                self._wake_all(laggards)
+                if self.client_id in laggards and self._rx_lock.acquire(blocking=False):
+                    # We lag ourselves: take our input in, as the socket path does.
+                    try:
+                        self._ring_take(True)
+                    finally:
+                        self._rx_lock.release()
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise EmbeddedBusTimeoutError(
+                        f"embedded bus {self.channel!r}: send timed out after {timeout} s"
+                        " (a receiver is not reading and the bus applies back-pressure)")
+                time.sleep(pause)
+                pause = min(pause * 2, 0.005)
+                self._check_open()
+                if self._ring is None:
+                    raise EmbeddedBusError(f"embedded bus {self.channel!r} is shut down")
+            self._sock_write(records, timeout)
+
+    def _wake_all(self, clients: list[int]) -> None:
+        paths = self._wake_paths
+        for client in clients:
+            path = paths.get(client)
+            if path is None:
+                path = paths[client] = os.fspath(
+                    rg.wake_path(self._runtime_dir, self.channel, client))
+            with contextlib.suppress(OSError):
+                self._waker.sendto(b"\0", path)
+
+    def _close_ring(self) -> None:
+        ring, self._ring = self._ring, None
+        if ring is None:
+            return
+        wake = self._wake
+        path = rg.wake_path(self._runtime_dir, self.channel, self.client_id)
+        if wake is not None:
+            # Wake a thread blocked in recv: it sees the bus shut down.
+            with contextlib.suppress(OSError):
+                self._waker.sendto(b"\0", os.fspath(path))
+        with self._tx_lock, self._rx_lock:
+            if wake is not None:
+                wake.close()
+                self._waker.close()
+                self._wake = None
+                with contextlib.suppress(OSError):
+                    os.unlink(path)
+            ring.close()
+
     # -- python-can API ---------------------------------------------------
 
     def _apply_filters(self, filters: CanFilters | None) -> None:
@@ -638,7 +969,10 @@ class EmbeddedBus(can.BusABC):
     @property
     def state(self) -> BusState:
         """ERROR while bus-off (an injected fault), else ACTIVE."""
-        if self._sock is not None and self._broken is None:
+        if self._ring is not None:
+            with contextlib.suppress(BusError, ValueError):
+                self._ring_bus_off()
+        elif self._sock is not None and self._broken is None:
             with contextlib.suppress(BusError):
                 self._drain()
                 self._scan_notices()
@@ -674,6 +1008,7 @@ class EmbeddedBus(can.BusABC):
         if self._is_shutdown:
             return
         super().shutdown()
+        self._close_ring()
         sock, self._sock = self._sock, None
         if sock is not None:
             # shutdown() first: it wakes a thread blocked in recv on this socket.

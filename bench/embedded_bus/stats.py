@@ -66,6 +66,9 @@ class ClientInfo:
     fd: bool
     bus_off: bool
     queued_bytes: int
+    """Bytes waiting for it: its socket queue, or on the ring how far it lags."""
+    data_path: str = "socket"
+    """``"ring"`` or ``"socket"``: how its frames travel."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,6 +110,10 @@ class BusStats:
     reads : int
         Batches the broker read from senders (``frames / reads`` tells how
         well sends were batched).
+    data_path : str
+        The broker's data path: ``"socket"`` or ``"ring"``.
+    ring_bad_records : int
+        Records of the ring the broker found malformed and skipped.
     """
 
     channel: str
@@ -127,6 +134,8 @@ class BusStats:
     current: CycleStats | None
     clients: tuple[ClientInfo, ...]
     reads: int = 0
+    data_path: str = "socket"
+    ring_bad_records: int = 0
 
     @property
     def cycles(self) -> list[tuple[int, int]]:
@@ -195,4 +204,6 @@ class BusStats:
             current=None if reply["current"] is None else cycle(reply["current"]),
             clients=tuple(ClientInfo(**c) for c in reply["clients"]),
             reads=int(reply.get("reads", 0)),
+            data_path=str(reply.get("data_path", "socket")),
+            ring_bad_records=int(reply.get("ring_bad_records", 0)),
         )
