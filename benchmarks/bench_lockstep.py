@@ -26,12 +26,19 @@ Also the CPU and ``uptime``: on a shared machine the figures say how loaded it w
 (c) also gets the CPU time per cycle of the controller, the drive and the broker:
 on a loaded machine the figure that says what a change to the data path bought.
 
+(b), (c) and (d) are measured on each data path of the embedded bus asked for
+(``--paths socket,ring``, the default: both, interleaved in the same run): through
+the broker's sockets, and through the shared ring with the broker off the
+frames' path (``BrokerConfig(data_path="ring")``).
+
 Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K] [--only-bench]
+       [--paths socket,ring]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -197,51 +204,66 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=3, help="measurements of each (median kept)")
     p.add_argument("--only-bench", action="store_true",
                    help="measure only (c), with its CPU per cycle (quicker; no ratios)")
+    p.add_argument("--paths", default="socket,ring",
+                   help="data paths of the embedded bus to measure, comma separated"
+                   " (socket, ring; default both)")
     args = p.parse_args(argv)
-    channel = f"benchlock{os.getpid()}"
+    paths = [x.strip() for x in args.paths.split(",") if x.strip()]
+    if not paths or any(x not in ("socket", "ring") for x in paths):
+        p.error(f"--paths {args.paths!r}: use socket, ring or socket,ring")
     floor: list[float] = []
-    raw: list[float] = []
-    bench: list[float] = []
-    tele: list[float] = []
-    cpu: list[CpuPerCycle] = []
+    raw: dict[str, list[float]] = {x: [] for x in paths}
+    bench: dict[str, list[float]] = {x: [] for x in paths}
+    tele: dict[str, list[float]] = {x: [] for x in paths}
+    cpu: dict[str, list[CpuPerCycle]] = {x: [] for x in paths}
     load_before = uptime()
-    with (tempfile.TemporaryDirectory() as tmp,
-          BrokerProcess(BrokerConfig(channel=channel)) as broker):
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(tempfile.TemporaryDirectory())
+        brokers = {x: stack.enter_context(BrokerProcess(BrokerConfig(
+            channel=f"benchlock{os.getpid()}{x}", data_path=x))) for x in paths}
         for _ in range(args.repeat):
             # Interleaved, so drift of the machine hits all alike.
             if not args.only_bench:
                 floor.append(floor_cycles_per_s(args.cycles))
-                raw.append(raw_cycles_per_s(channel, args.cycles))
-            bench.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), False,
-                                            broker.pid, cpu))
-            if not args.only_bench:
-                tele.append(bench_cycles_per_s(channel, args.cycles, Path(tmp), True,
-                                               broker.pid))
+            for x, broker in brokers.items():
+                channel = broker.config.channel
+                if not args.only_bench:
+                    raw[x].append(raw_cycles_per_s(channel, args.cycles))
+                bench[x].append(bench_cycles_per_s(channel, args.cycles, Path(tmp), False,
+                                                   broker.pid, cpu[x]))
+                if not args.only_bench:
+                    tele[x].append(bench_cycles_per_s(channel, args.cycles, Path(tmp), True,
+                                                      broker.pid))
     print(f"CPU: {cpu_model()}")
     print(f"load before: {load_before}")
     print(f"load after : {uptime()}")
-    for part in ("controller", "drive", "broker"):
-        each = [c[part] for c in cpu]
-        print(f"(c) CPU per cycle, {part:10s}: {statistics.median(each):6.1f} us median"
-              f" ({', '.join(f'{x:.1f}' for x in each)})")
-    total = [sum(c.values()) for c in cpu]
-    print(f"(c) CPU per cycle, all three: {statistics.median(total):6.1f} us median")
+    for x in paths:
+        for part in ("controller", "drive", "broker"):
+            each = [c[part] for c in cpu[x]]
+            print(f"(c) {x:6s} CPU per cycle, {part:10s}: {statistics.median(each):6.1f} us"
+                  f" median ({', '.join(f'{v:.1f}' for v in each)})")
+        total = [sum(c.values()) for c in cpu[x]]
+        print(f"(c) {x:6s} CPU per cycle, all three: {statistics.median(total):6.1f} us median")
     if args.only_bench:
-        print(f"(c) bench lockstep loop: {statistics.median(bench):8.0f} cycles/s median"
-              f" ({[round(x) for x in bench]})")
+        for x in paths:
+            print(f"(c) {x:6s} bench lockstep loop: {statistics.median(bench[x]):8.0f} cycles/s"
+                  f" median ({[round(v) for v in bench[x]]})")
         return 0
-    f, r = statistics.median(floor), statistics.median(raw)
-    b, t = statistics.median(bench), statistics.median(tele)
-    for name, x in (("(a) floor: socketpair, 2 procs ", f), ("(b) raw python-can 4-frame    ", r),
-                    ("(c) bench lockstep loop       ", b), ("(d) bench + telemetry + rec.  ", t)):
-        print(f"{name}: {x:8.0f} cycles/s  ({x * TS_S:5.2f} x real time)  {x / f:5.3f} x floor")
-    print(f"bench / raw                     : {b / r:8.2f}")
-    print(f"bench+telemetry / raw           : {t / r:8.2f}")
-    print(f"target (c) >= 0.25 x floor      : {'met' if b >= 0.25 * f else 'NOT met'}")
-    print(f"target (d) >= 0.20 x floor      : {'met' if t >= 0.2 * f else 'NOT met'}")
-    print(f"(median of {args.repeat}; floor {[round(x) for x in floor]}, raw "
-          f"{[round(x) for x in raw]}, bench {[round(x) for x in bench]}, with telemetry "
-          f"{[round(x) for x in tele]})")
+    f = statistics.median(floor)
+    print(f"(a) floor: socketpair, 2 procs        : {f:8.0f} cycles/s  ({f * TS_S:5.2f} x real"
+          f" time)  1.000 x floor  ({[round(v) for v in floor]})")
+    for x in paths:
+        r, b, t = (statistics.median(raw[x]), statistics.median(bench[x]),
+                   statistics.median(tele[x]))
+        for name, v, each in (("(b) raw python-can 4-frame", r, raw[x]),
+                              ("(c) bench lockstep loop   ", b, bench[x]),
+                              ("(d) bench + telemetry + rec.", t, tele[x])):
+            print(f"{name:28s} {x:6s}: {v:8.0f} cycles/s  ({v * TS_S:5.2f} x real time)"
+                  f"  {v / f:5.3f} x floor  ({[round(e) for e in each]})")
+        print(f"{x:6s} bench / raw: {b / r:5.2f}, bench+telemetry / raw: {t / r:5.2f};"
+              f" target (c) >= 0.25 x floor {'met' if b >= 0.25 * f else 'NOT met'},"
+              f" (d) >= 0.20 x floor {'met' if t >= 0.2 * f else 'NOT met'}")
+    print(f"(median of {args.repeat})")
     return 0
 
 

@@ -1512,24 +1512,22 @@ class Broker:
     def _ring_try(self, chunk: bytes) -> bool:
         ring = self._ring
         assert ring is not None and self._waker is not None
-        n = len(chunk) // fr.RECORD_SIZE
         ring.lock()
         try:
-            free, laggards = ring.room(ring.write_index)
-            if n <= free:
-                wake = ring.publish(chunk, 0)
-            else:
-                wake = [c for c in laggards if c != fr.SOURCE_BROKER]
+            wake = ring.publish(chunk, 0)
+            fits = wake is not None
+            if wake is None:
+                wake = [c for c in ring.room(ring.write_index)[1] if c != fr.SOURCE_BROKER]
         finally:
             ring.unlock()
         for client in wake:
             with contextlib.suppress(OSError):
                 self._waker.sendto(b"\0", os.fspath(
                     rg.wake_path(self._dir, self.config.channel, client)))
-        if n > free:
+        if not fits:
             # It may be ourselves who lag: read behind the others.
             self._ring_pump(1 << 62)
-        return n <= free
+        return fits
 
     def _ring_credits(self, batches: list[tuple[_Conn, bytes]]) -> None:
         """Ring clients that sent through the socket: count what the bus has taken."""

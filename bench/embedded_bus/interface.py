@@ -892,9 +892,9 @@ class EmbeddedBus(can.BusABC):
                         ring.add_sent(slot, n)
                         via = True
                     else:
-                        free, laggards = ring.room(ring.write_index)
-                        if n <= free:
-                            wake = ring.publish(records, slot)
+                        wake = ring.publish(records, slot)
+                        if wake is None:
+                            laggards = ring.room(ring.write_index)[1]
                 finally:
                     ring.unlock()
                 if via:

@@ -346,15 +346,29 @@ class Ring:
                     laggards.append(client)
         return free, laggards
 
-    def publish(self, records: bytes | bytearray | memoryview, me: int) -> list[int]:
-        """Append whole records (hold the lock, after :meth:`room` said they fit).
+    def publish(self, records: bytes | bytearray | memoryview, me: int) -> list[int] | None:
+        """Append whole records if they fit behind the slowest reader (hold the lock).
 
         Returns the client ids of the readers to wake (their sleeping flag
-        cleared), ``me``'s slot excluded.
+        cleared; ``me``'s slot excluded), or None if the records do not fit
+        (then :meth:`room` names the laggards).
         """
         mm = self.mm
         n = len(records) // _SIZE
         w = _U64.unpack_from(mm, W_OFF)[0]
+        used = _U32.unpack_from(mm, USED_OFF)[0]
+        oldest = w
+        sleepers = []
+        unpack = _SLOT.unpack_from
+        for k in range(used):
+            state, client, flags, sleeping, _, read, _, _ = unpack(mm, SLOT_OFFSET + SLOT_BYTES * k)
+            if state:
+                if read < oldest:
+                    oldest = read
+                if sleeping and k != me:
+                    sleepers.append((k, client, flags, read))
+        if w + n - oldest > self.capacity:
+            return None
         start = w & self.mask
         first = min(n, self.capacity - start)
         base = HEADER_BYTES + start * _SIZE
@@ -363,14 +377,10 @@ class Ring:
             mm[HEADER_BYTES : HEADER_BYTES + (n - first) * _SIZE] = records[first * _SIZE :]
         _U64.pack_into(mm, W_OFF, w + n)
         wake = []
-        used = _U32.unpack_from(mm, USED_OFF)[0]
         quarter = self.capacity >> 2
-        for k in range(used):
-            off = slot_offset(k)
-            state, client, flags, sleeping, _, read, _, _ = _SLOT.unpack_from(mm, off)
-            if state and sleeping and k != me and (
-                    not flags & SLOT_LAZY or w + n - read > quarter):
-                _U32.pack_into(mm, off + S_SLEEP, 0)
+        for k, client, flags, read in sleepers:
+            if not flags & SLOT_LAZY or w + n - read > quarter:
+                _U32.pack_into(mm, slot_offset(k) + S_SLEEP, 0)
                 wake.append(client)
         return wake
 
