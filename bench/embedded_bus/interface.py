@@ -282,7 +282,7 @@ class EmbeddedBus(can.BusABC):
         self._wake_timeo: float | None = None
         self._waker = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._waker.setblocking(False)
-        self._wake_paths: dict[int, str] = {}
+        self._wake_peers: dict[int, socket.socket] = {}
         self._ring_events: list[can.Message] = []
         self.data_path = "ring"
         # Instance attributes: the socket path's methods stay as they are.
@@ -892,9 +892,10 @@ class EmbeddedBus(can.BusABC):
                         ring.add_sent(slot, n)
                         via = True
                     else:
+                        w0 = ring.write_index
                         wake = ring.publish(records, slot)
                         if wake is None:
-                            laggards = ring.room(ring.write_index)[1]
+                            laggards = ring.room(w0)[1]
                 finally:
                     ring.unlock()
                 if via:
@@ -902,6 +903,14 @@ class EmbeddedBus(can.BusABC):
                 if wake is not None:
                     if wake:
                         self._wake_all(wake)
+                    if not self._receive_own and self._rx_lock.acquire(blocking=False):
+                        # Caught up: our own records need not be read back.
+                        try:
+                            if self._ring_r == w0:
+                                self._ring_r = w0 + n
+                                ring.set_read_index(slot, w0 + n)
+                        finally:
+                            self._rx_lock.release()
                     return
                 # Back-pressure: the slowest reader holds the ring full.
                 self._wake_all(laggards)
@@ -923,14 +932,28 @@ class EmbeddedBus(can.BusABC):
             self._sock_write(records, timeout)
 
     def _wake_all(self, clients: list[int]) -> None:
-        paths = self._wake_paths
+        # One connected socket per reader woken: no path lookup per wake-up.
+        peers = self._wake_peers
         for client in clients:
-            path = paths.get(client)
-            if path is None:
-                path = paths[client] = os.fspath(
-                    rg.wake_path(self._runtime_dir, self.channel, client))
-            with contextlib.suppress(OSError):
-                self._waker.sendto(b"\0", path)
+            for _ in range(2):
+                peer = peers.get(client)
+                try:
+                    if peer is None:
+                        peer = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+                        peer.setblocking(False)
+                        peers[client] = peer
+                        peer.connect(os.fspath(
+                            rg.wake_path(self._runtime_dir, self.channel, client)))
+                    peer.send(b"\0")
+                except (BlockingIOError, InterruptedError):
+                    break  # its queue is full: it is awake anyway
+                except OSError:
+                    # Gone, or a new reader with that id bound afresh: connect anew.
+                    peer = peers.pop(client, None)
+                    if peer is not None:
+                        peer.close()
+                    continue
+                break
 
     def _close_ring(self) -> None:
         ring, self._ring = self._ring, None
@@ -946,6 +969,9 @@ class EmbeddedBus(can.BusABC):
             if wake is not None:
                 wake.close()
                 self._waker.close()
+                for peer in self._wake_peers.values():
+                    peer.close()
+                self._wake_peers.clear()
                 self._wake = None
                 with contextlib.suppress(OSError):
                     os.unlink(path)
