@@ -26,6 +26,33 @@ hop they save, and fragile when a peer dies mid-write. The broker costs one
 extra process wake-up per direction (measured in
 ``benchmarks/bench_bus_pingpong.py``).
 
+The ring data path (opt-in: ``BrokerConfig(data_path="ring")``,
+``python -m bench.embedded_bus --data-path ring`` or
+``$HILBENCH_BUS_PATH=ring``): the broker creates ``<channel>.ring`` (mode
+0600) in the bus directory, a ring of the same 80-byte records that every
+client maps (:mod:`.ring`). A sender takes the ring's ``flock`` (a system
+call, no wake-up), writes all its records, advances the write index, and
+wakes -- one datagram each -- the readers that sleep; the lock order is the
+bus order, so every reader sees the same sequence and per-sender order holds.
+Readers take the records themselves, check each (a bad one is skipped and
+counted), apply their filters and skip their own frames: one wake-up per
+cycle per process, the broker off the frames' path. The broker stays the
+bus's owner: it reads the ring behind the readers (every 20 ms, or when it
+lags by a quarter of the ring) for wire time, load per SYNC cycle, per-id
+statistics and the tap; it serves clients of the socket protocol (it writes
+their frames into the ring and forwards the ring's to them, at once); while
+fault rules or events are set it raises a flag in the ring's header and the
+clients send through its socket instead (it applies the faults and writes
+the result into the ring; a client goes direct again only once the broker
+has taken all it sent, so per-sender order holds across the switch). Bus-off
+is a flag in the client's slot. Arbitration of frames pending at the same
+time happens only with the broker in the path; on the ring, who takes the
+lock first goes first. A sender that would overwrite the slowest live
+reader's unread records waits (the bound is the ring's capacity,
+``ring_records``, at most ``max_queue_bytes``); a reader that died is dropped
+from the accounting when its socket to the broker closes. Buses take the ring
+whenever their broker has one, unless opened with ``data_path="socket"``.
+
 Never losing a frame: a receiver that stops reading (even SIGSTOP) gets its
 frames queued in the broker and delivered in order later; the other
 receivers go on at full speed, since real CAN has no per-receiver flow

@@ -189,7 +189,8 @@ def ensure_broker(
     candidate; the one that takes the channel's lock serves, the others see
     it answer and exit. The broker started here is not a child of the caller
     (no zombie, survives the caller) and exits ``idle_exit_s`` after its last
-    client left.
+    client left. ``data_path`` is the started broker's (``None``: its default,
+    ``$HILBENCH_BUS_PATH`` or ``"socket"``).
 
     Raises
     ------
