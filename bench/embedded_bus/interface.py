@@ -284,6 +284,7 @@ class EmbeddedBus(can.BusABC):
         self._waker.setblocking(False)
         self._wake_peers: dict[int, socket.socket] = {}
         self._ring_events: list[can.Message] = []
+        self._ring_fills = 0
         self.data_path = "ring"
         # Instance attributes: the socket path's methods stay as they are.
         self._recv_internal = self._ring_recv_internal  # type: ignore[method-assign]
@@ -780,6 +781,11 @@ class EmbeddedBus(can.BusABC):
         ring = self._ring
         assert ring is not None and self._wake is not None
         self._ring_bus_off()
+        self._ring_fills += 1
+        if not self._ring_fills & 0xFF:
+            # A loop that always finds data never times out: look at the
+            # broker's socket now and then, so that its end is noticed.
+            self._ring_drain()
         if self._ring_take(False):
             return True
         if timeout is not None and timeout < 1e-6:
