@@ -16,6 +16,11 @@ then in real time under each loop option, all in this one invocation, each as
 * ``spin+fifo+telemetry``: the same with the Zenoh publishers and the
   recorder, as ``hilbench run`` records by default.
 
+With ``--paths socket,ring`` every run (lockstep references included) is made
+on each data path of the embedded bus: through the broker's sockets (the
+default, ``socket``) and through the shared ring (``ring``,
+``$HILBENCH_BUS_PATH=ring`` for the run's broker and processes).
+
 With ``--hogs N`` every real-time run is repeated with N busy-loop processes
 (one per CPU on a 2-core machine) competing for the CPUs.
 
@@ -26,7 +31,7 @@ time against the lockstep run (relative difference, %). ``uptime`` and the CPU
 model go with every table: the figures mean nothing without the load.
 
 Usage: python benchmarks/bench_realtime.py [--duration S] [--ts-us 250,500,...]
-       [--options sleep,spin,...] [--hogs 2] [--json FILE]
+       [--options sleep,spin,...] [--paths socket,ring] [--hogs 2] [--json FILE]
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ sys.path.insert(0, str(ROOT))
 from _machine import cpu_model  # noqa: E402
 
 from bench.config import BusConfig  # noqa: E402
+from bench.embedded_bus.broker import ENV_PATH  # noqa: E402
 from bench.rtsched import DEFAULT_SPIN_S  # noqa: E402
 from bench.runner import RecordingPlan, RunError, Scenario, run  # noqa: E402
 
@@ -76,21 +82,28 @@ def scenario(ts_us: float, duration_s: float, option: str, spin_us: float,
 
 
 def one(ts_us: float, duration_s: float, option: str, spin_us: float, priority: int,
-        work: Path) -> dict[str, Any]:
+        work: Path, path: str = "socket") -> dict[str, Any]:
     s, plan = scenario(ts_us, duration_s, option, spin_us, priority)
     out = work / f"{option}-{ts_us:g}-{time.monotonic_ns()}"
     t0 = time.monotonic()
+    old = os.environ.get(ENV_PATH)
+    os.environ[ENV_PATH] = path  # the run's broker and, inherited, its processes
     try:
         # Figures are wanted whatever the verdict: no run is rejected for lateness here.
         result = run(s, BusConfig(channel=f"rtb{os.getpid() % 10000}"), out, recording=plan,
                      max_late_fraction=1.0)
     except RunError as err:
-        return {"ts_us": ts_us, "option": option, "error": str(err)}
+        return {"ts_us": ts_us, "option": option, "path": path, "error": str(err)}
+    finally:
+        if old is None:
+            os.environ.pop(ENV_PATH, None)
+        else:
+            os.environ[ENV_PATH] = old
     m = result.metrics
     n = max(1, m["cycles"])
     timing = m.get("loop_timing") or {}
     return {
-        "ts_us": ts_us, "option": option, "wall_s": time.monotonic() - t0,
+        "ts_us": ts_us, "option": option, "path": path, "wall_s": time.monotonic() - t0,
         "cycles": m["cycles"],
         "late_fraction": max(m["late_cycles"], m["missing_rpdo_cycles"]) / n,
         "late_cycles": m["late_cycles"], "missing_rpdo_cycles": m["missing_rpdo_cycles"],
@@ -110,16 +123,17 @@ def rel(value: float | None, base: float | None) -> str:
     return f"{100.0 * (value - base) / abs(base):+.1f}"
 
 
-def table(rows: list[dict[str, Any]], lockstep: dict[float, dict[str, Any]]) -> str:
-    head = ("| Ts (us) | option | late % | SYNC dev p50 / p99 / max (us) | overshoot "
+def table(rows: list[dict[str, Any]], lockstep: dict[tuple[float, str], dict[str, Any]]) -> str:
+    head = ("| Ts (us) | option | bus path | late % | SYNC dev p50 / p99 / max (us) | overshoot "
             "vs lockstep (%) | settling vs lockstep (%) | scheduling granted |\n"
-            "|---:|---|---:|---|---:|---:|---|")
+            "|---:|---|---|---:|---|---:|---:|---|")
     lines = [head]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['ts_us']:g} | {r['option']} | run failed: {r['error']} |||||")
+            lines.append(f"| {r['ts_us']:g} | {r['option']} | {r['path']} | run failed:"
+                         f" {r['error']} |||||")
             continue
-        base = lockstep.get(r["ts_us"], {})
+        base = lockstep.get((r["ts_us"], r["path"]), {})
         sp = r["sync_period"]
         ms = r.get("master_scheduling") or {}
         ds = r.get("drive_scheduling") or {}
@@ -130,7 +144,7 @@ def table(rows: list[dict[str, Any]], lockstep: dict[float, dict[str, Any]]) -> 
             sched += " (refused: " + "; ".join([*ms.get("refused", []),
                                                *ds.get("refused", [])]) + ")"
         lines.append(
-            f"| {r['ts_us']:g} | {r['option']} | {100 * r['late_fraction']:.3f} | "
+            f"| {r['ts_us']:g} | {r['option']} | {r['path']} | {100 * r['late_fraction']:.3f} | "
             f"{sp.get('p50_us', 0):.0f} / {sp.get('p99_us', 0):.0f} / {sp.get('max_us', 0):.0f}"
             f" | {rel(r['overshoot_deg'], base.get('overshoot_deg'))} | "
             f"{rel(r['settling_time_s'], base.get('settling_time_s'))} | {sched} |")
@@ -142,11 +156,11 @@ def sweep(args: argparse.Namespace, work: Path, hogs: int) -> list[dict[str, Any
     try:
         rows = []
         for ts in args.ts_us:
-            for option in args.options:
-                r = one(ts, args.duration, option, args.spin_us, args.priority, work)
+            for option, path in [(o, x) for o in args.options for x in args.paths]:
+                r = one(ts, args.duration, option, args.spin_us, args.priority, work, path)
                 r["hogs"] = hogs
                 r["uptime"] = uptime()
-                print(f"  Ts {ts:g} us {option:22s} hogs {hogs}: "
+                print(f"  Ts {ts:g} us {option:22s} {path:6s} hogs {hogs}: "
                       + (r["error"] if "error" in r else
                          f"late {100 * r['late_fraction']:.3f} %, SYNC dev p99 "
                          f"{r['sync_period'].get('p99_us', 0):.0f} us  [{r['uptime']}]"),
@@ -171,21 +185,28 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--priority", type=int, default=40, help="SCHED_FIFO priority (default 40)")
     p.add_argument("--hogs", type=int, default=0,
                    help="also repeat every real-time run with this many CPU-hog processes")
+    p.add_argument("--paths", type=lambda v: v.split(","), default=["socket"],
+                   help="data paths of the embedded bus, comma-separated, of socket, ring"
+                   " (default socket)")
     p.add_argument("--json", type=Path, help="write all figures here")
     args = p.parse_args(argv)
     bad = [o for o in args.options if o not in OPTIONS]
     if bad:
         p.error(f"unknown option {bad[0]!r}")
+    if not args.paths or any(x not in ("socket", "ring") for x in args.paths):
+        p.error(f"--paths {','.join(args.paths)!r}: use socket, ring or socket,ring")
     print(f"CPU: {cpu_model()}, {os.cpu_count()} CPUs; {uptime()}", flush=True)
     with tempfile.TemporaryDirectory(prefix="bench-rt-") as tmp:
         work = Path(tmp)
         lockstep = {}
         for ts in args.ts_us:
-            r = one(ts, args.duration, "lockstep", args.spin_us, args.priority, work)
-            lockstep[ts] = r
-            print(f"  Ts {ts:g} us lockstep: overshoot {r.get('overshoot_deg')} deg, "
-                  f"settling {r.get('settling_time_s')} s", flush=True)
-        results = {"cpu": cpu_model(), "cpus": os.cpu_count(), "lockstep": lockstep,
+            for path in args.paths:
+                r = one(ts, args.duration, "lockstep", args.spin_us, args.priority, work, path)
+                lockstep[(ts, path)] = r
+                print(f"  Ts {ts:g} us lockstep {path}: overshoot {r.get('overshoot_deg')} deg, "
+                      f"settling {r.get('settling_time_s')} s", flush=True)
+        results: dict[str, Any] = {"cpu": cpu_model(), "cpus": os.cpu_count(),
+                   "lockstep": [lockstep[k] for k in lockstep],
                    "runs": sweep(args, work, 0)}
         print(f"\nidle (no hogs; other users' load as given) -- {uptime()}")
         print(table(results["runs"], lockstep))
