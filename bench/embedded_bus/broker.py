@@ -1416,8 +1416,10 @@ class Broker:
         if op == "error_frame":
             limit = self.config.max_queue_bytes // fr.RECORD_SIZE
             count = _int_field(req, "count", 1, limit, default=1)
-            behind = max((c.out_bytes for c in self._clients), default=0)
+            behind = max((self._queued(c) for c in self._clients), default=0)
             room = (self.config.max_queue_bytes - behind) // fr.RECORD_SIZE
+            if self._ring is not None:
+                room = min(room, self._ring.room(self._ring.write_index)[0])
             if count > room:
                 return {
                     "ok": False,
