@@ -1343,10 +1343,12 @@ class Broker:
         conn.bus_off = off
         if conn.ring_slot >= 0 and self._ring is not None:
             # A ring client reads its state from its slot, not from the socket.
+            # Flush first: what was put on the bus before the change is heard.
+            while self._ring_pending and self._ring_try(self._ring_pending[0]):
+                self._ring_pending.popleft()
             self._ring.lock()
             try:
-                flags = self._ring.slot_flags(conn.ring_slot) & ~rg.SLOT_BUS_OFF
-                self._ring.set_slot_flags(conn.ring_slot, flags | (rg.SLOT_BUS_OFF if off else 0))
+                self._ring.set_bus_off(conn.ring_slot, off)
             finally:
                 self._ring.unlock()
         else:

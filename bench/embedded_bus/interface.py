@@ -753,10 +753,19 @@ class EmbeddedBus(can.BusABC):
         if w <= r:
             return False
         if self._bus_off:
-            # A node that is bus-off hears nothing.
-            self._ring_r = w
-            ring.set_read_index(self._slot, w)
-            return False
+            self._ring_bus_off()  # it may have ended while this thread slept
+        off_from, off_until = ring.off_window(self._slot)
+        if off_from < w and off_until > r:
+            # Bus-off for records off_from..off_until: this node hears none of them.
+            self._ring_bus_off()
+            if off_from <= r:
+                r = min(off_until, w)
+                self._ring_r = r
+                ring.set_read_index(self._slot, r)
+                if r >= w:
+                    return False
+            else:
+                w = off_from
         if self._rx_pos == self._rx_end:
             self._rx_pos = self._rx_end = 0
         elif len(self._rx) - self._rx_end < _RX_CHUNK:

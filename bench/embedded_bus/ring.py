@@ -29,6 +29,8 @@ Slot::
     16  8  read index: records this reader has taken
     24  8  records this client sent through the broker socket
     32  8  of those, records the broker has put on the bus (or dropped)
+    40  8  bus-off from this write index ...
+    48  8  ... to this one (2**64 - 1 while it lasts): records the node does not hear
 
 Publishing: under an exclusive ``flock`` on the ring file (a system call, no
 wake-up; the order in which senders take it is the bus order) a sender checks
@@ -82,10 +84,13 @@ _U32 = struct.Struct("<I")
 _U16 = struct.Struct("<H")
 _HEAD = struct.Struct("<8sIIQII")
 _SLOT = struct.Struct("<IHHIIQQQ")
+_OFF = struct.Struct("<QQ")
+OFF_OPEN = (1 << 64) - 1
 W_OFF = 16
 FLAGS_OFF = 24
 USED_OFF = 28
 S_STATE, S_CLIENT, S_FLAGS, S_SLEEP, S_PID, S_READ, S_SENT, S_DONE = 0, 4, 6, 8, 12, 16, 24, 32
+S_OFF = 40
 _SIZE = fr.RECORD_SIZE
 _KNOWN = fr.FLAG_FD | fr.FLAG_BRS | fr.FLAG_ESI
 
@@ -273,6 +278,7 @@ class Ring:
             if _U32.unpack_from(self.mm, slot_offset(k))[0] == 0:
                 _SLOT.pack_into(self.mm, slot_offset(k), 1, client_id, flags, 0, pid,
                                 self.write_index, 0, 0)
+                _OFF.pack_into(self.mm, slot_offset(k) + S_OFF, 0, 0)
                 used = _U32.unpack_from(self.mm, USED_OFF)[0]
                 _U32.pack_into(self.mm, USED_OFF, max(used, k + 1))
                 return k
@@ -281,6 +287,7 @@ class Ring:
     def release(self, k: int) -> None:
         """Free slot ``k`` (hold the lock)."""
         _SLOT.pack_into(self.mm, slot_offset(k), 0, 0, 0, 0, 0, 0, 0, 0)
+        _OFF.pack_into(self.mm, slot_offset(k) + S_OFF, 0, 0)
         used = _U32.unpack_from(self.mm, USED_OFF)[0]
         while used and _U32.unpack_from(self.mm, slot_offset(used - 1))[0] == 0:
             used -= 1
@@ -297,6 +304,21 @@ class Ring:
     def read_index(self, k: int) -> int:
         """Slot ``k``'s read index."""
         return int(_U64.unpack_from(self.mm, slot_offset(k) + S_READ)[0])
+
+    def off_window(self, k: int) -> tuple[int, int]:
+        """Write indices (from, until) of slot ``k``'s last bus-off (0, 0: none)."""
+        return _OFF.unpack_from(self.mm, slot_offset(k) + S_OFF)
+
+    def set_bus_off(self, k: int, off: bool) -> None:
+        """Put slot ``k`` bus-off from the write index on, or end it there (hold the lock)."""
+        off_at = slot_offset(k) + S_OFF
+        w = self.write_index
+        if off:
+            _OFF.pack_into(self.mm, off_at, w, OFF_OPEN)
+        elif _OFF.unpack_from(self.mm, off_at)[1] == OFF_OPEN:
+            _U64.pack_into(self.mm, off_at + 8, w)
+        flags = self.slot_flags(k) & ~SLOT_BUS_OFF
+        self.set_slot_flags(k, flags | (SLOT_BUS_OFF if off else 0))
 
     def set_read_index(self, k: int, index: int) -> None:
         """Store slot ``k``'s read index (its reader only)."""
