@@ -27,7 +27,7 @@ from bench.lifeline import child_env
 from protocols.errors import BusError
 
 from . import framing as fr
-from .broker import BrokerConfig, BrokerRunningError
+from .broker import BrokerConfig, BrokerRunningError, default_data_path
 from .faults import FaultConfig
 from .stats import BusStats
 
@@ -181,6 +181,7 @@ def ensure_broker(
     data_bitrate: int | None = None,
     idle_exit_s: float = 2.0,
     timeout_s: float = 10.0,
+    data_path: str | None = None,
 ) -> None:
     """Make sure a broker serves ``channel``, starting a detached one if needed.
 
@@ -188,7 +189,8 @@ def ensure_broker(
     candidate; the one that takes the channel's lock serves, the others see
     it answer and exit. The broker started here is not a child of the caller
     (no zombie, survives the caller) and exits ``idle_exit_s`` after its last
-    client left.
+    client left. ``data_path`` is the started broker's (``None``: its default,
+    ``$HILBENCH_BUS_PATH`` or ``"socket"``).
 
     Raises
     ------
@@ -201,6 +203,7 @@ def ensure_broker(
         bitrate=bitrate,
         data_bitrate=data_bitrate,
         idle_exit_s=idle_exit_s,
+        data_path=data_path or default_data_path(),
     )
     try:
         proc = subprocess.run(
