@@ -270,7 +270,7 @@ MUTANTS: tuple[Mutant, ...] = (
        "SDO requests are answered in STOPPED",
        "nmt.stopped_no_sdo"),
     _m("nmt.tpdo_in_pre_operational", f"{_NODE}._on_sync",
-       "operational = self.nmt_state == NmtState.OPERATIONAL",
+       "operational = self.nmt_state == _OPERATIONAL",
        "operational = self.nmt_state != NmtState.STOPPED",
        "PDOs move in PRE-OPERATIONAL too",
        "nmt.pdo_only_operational"),

@@ -253,14 +253,15 @@ def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_int
 
     from bench import rtsched
 
-    before = sys.getswitchinterval()
+    before = sys.getswitchinterval()  # an in-process real-time run may have set it
     try:
         gc.unfreeze()
+        sys.setswitchinterval(0.005)  # Python's default
         got = rtsched.apply(rtsched.Scheduling())  # no FIFO, no pinning: nothing refused
         assert got.refused == () and got.policy == "other"
         assert gc.get_freeze_count() > 1000
         assert sys.getswitchinterval() == pytest.approx(rtsched.SWITCH_INTERVAL_S)
-        assert before > rtsched.SWITCH_INTERVAL_S
+        assert rtsched.SWITCH_INTERVAL_S < 0.005
     finally:
         gc.unfreeze()
         sys.setswitchinterval(before)

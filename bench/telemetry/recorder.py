@@ -84,9 +84,12 @@ ORPHAN_EXIT_S = 3.0
 #: interval (which closes it anyway: this only matters when more than this arrives in
 #: one interval). Each chunk has a fixed cost per channel in it (a few dozen numpy
 #: calls): with four streams, 256 kB chunks cost about 5 % more CPU per sample than
-#: 1 MB ones; a chunk in flight is held in memory (a few of them at most, see
+#: 1 MB ones. They stay at 256 kB: a recording cut short (a full disk, a file size
+#: limit, a kill) loses at most the chunk in flight, and keeps whole chunks before it
+#: (``tests/test_error_paths.py``: with a 200 kB limit, 1 MB chunks left nothing to
+#: recover). A chunk in flight is held in memory (a few of them at most, see
 #: :class:`bench.telemetry.mcapwriter.BatchWriter`).
-CHUNK_BYTES = 1 << 20
+CHUNK_BYTES = 1 << 18
 
 
 @dataclass(frozen=True)
