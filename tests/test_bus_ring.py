@@ -10,12 +10,10 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
 import socket
 import stat
 import struct
-import subprocess
 import sys
 import tempfile
 import threading
@@ -45,6 +43,7 @@ from bench.embedded_bus import framing as fr
 from bench.embedded_bus import ring as rg
 from bench.lifeline import child_env
 from protocols.errors import ConfigError
+from tests.procs import LinePeer
 
 CH = "r"
 
@@ -92,38 +91,11 @@ bus.shutdown()
 """
 
 
-class Proc:
+class Proc(LinePeer):
     """A ``python -c`` program, driven by lines on stdin / stdout."""
 
     def __init__(self, code: str, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", code, *args], env=child_env(),
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-
-    def line(self, timeout: float = 30.0) -> str:
-        assert self.proc.stdout is not None
-        ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
-        assert ready, "peer did not answer"
-        return self.proc.stdout.readline().strip()
-
-    def tell(self) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write("\n")
-        self.proc.stdin.flush()
-
-    def stop(self) -> None:
-        with _suppress():
-            os.kill(self.proc.pid, signal.SIGCONT)
-        self.proc.kill()
-        self.proc.wait(10)
-        for f in (self.proc.stdin, self.proc.stdout):
-            if f is not None:
-                f.close()
-
-
-def _suppress() -> Any:
-    import contextlib
-
-    return contextlib.suppress(ProcessLookupError, OSError)
+        super().__init__([sys.executable, "-c", code, *args], env=child_env())
 
 
 @pytest.fixture
@@ -142,7 +114,7 @@ def procs() -> Iterator[Callable[..., Proc]]:
 
     yield make
     for p in made:
-        p.stop()
+        p.close()
 
 
 @pytest.fixture

@@ -9,7 +9,6 @@ waited for until they exit by themselves.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import shutil
@@ -51,6 +50,7 @@ from bench.embedded_bus.broker import arbitrate
 from bench.embedded_bus.framing import RECORD
 from bench.embedded_bus.wire import crc15
 from protocols.errors import BusError, BusTimeoutError, HilBenchError
+from tests.procs import LinePeer
 
 CH = "t"
 HERE = Path(__file__).resolve()
@@ -119,41 +119,11 @@ def _role_main(argv: list[str]) -> None:
     ROLES[argv[0]](*argv[1:])
 
 
-class Peer:
+class Peer(LinePeer):
     """A role running in a child process, driven by lines on stdin / stdout."""
 
     def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen(
-            [sys.executable, os.fspath(HERE), *args],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            text=True,
-            cwd=ROOT,
-        )
-
-    def line(self, timeout: float = 20.0) -> str:
-        assert self.proc.stdout is not None
-        import select
-
-        ready, _, _ = select.select([self.proc.stdout], [], [], timeout)
-        assert ready, "peer did not answer"
-        return self.proc.stdout.readline().strip()
-
-    def tell(self) -> None:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write("\n")
-        self.proc.stdin.flush()
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.proc.pid, signal.SIGCONT)
-                self.proc.kill()
-        self.proc.wait(10)
-        for f in (self.proc.stdin, self.proc.stdout):
-            if f is not None:
-                with contextlib.suppress(OSError):
-                    f.close()
+        super().__init__([sys.executable, os.fspath(HERE), *args], cwd=ROOT)
 
 
 # -- fixtures ---------------------------------------------------------------

@@ -378,27 +378,9 @@ class EmbeddedBus(can.BusABC):
                         if msg is None:
                             continue
                         return msg, True
-                    if cid & _ID_ERROR:
-                        if not self._receive_error_frames:
-                            continue
-                    elif flags & _FLAG_FD and not self._fd:
+                    msg = self._message(ts, cid, flags, length, src, pos)
+                    if msg is None:
                         continue
-                    start = pos + _HSIZE
-                    remote = bool(cid & _ID_REMOTE)
-                    msg = _Message(
-                        ts,
-                        cid & _ID_MASK,
-                        bool(cid & _ID_EXTENDED),
-                        remote,
-                        bool(cid & _ID_ERROR),
-                        self.channel,
-                        length,
-                        None if remote else self._rx[start : start + length],
-                        bool(flags & _FLAG_FD),
-                        src != self.client_id,
-                        bool(flags & _FLAG_BRS),
-                        bool(flags & _FLAG_ESI),
-                    )
                     return msg, self._filters is None
                 if not self._fill(timeout):
                     return None, True
@@ -406,6 +388,32 @@ class EmbeddedBus(can.BusABC):
                 # BusABC.recv call again with the time left.
                 if timeout is not None:
                     timeout = 0.0
+
+    def _message(self, ts: float, cid: int, flags: int, length: int, src: int,
+                 pos: int) -> can.Message | None:
+        """The message of the record at ``pos`` of the receive buffer, or None for one
+        this bus does not take (an error frame unless asked for, FD on a classic bus)."""
+        if cid & _ID_ERROR:
+            if not self._receive_error_frames:
+                return None
+        elif flags & _FLAG_FD and not self._fd:
+            return None
+        start = pos + _HSIZE
+        remote = bool(cid & _ID_REMOTE)
+        return _Message(
+            ts,
+            cid & _ID_MASK,
+            bool(cid & _ID_EXTENDED),
+            remote,
+            bool(cid & _ID_ERROR),
+            self.channel,
+            length,
+            None if remote else self._rx[start : start + length],
+            bool(flags & _FLAG_FD),
+            src != self.client_id,
+            bool(flags & _FLAG_BRS),
+            bool(flags & _FLAG_ESI),
+        )
 
     def _fill(self, timeout: float | None) -> bool:
         """Read what the broker has sent; False if nothing came in ``timeout``."""
@@ -714,27 +722,9 @@ class EmbeddedBus(can.BusABC):
                         continue
                     if src == self.client_id and not self._receive_own:
                         continue
-                    if cid & _ID_ERROR:
-                        if not self._receive_error_frames:
-                            continue
-                    elif flags & _FLAG_FD and not self._fd:
+                    msg = self._message(ts, cid, flags, length, src, pos)
+                    if msg is None:
                         continue
-                    start = pos + _HSIZE
-                    remote = bool(cid & _ID_REMOTE)
-                    msg = _Message(
-                        ts,
-                        cid & _ID_MASK,
-                        bool(cid & _ID_EXTENDED),
-                        remote,
-                        bool(cid & _ID_ERROR),
-                        self.channel,
-                        length,
-                        None if remote else self._rx[start : start + length],
-                        bool(flags & _FLAG_FD),
-                        src != self.client_id,
-                        bool(flags & _FLAG_BRS),
-                        bool(flags & _FLAG_ESI),
-                    )
                     return msg, self._filters is None
                 if self._ring_events:
                     return self._ring_events.pop(0), True
