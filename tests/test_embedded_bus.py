@@ -123,7 +123,10 @@ class Peer(LinePeer):
     """A role running in a child process, driven by lines on stdin / stdout."""
 
     def __init__(self, *args: str) -> None:
-        super().__init__([sys.executable, os.fspath(HERE), *args], cwd=ROOT)
+        # Run as a script, this file finds the repository's packages on PYTHONPATH.
+        super().__init__([sys.executable, os.fspath(HERE), *args], cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(
+                             filter(None, (os.fspath(ROOT), os.environ.get("PYTHONPATH"))))})
 
 
 # -- fixtures ---------------------------------------------------------------
