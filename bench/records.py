@@ -134,7 +134,7 @@ class RecordWriter:
         self.part = self.path.with_name(self.path.name + ".part")
         self._columns: dict[str, _Column] = {}
         self._dtypes: dict[str, np.dtype[Any]] = {}
-        self._deferred = deferred
+        self.deferred = deferred
         self._jobs: deque[_Job] = deque()
         try:
             shutil.rmtree(self.part, ignore_errors=True)
@@ -156,7 +156,7 @@ class RecordWriter:
         A deferred writer keeps the sequences until :meth:`work` has written them:
         hand over copies (as :func:`take` does), never lists that go on growing.
         """
-        if not self._deferred:
+        if not self.deferred:
             self._write(columns)
             return
         for name, rows in columns.items():
@@ -167,7 +167,7 @@ class RecordWriter:
         """Append the columns ``make(rows)`` returns; a deferred writer calls ``make`` on
         :data:`PIECE_ROWS` rows at a time from :meth:`work`, so building the columns
         (e.g. from logged frames) costs the loop no more than a piece at once."""
-        if not self._deferred:
+        if not self.deferred:
             self._write(make(rows))
         elif len(rows):
             self._defer(_Job(rows, make=make))

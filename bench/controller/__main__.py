@@ -189,7 +189,6 @@ class RecordSpool:
     def __init__(self, path: Path, rec: ControllerRecord,
                  telemetry: ControllerTelemetry | None, deferred: bool = False) -> None:
         self.writer = RecordWriter(path, deferred=deferred)
-        self.deferred = deferred
         self.rec = rec
         self.telemetry = telemetry
         self.lists = {f.name: getattr(rec, f.name) for f in fields(rec)
@@ -200,7 +199,7 @@ class RecordSpool:
         """Per-cycle hook (after telemetry's)."""
         if len(self.rec.time_s) >= SPILL_ROWS:
             self.spill(cycle)
-        elif self.deferred:
+        elif self.writer.deferred:
             self.writer.work()  # one piece, in the time before the next SYNC
 
     def spill(self, cycle: int | None) -> None:
