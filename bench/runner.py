@@ -320,11 +320,16 @@ def _heartbeat_args(s: Scenario) -> list[str]:
 
 
 class _Recorder:
-    """The run's ``hilbench record`` process: started before the children, stopped after."""
+    """The run's ``hilbench record`` process: started before the children, stopped after.
+
+    With ``wait`` the constructor returns once the recorder is subscribed; without,
+    at once (the children then start while the recorder does: their publishers wait
+    for it before their first put, and keep what the loop gives them meanwhile), and
+    :meth:`wait_ready` waits later."""
 
     def __init__(self, s: Any, bus: BusConfig, plan: RecordingPlan, out_dir: Path,
                  run_name: str, env: dict[str, str], log: LogTee,
-                 sources: tuple[str, ...] | None = None) -> None:
+                 sources: tuple[str, ...] | None = None, wait: bool = True) -> None:
         self.path = plan.path or out_dir / "recording.mcap"
         self.log = log
         # A socket of its own in the private runtime directory: parallel runs
@@ -349,11 +354,21 @@ class _Recorder:
             args += ["--live", "--live-host", plan.live.host, "--live-port", str(plan.live.port),
                      *(["--live-allow-others"] if plan.live.allow_others else [])]
         self.proc = log.start(args, env)
-        deadline = time.monotonic() + 30.0 * timing_slack()
-        while not ready.exists() and self.proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        self.ready = ready.exists()
+        self._ready_path = ready
+        self._deadline = time.monotonic() + 30.0 * timing_slack()
+        self.ready = False
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> bool:
+        """Wait (bounded) until the recorder is subscribed, or has exited; True if it is."""
+        ready = self._ready_path
+        while (not self.ready and not ready.exists() and self.proc.poll() is None
+               and time.monotonic() < self._deadline):
+            time.sleep(0.01)
+        self.ready = self.ready or ready.exists()
         ready.unlink(missing_ok=True)
+        return self.ready
 
     def stop(self) -> RecorderOutcome:
         """Let the recorder write what is in flight and its summary; report."""
@@ -430,24 +445,28 @@ class _RunTelemetry:
 def _start_telemetry(s: Any, bus: BusConfig, plan: RecordingPlan | None, out_dir: Path,
                      run_name: str, env: dict[str, str], tees: dict[str, LogTee],
                      procs: list[subprocess.Popen[bytes]], stack: contextlib.ExitStack,
-                     sources: tuple[str, ...] | None = None) -> _RunTelemetry:
+                     sources: tuple[str, ...] | None = None,
+                     parallel: bool = False) -> _RunTelemetry:
     """The recorder (if the plan has one) and the tap on the bus, started before the
     drive boots; the tap closes with ``stack``, so the caller's order of exits decides
     whether it takes the last frames (after the processes stop) or ends its streams first
-    (before)."""
+    (before). ``parallel``: do not wait for the recorder to subscribe (the caller starts
+    the children meanwhile and calls its ``wait_ready``); every publisher waits for it
+    before its first put."""
     if plan is None or not plan.telemetry:
         return _RunTelemetry()
     connect = list(plan.net.connect)
     recorder = None
     if plan.recorder:
         recorder = _Recorder(s, bus, plan, out_dir, run_name, env, tees["recorder"],
-                             sources=sources)
+                             sources=sources, wait=not parallel)
         procs.append(recorder.proc)
         connect.insert(0, recorder.endpoint)
     # Wait for a subscriber when one is expected: the local recorder, or wherever
     # --connect points (a remote recorder, a router). Without any endpoint the children
     # use the default (the private zenoh-telemetry.sock of a standalone `hilbench record`).
-    expected = (recorder is not None and recorder.ready) or bool(plan.net.connect)
+    expected = ((recorder is not None and (parallel or recorder.ready))
+                or bool(plan.net.connect))
     net = TelemetryConfig(plan.net.mode, tuple(connect), plan.net.listen, plan.net.zenoh_config)
     options = PublishOptions(run_name, plan.batch_cycles, plan.queue_batches,
                              10.0 if expected else 0.0)
@@ -497,7 +516,10 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     # The tees close after the processes stopped, with their last lines read.
     # Exit order: the processes are stopped first, then the tap takes the last frames.
     with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
-        started = _start_telemetry(s, bus, plan, out_dir, run_name, env, tees, procs, stack)
+        # The recorder starts beside the drive and the controller (their publishers
+        # wait for it): a run does not pay its start-up before theirs.
+        started = _start_telemetry(s, bus, plan, out_dir, run_name, env, tees, procs, stack,
+                                   parallel=True)
         recorder, tap, telemetry = started.recorder, started.tap, started.args
         drive = tees["drive"].start(_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
                                     env)
@@ -507,6 +529,8 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
             _controller_args(s, bus, out_dir / CONTROLLER_RECORD, ctrl_telemetry), env)
         procs.append(ctrl)
         _arm_bus_faults(s, bus, {"drive": drive.pid, "master": ctrl.pid})
+        if recorder is not None:
+            recorder.wait_ready()
         try:
             _wait_for(drive, ctrl, tees, timeout, bus_gone, tolerate=_expected_stops(s))
             if tap is not None:

@@ -152,3 +152,30 @@ def test_publishers_retry_a_recorder_that_is_not_listening_yet_quickly(tmp_path:
     mine = TelemetryConfig(connect=("tcp/127.0.0.1:7447",), zenoh_config=own)
     assert json.loads(mine.to_zenoh("publisher").get_json("connect/retry"))[
         "period_init_ms"] == 3000
+
+
+def test_a_recorder_started_beside_the_run_has_every_stream_from_its_first_sample(
+        tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from bench.runner import RecordingPlan, Scenario, execute
+
+    bus = BusConfig(channel=f"par{secrets.token_hex(3)}")
+    with BrokerProcess(BrokerConfig(channel=bus.channel, bitrate=bus.bitrate,
+                                    data_bitrate=bus.data_bitrate)):
+        outcome = execute(Scenario(duration_s=0.05, move_time_s=0.02), bus, tmp_path / "run",
+                          recording=RecordingPlan())
+    assert outcome.error is None, outcome.error
+    seqs: dict[str, list[int]] = {}
+    with open(tmp_path / "run" / "recording.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, _, msg in reader.iter_decoded_messages(log_time_order=False):
+            seqs.setdefault(channel.topic.split("/", 2)[2], []).append(msg.seq)
+    assert {"drive1/state", "controller/state", "bus/frames", "bus/load"} <= set(seqs)
+    for name, got in seqs.items():
+        assert got == list(range(len(got))), name  # from seq 0, none missing, in order
+    streams = {k.split("/", 2)[2]: v for k, v in outcome.stats["streams"].items()}
+    for name, st in streams.items():
+        assert st["missing"] == 0 and st["received"] == len(seqs[name]), (name, st)
+    assert outcome.stats["lost_samples"] == 0
