@@ -2,8 +2,10 @@
 
 Brokers run with ``data_path="ring"``; senders and stopped readers are real
 processes (small programs given to ``python -c``), the other readers buses
-in this process. A bus opened with ``data_path="socket"`` and a client that
-speaks the wire protocol by hand stand for clients of the socket protocol.
+in this process. Every test runs on both of the ring's cores, the compiled
+one and the pure-Python one (``$HILBENCH_RING_CORE``). A bus opened with
+``data_path="socket"`` and a client that speaks the wire protocol by hand
+stand for clients of the socket protocol.
 """
 
 from __future__ import annotations
@@ -98,6 +100,15 @@ class Proc(LinePeer):
         super().__init__([sys.executable, "-c", code, *args], env=child_env())
 
 
+@pytest.fixture(autouse=True, params=["c", "python"])
+def core(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Every test on both of the ring's cores (inherited by the peer processes)."""
+    if request.param == "c" and rg.load_core() is None:
+        pytest.skip("the ring's compiled core is not built (tools/bootstrap builds it)")
+    monkeypatch.setenv(rg.ENV_CORE, request.param)
+    return str(request.param)
+
+
 @pytest.fixture
 def rt() -> Iterator[str]:
     with tempfile.TemporaryDirectory(prefix="hbr-") as d:
@@ -118,13 +129,15 @@ def procs() -> Iterator[Callable[..., Proc]]:
 
 
 @pytest.fixture
-def buses(rt: str) -> Iterator[Callable[..., can.BusABC]]:
+def buses(rt: str, core: str) -> Iterator[Callable[..., can.BusABC]]:
     opened: list[can.BusABC] = []
 
     def make(**kw: Any) -> can.BusABC:
         kw.setdefault("data_path", "ring")
         bus = can.Bus(interface="hilbench", channel=CH, runtime_dir=rt, autostart=False, **kw)
         opened.append(bus)
+        if bus.data_path == "ring":  # type: ignore[attr-defined]
+            assert bus.ring_core == core  # type: ignore[attr-defined]
         return bus
 
     yield make

@@ -111,6 +111,11 @@ _FLAGS_ODD = ~(fr.FLAG_FD | fr.FLAG_BRS) & 0xFF
 _STD_HIGH = fr.ID_MASK & ~0x7FF
 #: Longest wait on the wake socket before the broker's socket is looked at (s).
 _RING_SAFETY_S = 0.1
+#: Records the compiled core takes per look at the ring (as the buffer's chunk).
+_TAKE_LIMIT = _RX_CHUNK // _SIZE
+_NO_END = (1 << 64) - 1
+#: What a publish did: done, the ring is full, this node is bus-off, through the broker.
+_PUB_DONE, _PUB_FULL, _PUB_BUS_OFF, _PUB_VIA_BROKER = 0, 1, 2, 3
 _Message = can.Message
 _time = time.time
 
@@ -252,6 +257,8 @@ class EmbeddedBus(can.BusABC):
         """Records of the ring that were not valid frames, skipped (0 on the socket path)."""
         self.data_path = "socket"
         """The path this bus's frames take: ``"ring"`` or ``"socket"``."""
+        self.ring_core: str | None = None
+        """On the ring: ``"c"`` (the compiled core) or ``"python"``."""
         if "ring" in welcome:
             try:
                 self._open_ring(welcome["ring"])
@@ -283,13 +290,30 @@ class EmbeddedBus(can.BusABC):
         self._waker = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._waker.setblocking(False)
         self._wake_peers: dict[int, socket.socket] = {}
+        self._wake_fds: dict[int, int] = {}
         self._ring_events: list[can.Message] = []
         self._ring_fills = 0
+        try:
+            core = rg.load_core()
+        except BusError as err:
+            raise EmbeddedBusInitError(f"embedded bus {self.channel!r}: {err}") from err
         self.data_path = "ring"
         # Instance attributes: the socket path's methods stay as they are.
         self._recv_internal = self._ring_recv_internal  # type: ignore[method-assign]
         self._write = self._ring_write  # type: ignore[method-assign]
         self._drain = self._ring_drain  # type: ignore[method-assign]
+        self.ring_core = "python"
+        if core is not None:
+            self._core = ring.view(core)
+            self._ready: list[can.Message] = []
+            self._ready_pos = 0
+            self._core_ctx: tuple[Any, ...] = ()
+            self._set_core_ctx()
+            self._recv_internal = self._c_recv_internal  # type: ignore[method-assign]
+            self._ring_take = self._c_take  # type: ignore[method-assign]
+            self._publish = self._c_publish  # type: ignore[method-assign]
+            self._prepare_sleep = self._c_prepare_sleep  # type: ignore[method-assign]
+            self.ring_core = "c"
 
     # -- connection -------------------------------------------------------
 
@@ -794,14 +818,7 @@ class EmbeddedBus(can.BusABC):
         while True:
             if self._ring is None:
                 raise EmbeddedBusError(f"embedded bus {self.channel!r} is shut down")
-            ring.lock()
-            try:
-                empty = ring.write_index <= self._ring_r
-                if empty:
-                    ring.set_sleeping(slot, True)
-            finally:
-                ring.unlock()
-            if empty:
+            if self._prepare_sleep():
                 left = _RING_SAFETY_S if deadline is None else min(
                     deadline - time.monotonic(), _RING_SAFETY_S)
                 woken = False
@@ -882,32 +899,15 @@ class EmbeddedBus(can.BusABC):
         pause = 0.0002
         with self._tx_lock:
             while True:
-                via = False
-                wake: list[int] | None = None
-                laggards: list[int] = []
-                ring.lock()
-                try:
-                    if ring.slot_flags(slot) & rg.SLOT_BUS_OFF:
-                        self._ring_bus_off()
-                        raise BusOffError(f"embedded bus {self.channel!r}: this node is bus-off")
-                    if ring.flags & rg.RING_VIA_BROKER or ring.pending_via_broker(slot):
-                        # Faults are set: the broker applies them, then puts the
-                        # frames in the ring. Counted, so that once they are off
-                        # this sender goes direct only after its last one is on.
-                        ring.add_sent(slot, n)
-                        via = True
-                    else:
-                        w0 = ring.write_index
-                        wake = ring.publish(records, slot)
-                        if wake is None:
-                            laggards = ring.room(w0)[1]
-                finally:
-                    ring.unlock()
-                if via:
+                status, w0, ids = self._publish(records, n)
+                if status == _PUB_BUS_OFF:
+                    self._ring_bus_off()
+                    raise BusOffError(f"embedded bus {self.channel!r}: this node is bus-off")
+                if status == _PUB_VIA_BROKER:
                     break
-                if wake is not None:
-                    if wake:
-                        self._wake_all(wake)
+                if status == _PUB_DONE:
+                    if ids:
+                        self._wake_all(ids)
                     if not self._receive_own and self._rx_lock.acquire(blocking=False):
                         # Caught up: our own records need not be read back.
                         try:
@@ -918,8 +918,8 @@ class EmbeddedBus(can.BusABC):
                             self._rx_lock.release()
                     return
                 # Back-pressure: the slowest reader holds the ring full.
-                self._wake_all(laggards)
-                if self.client_id in laggards and self._rx_lock.acquire(blocking=False):
+                self._wake_all(ids)
+                if self.client_id in ids and self._rx_lock.acquire(blocking=False):
                     # We lag ourselves: take our input in, as the socket path does.
                     try:
                         self._ring_take(True)
@@ -936,6 +936,121 @@ class EmbeddedBus(can.BusABC):
                     raise EmbeddedBusError(f"embedded bus {self.channel!r} is shut down")
             self._sock_write(records, timeout)
 
+    def _publish(self, records: bytes, n: int) -> tuple[int, int, list[int]]:
+        """Publish under the ring's lock: (status, write index before, client ids).
+
+        The ids are the readers to wake (``_PUB_DONE``) or the laggards that
+        hold the ring full (``_PUB_FULL``).
+        """
+        ring = self._ring
+        assert ring is not None
+        slot = self._slot
+        ring.lock()
+        try:
+            if ring.slot_flags(slot) & rg.SLOT_BUS_OFF:
+                return _PUB_BUS_OFF, 0, []
+            if ring.flags & rg.RING_VIA_BROKER or ring.pending_via_broker(slot):
+                # Faults are set: the broker applies them, then puts the
+                # frames in the ring. Counted, so that once they are off
+                # this sender goes direct only after its last one is on.
+                ring.add_sent(slot, n)
+                return _PUB_VIA_BROKER, 0, []
+            w0 = ring.write_index
+            wake = ring.publish(records, slot)
+            if wake is None:
+                return _PUB_FULL, w0, ring.room(w0)[1]
+            return _PUB_DONE, w0, wake
+        finally:
+            ring.unlock()
+
+    def _prepare_sleep(self) -> bool:
+        """The last look before sleeping: True (and the sleeping flag set) if nothing new."""
+        ring = self._ring
+        assert ring is not None
+        ring.lock()
+        try:
+            empty = ring.write_index <= self._ring_r
+            if empty:
+                ring.set_sleeping(self._slot, True)
+        finally:
+            ring.unlock()
+        return empty
+
+    # -- the ring's compiled core (_ringcore.c): the same steps in C ----------
+
+    def _set_core_ctx(self, filters: CanFilters | None = None) -> None:
+        flt = None
+        if filters:
+            flt = tuple((int(f["can_id"]), int(f["can_mask"]),
+                         bool(f["extended"]) if "extended" in f else None) for f in filters)
+        self._core_ctx = (self.client_id, self._receive_own, self._fd,
+                          self._receive_error_frames, flt, self.channel, _Message)
+
+    def _c_recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        with self._rx_lock:
+            while True:
+                ready = self._ready
+                if ready:
+                    i = self._ready_pos
+                    msg = ready[i]
+                    i += 1
+                    if i == len(ready):
+                        ready.clear()
+                        i = 0
+                    self._ready_pos = i
+                    return msg, True  # the core applied the filters
+                if self._ring_events:
+                    return self._ring_events.pop(0), True
+                if not self._ring_fill(timeout):
+                    return None, True
+                if timeout is not None:
+                    timeout = 0.0
+
+    def _c_take(self, grow: bool) -> bool:
+        """Take the ring's new records for this bus as messages; True if any came."""
+        ring = self._ring
+        if ring is None:
+            return False
+        if self._bus_off:
+            self._ring_bus_off()  # it may have ended while this thread slept
+        ready, r = self._ready, self._ring_r
+        before = len(ready)
+        got = self._core.take(self._slot, r, _NO_END, _TAKE_LIMIT, self._core_ctx, ready)
+        if got is None:
+            # Bus-off for records off_from..off_until: this node hears none of them.
+            self._ring_bus_off()
+            off_from, off_until = ring.off_window(self._slot)
+            w = ring.write_index
+            until = _NO_END
+            if off_from <= r:
+                r = min(off_until, w)
+                self._ring_r = r
+                ring.set_read_index(self._slot, r)
+                if r >= w:
+                    return False
+            else:
+                until = off_from
+            got = self._core.take(self._slot, r, until, _TAKE_LIMIT, self._core_ctx, ready)
+            if got is None:
+                return False
+        self._ring_r, bad = got
+        if bad:
+            self.ring_bad_records += bad
+        return len(ready) > before
+
+    def _c_publish(self, records: bytes, n: int) -> tuple[int, int, list[int]]:
+        ring = self._ring
+        assert ring is not None
+        with ring.thread_lock:
+            status, w0, ids = self._core.publish(self._slot, records, self._wake_fds)
+        return int(status), int(w0), ids
+
+    def _c_prepare_sleep(self) -> bool:
+        ring = self._ring
+        assert ring is not None
+        with ring.thread_lock:
+            return bool(self._core.prepare_sleep(self._slot, self._ring_r))
+
     def _wake_all(self, clients: list[int]) -> None:
         # One connected socket per reader woken: no path lookup per wake-up.
         peers = self._wake_peers
@@ -949,11 +1064,13 @@ class EmbeddedBus(can.BusABC):
                         peers[client] = peer
                         peer.connect(os.fspath(
                             rg.wake_path(self._runtime_dir, self.channel, client)))
+                        self._wake_fds[client] = peer.fileno()
                     peer.send(b"\0")
                 except (BlockingIOError, InterruptedError):
                     break  # its queue is full: it is awake anyway
                 except OSError:
                     # Gone, or a new reader with that id bound afresh: connect anew.
+                    self._wake_fds.pop(client, None)
                     peer = peers.pop(client, None)
                     if peer is not None:
                         peer.close()
@@ -974,6 +1091,7 @@ class EmbeddedBus(can.BusABC):
             if wake is not None:
                 wake.close()
                 self._waker.close()
+                self._wake_fds.clear()
                 for peer in self._wake_peers.values():
                     peer.close()
                 self._wake_peers.clear()
@@ -985,6 +1103,8 @@ class EmbeddedBus(can.BusABC):
     # -- python-can API ---------------------------------------------------
 
     def _apply_filters(self, filters: CanFilters | None) -> None:
+        if self.ring_core == "c":
+            self._set_core_ctx(filters)
         # During __init__ the hello has already carried the filters.
         if self._sock is None:
             return

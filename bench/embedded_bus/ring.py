@@ -49,20 +49,32 @@ and a bad one is counted and skipped (see :func:`bad_record`).
 
 Stores to the map are ordered on x86-64 (records before the write index); the
 lock and the wake-up system calls order them elsewhere.
+
+The hot operations -- publish a batch under the lock and wake the sleepers,
+take the new records, check them, filter them and build their messages, the
+last look before sleeping -- also exist in C (``_ringcore.c``, built by the
+install), on the same layout, so a pure-Python process and one with the C
+core share a ring. :func:`load_core` picks the core: the C one when it can be
+imported (else Python, with one log line), or as ``$HILBENCH_RING_CORE``
+(``c`` or ``python``) says.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import importlib
+import logging
 import mmap
 import os
 import stat
 import struct
 import threading
 from pathlib import Path
+from types import ModuleType
+from typing import Any
 
-from protocols.errors import BusError
+from protocols.errors import BusError, ConfigError
 
 from . import framing as fr
 
@@ -93,6 +105,47 @@ S_STATE, S_CLIENT, S_FLAGS, S_SLEEP, S_PID, S_READ, S_SENT, S_DONE = 0, 4, 6, 8,
 S_OFF = 40
 _SIZE = fr.RECORD_SIZE
 _KNOWN = fr.FLAG_FD | fr.FLAG_BRS | fr.FLAG_ESI
+
+
+#: Environment variable choosing the ring's core: ``c`` or ``python``.
+ENV_CORE = "HILBENCH_RING_CORE"
+CORES = ("c", "python")
+_log = logging.getLogger("bench.embedded_bus")
+_core_missing_told = False
+
+
+def load_core() -> ModuleType | None:
+    """The compiled core (module ``_ringcore``), or None for the pure-Python one.
+
+    ``$HILBENCH_RING_CORE`` = ``c`` insists on the compiled core, ``python``
+    refuses it; unset, the compiled core is taken when it can be imported, and
+    a process without it says so once in its log.
+
+    Raises
+    ------
+    ConfigError
+        For another value of the variable.
+    BusError
+        If the compiled core is asked for and cannot be imported.
+    """
+    global _core_missing_told
+    want = os.environ.get(ENV_CORE) or None
+    if want not in (None, *CORES):
+        raise ConfigError(f"${ENV_CORE}={want!r}: use 'c' or 'python'")
+    if want == "python":
+        return None
+    try:
+        return importlib.import_module("._ringcore", __package__)
+    except ImportError as err:
+        if want == "c":
+            raise BusError(
+                f"${ENV_CORE}=c, but the ring's compiled core cannot be imported ({err}):"
+                " reinstall with tools/bootstrap (it needs a C compiler)") from err
+        if not _core_missing_told:
+            _core_missing_told = True
+            _log.warning("embedded bus: the ring's compiled core is not built (%s);"
+                         " using the pure-Python core", err)
+        return None
 
 
 def ring_path(directory: Path, channel: str) -> Path:
@@ -163,6 +216,7 @@ class Ring:
             raise BusError("embedded bus ring file has a wrong header")
         self.capacity = capacity
         self.mask = capacity - 1
+        self._view: Any = None
 
     @classmethod
     def create(cls, path: Path, records: int) -> Ring:
@@ -222,8 +276,22 @@ class Ring:
                 f" expected a regular file of mode 0600 of uid {os.getuid()}")
         return cls(fd)
 
+    def view(self, core: ModuleType) -> Any:
+        """The compiled core's view of this mapping (``core.RingView``), made once."""
+        if self._view is None:
+            self._view = core.RingView(self.mm, self.fd)
+        return self._view
+
+    @property
+    def thread_lock(self) -> threading.Lock:
+        """The lock between this process's threads that :meth:`lock` takes first."""
+        return self._threads
+
     def close(self) -> None:
         """Unmap and close (idempotent)."""
+        view, self._view = self._view, None
+        if view is not None:
+            view.release()
         with contextlib.suppress(BufferError, ValueError):
             self.mm.close()
         if self.fd >= 0:
