@@ -27,12 +27,15 @@ Also the CPU and ``uptime``: on a shared machine the figures say how loaded it w
 on a loaded machine the figure that says what a change to the data path bought.
 
 (b), (c) and (d) are measured on each data path of the embedded bus asked for
-(``--paths socket,ring``, the default: both, interleaved in the same run): through
-the broker's sockets, and through the shared ring with the broker off the
-frames' path (``BrokerConfig(data_path="ring")``).
+(``--paths``, default ``socket,ring-py,ring-c``, interleaved in the same run):
+through the broker's sockets (``socket``), and through the shared ring with the
+broker off the frames' path (``BrokerConfig(data_path="ring")``), its clients on
+the pure-Python core (``ring-py``) or the compiled one (``ring-c``), or on
+whichever the processes pick by default (``ring``); see
+``$HILBENCH_RING_CORE`` in ``bench/embedded_bus/ring.py``.
 
 Usage: python benchmarks/bench_lockstep.py [--cycles N] [--repeat K] [--only-bench]
-       [--paths socket,ring]
+       [--paths socket,ring-py,ring-c]
 """
 
 from __future__ import annotations
@@ -59,11 +62,23 @@ from _machine import cpu_model  # noqa: E402
 
 from bench.config import BusConfig  # noqa: E402
 from bench.embedded_bus import BrokerConfig, BrokerProcess  # noqa: E402
+from bench.embedded_bus.ring import ENV_CORE, load_core  # noqa: E402
 from bench.lifeline import child_env  # noqa: E402
 from bench.records import load_record  # noqa: E402
 from bench.runner import RecordingPlan, Scenario, execute  # noqa: E402
 
 TS_S = 250e-6
+#: Data paths: the broker's sockets; the ring on the default / Python / C core.
+PATHS = ("socket", "ring", "ring-py", "ring-c")
+
+
+def ring_core(path: str) -> None:
+    """Set ``$HILBENCH_RING_CORE`` for the processes of a measurement on ``path``."""
+    core = {"ring-py": "python", "ring-c": "c"}.get(path)
+    if core is None:
+        os.environ.pop(ENV_CORE, None)
+    else:
+        os.environ[ENV_CORE] = core
 
 
 def _responder(channel: str, cycles: int, ready: mp.synchronize.Event) -> None:
@@ -204,13 +219,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=3, help="measurements of each (median kept)")
     p.add_argument("--only-bench", action="store_true",
                    help="measure only (c), with its CPU per cycle (quicker; no ratios)")
-    p.add_argument("--paths", default="socket,ring",
+    p.add_argument("--paths", default="socket,ring-py,ring-c",
                    help="data paths of the embedded bus to measure, comma separated"
-                   " (socket, ring; default both)")
+                   f" ({', '.join(PATHS)}; default socket,ring-py,ring-c)")
     args = p.parse_args(argv)
     paths = [x.strip() for x in args.paths.split(",") if x.strip()]
-    if not paths or any(x not in ("socket", "ring") for x in paths):
-        p.error(f"--paths {args.paths!r}: use socket, ring or socket,ring")
+    if not paths or any(x not in PATHS for x in paths):
+        p.error(f"--paths {args.paths!r}: use some of {', '.join(PATHS)}")
+    if any(x == "ring-c" for x in paths) and load_core() is None:
+        p.error("--paths ring-c: the ring's compiled core is not built (run tools/bootstrap)")
     floor: list[float] = []
     raw: dict[str, list[float]] = {x: [] for x in paths}
     bench: dict[str, list[float]] = {x: [] for x in paths}
@@ -220,13 +237,15 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.ExitStack() as stack:
         tmp = stack.enter_context(tempfile.TemporaryDirectory())
         brokers = {x: stack.enter_context(BrokerProcess(BrokerConfig(
-            channel=f"benchlock{os.getpid()}{x}", data_path=x))) for x in paths}
+            channel=f"benchlock{os.getpid()}{x}", data_path=x.split("-")[0])))
+            for x in paths}
         for _ in range(args.repeat):
             # Interleaved, so drift of the machine hits all alike.
             if not args.only_bench:
                 floor.append(floor_cycles_per_s(args.cycles))
             for x, broker in brokers.items():
                 channel = broker.config.channel
+                ring_core(x)
                 if not args.only_bench:
                     raw[x].append(raw_cycles_per_s(channel, args.cycles))
                 bench[x].append(bench_cycles_per_s(channel, args.cycles, Path(tmp), False,

@@ -111,7 +111,7 @@ def test_a_process_on_each_core_hear_each_other_with_every_kind_of_frame(
                                      error_state_indicator=s))
             heard = json.loads(peer.line())
             assert None not in heard
-            assert [tuple(h[:4]) + (bytes.fromhex(h[4]), *h[5:8]) for h in heard] == _expected()
+            assert [(*h[:4], bytes.fromhex(h[4]), *h[5:8]) for h in heard] == _expected()
             assert all(h[8] is True and h[9] == CH for h in heard)
             peer.tell()
             assert peer.proc.wait(10) == 0
