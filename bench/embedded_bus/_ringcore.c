@@ -24,6 +24,11 @@
  *   prepare_sleep(slot, r) -> bool
  *       Under the flock: True and the slot's sleeping flag set if nothing
  *       was published beyond r.
+ *   wait(slot, r, wake_fd, timeout_s, thread_lock) -> int
+ *       prepare_sleep (under thread_lock, ring.Ring's), then, if nothing was
+ *       there, wait up to timeout_s for a datagram on the wake socket
+ *       without the GIL, take the datagrams and clear the sleeping flag:
+ *       2 records were there at the last look, 1 woken, 0 not woken.
  *   release()
  *       Give the buffer back (before the mmap is closed).
  *
@@ -31,13 +36,16 @@
  * flock excludes open files, not threads sharing one.
  */
 
+#define _GNU_SOURCE /* ppoll */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <structmember.h>
 
 #include <errno.h>
+#include <poll.h>
 #include <stdint.h>
 #include <string.h>
+#include <time.h>
 #include <sys/file.h>
 #include <sys/socket.h>
 
@@ -347,6 +355,77 @@ static PyObject *RingView_prepare_sleep(RingView *self, PyObject *args) {
     return PyBool_FromLong(empty);
 }
 
+static PyObject *RingView_wait(RingView *self, PyObject *args) {
+    long slot;
+    unsigned long long r;
+    int wake_fd;
+    double timeout;
+    PyObject *tlock;
+    if (!PyArg_ParseTuple(args, "lKidO", &slot, &r, &wake_fd, &timeout, &tlock))
+        return NULL;
+    if (!view_ok(self) || !slot_ok(slot))
+        return NULL;
+    char *base = self->view.buf;
+    char *sleep_flag = base + SLOT_OFFSET + SLOT_BYTES * slot + S_SLEEP;
+    PyObject *got = PyObject_CallMethod(tlock, "acquire", NULL);
+    if (got == NULL)
+        return NULL;
+    Py_DECREF(got);
+    int empty = 0;
+    int rc = lock_file(self->fd);
+    if (rc == 0) {
+        empty = ld64(base + W_OFF) <= r;
+        if (empty)
+            st32(sleep_flag, 1);
+        unlock_file(self->fd);
+    }
+    got = PyObject_CallMethod(tlock, "release", NULL);
+    if (got == NULL || rc < 0) {
+        Py_XDECREF(got);
+        return NULL;
+    }
+    Py_DECREF(got);
+    if (!empty)
+        return PyLong_FromLong(2);
+    int woken = 0, err = 0;
+    if (timeout > 0) {
+        if (timeout > 1e6)
+            timeout = 1e6;
+        struct timespec ts;
+        ts.tv_sec = (time_t)timeout;
+        ts.tv_nsec = (long)((timeout - (double)ts.tv_sec) * 1e9);
+        struct pollfd pfd = {wake_fd, POLLIN, 0};
+        int n;
+        Py_BEGIN_ALLOW_THREADS
+        n = ppoll(&pfd, 1, &ts, NULL);
+        err = errno;
+        Py_END_ALLOW_THREADS
+        if (n > 0) {
+            char junk[64];
+            while (recv(wake_fd, junk, sizeof junk, MSG_DONTWAIT) > 0)
+                woken = 1;
+            if (!woken && (pfd.revents & (POLLERR | POLLNVAL)))
+                err = EBADF;
+            else
+                err = 0;
+        } else if (n == 0) {
+            err = 0;
+        } else if (err == EINTR) {
+            err = 0;
+            if (PyErr_CheckSignals() < 0) {
+                st32(sleep_flag, 0);
+                return NULL;
+            }
+        }
+    }
+    st32(sleep_flag, 0);
+    if (err) {
+        errno = err;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    return PyLong_FromLong(woken);
+}
+
 static int find_members(PyObject *cls) {
     if (message_type == (PyTypeObject *)cls)
         return 0;
@@ -547,6 +626,8 @@ static PyMethodDef RingView_methods[] = {
      "take(slot, r, until, limit, ctx, out) -> (r_new, bad) or None: read new records."},
     {"prepare_sleep", (PyCFunction)RingView_prepare_sleep, METH_VARARGS,
      "prepare_sleep(slot, r) -> bool: set the sleeping flag if nothing is beyond r."},
+    {"wait", (PyCFunction)RingView_wait, METH_VARARGS,
+     "wait(slot, r, wake_fd, timeout_s, thread_lock) -> 2 data there, 1 woken, 0 not."},
     {"release", (PyCFunction)RingView_release, METH_NOARGS, "Give the mapping's buffer back."},
     {NULL, NULL, 0, NULL}};
 

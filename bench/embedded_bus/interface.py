@@ -313,6 +313,8 @@ class EmbeddedBus(can.BusABC):
             self._ring_take = self._c_take  # type: ignore[method-assign]
             self._publish = self._c_publish  # type: ignore[method-assign]
             self._prepare_sleep = self._c_prepare_sleep  # type: ignore[method-assign]
+            self._ring_fill = self._c_fill  # type: ignore[method-assign]
+            self._wake_fd = self._wake.fileno()
             self.ring_core = "c"
 
     # -- connection -------------------------------------------------------
@@ -1037,6 +1039,40 @@ class EmbeddedBus(can.BusABC):
         if bad:
             self.ring_bad_records += bad
         return len(ready) > before
+
+    def _c_fill(self, timeout: float | None) -> bool:
+        """As :meth:`_ring_fill`, the last look and the wait in the compiled core."""
+        self._check_open()
+        ring = self._ring
+        assert ring is not None
+        self._ring_bus_off()
+        self._ring_fills += 1
+        if not self._ring_fills & 0xFF:
+            self._ring_drain()  # see _ring_fill
+        if self._c_take(False):
+            return True
+        if timeout is not None and timeout < 1e-6:
+            return False
+        deadline = None if timeout is None else time.monotonic() + timeout
+        wait, slot, fd, tlock = self._core.wait, self._slot, self._wake_fd, ring.thread_lock
+        while True:
+            if self._ring is None:
+                raise EmbeddedBusError(f"embedded bus {self.channel!r} is shut down")
+            left = _RING_SAFETY_S if deadline is None else min(
+                deadline - time.monotonic(), _RING_SAFETY_S)
+            try:
+                woken = wait(slot, self._ring_r, fd, left, tlock)
+            except OSError as err:
+                raise self._lost(err) from err
+            if not woken:
+                self._ring_drain()
+                self._ring_bus_off()
+            if self._c_take(False):
+                return True
+            if self._ring_events:
+                return True
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
 
     def _c_publish(self, records: bytes, n: int) -> tuple[int, int, list[int]]:
         ring = self._ring
