@@ -52,6 +52,11 @@ reader's unread records waits (the bound is the ring's capacity,
 ``ring_records``, at most ``max_queue_bytes``); a reader that died is dropped
 from the accounting when its socket to the broker closes. Buses take the ring
 whenever their broker has one, unless opened with ``data_path="socket"``.
+The ring's hot operations (publish a batch under the lock and wake the
+sleepers, take the new records with their checks, the filters and the
+``can.Message`` objects, the last look before sleeping and the wait) run in a
+small C extension, ``_ringcore`` (built by the install, same layout); without
+it, or with ``$HILBENCH_RING_CORE=python``, in Python (:mod:`.ring`).
 
 Never losing a frame: a receiver that stops reading (even SIGSTOP) gets its
 frames queued in the broker and delivered in order later; the other

@@ -314,6 +314,7 @@ class EmbeddedBus(can.BusABC):
             self._publish = self._c_publish  # type: ignore[method-assign]
             self._prepare_sleep = self._c_prepare_sleep  # type: ignore[method-assign]
             self._ring_fill = self._c_fill  # type: ignore[method-assign]
+            self.recv = self._c_recv  # type: ignore[method-assign]
             self._wake_fd = self._wake.fileno()
             self.ring_core = "c"
 
@@ -987,6 +988,23 @@ class EmbeddedBus(can.BusABC):
                          bool(f["extended"]) if "extended" in f else None) for f in filters)
         self._core_ctx = (self.client_id, self._receive_own, self._fd,
                           self._receive_error_frames, flt, self.channel, _Message)
+
+    def _c_recv(self, timeout: float | None = None) -> can.Message | None:
+        """:meth:`can.BusABC.recv` in one step: the core has applied the filters."""
+        with self._rx_lock:
+            ready = self._ready
+            if not ready and not self._ring_events and not self._ring_fill(timeout):
+                return None
+            if not ready:
+                return self._ring_events.pop(0)
+            i = self._ready_pos
+            msg = ready[i]
+            i += 1
+            if i == len(ready):
+                ready.clear()
+                i = 0
+            self._ready_pos = i
+            return msg
 
     def _c_recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         with self._rx_lock:
