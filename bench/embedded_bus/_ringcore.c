@@ -562,6 +562,7 @@ static PyObject *RingView_take(RingView *self, PyObject *args) {
         r = w - self->capacity; /* cannot happen with a live slot; stay in bounds */
     long bad = 0;
     char rec[RECORD];
+    Py_ssize_t out0 = PyList_GET_SIZE(out);
     for (uint64_t i = r; i < w; i++) {
         /* A copy first: a writer that wrongly overwrote the record cannot
          * change it between the checks and the message. */
@@ -591,7 +592,13 @@ static PyObject *RingView_take(RingView *self, PyObject *args) {
         }
         PyObject *msg = make_message(rec, channel, (uint16_t)me);
         if (msg == NULL || PyList_Append(out, msg) < 0) {
+            /* Out of memory: none of this call's records taken, so that a
+             * retry takes them again, each once. */
             Py_XDECREF(msg);
+            PyObject *err_type, *err_value, *err_tb;
+            PyErr_Fetch(&err_type, &err_value, &err_tb);
+            (void)PyList_SetSlice(out, out0, PyList_GET_SIZE(out), NULL);
+            PyErr_Restore(err_type, err_value, err_tb);
             goto done;
         }
         Py_DECREF(msg);
