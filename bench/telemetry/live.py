@@ -7,7 +7,16 @@ default. Every stream the recorder takes becomes a channel there with the
 same topic, schema (``ros2msg``) and encoding (``cdr``) as in the MCAP file,
 so Foxglove's *Open connection* -> *Foxglove WebSocket* ->
 ``ws://localhost:8765`` shows and plots exactly what is being recorded, with
-the simulated time as each message's time.
+the simulated time as each message's time. The server has the ``time``
+capability: Foxglove (and Lichtblick) stamp a live message with the server's
+last published time, not with its own ``MessageData`` timestamp, and without
+that capability they use the browser's clock, so a plot's time axis would be
+the arrival time of each batch. Each client is sent the simulated time of its
+messages before them, never going backwards (to the app a time that goes
+back is a seek: it drops what it holds): a message of the stream that leads
+is stamped at most ``TIME_STEP_NS`` before its own time, one of a stream
+whose batch comes later with the time the leading stream has reached (at
+most a batch later than its own).
 
 Only its owner reaches it. A TCP port on 127.0.0.1 is open to every local
 user, so the view checks each connection the moment it is accepted, before
@@ -59,6 +68,9 @@ DEFAULT_PORT = 8765
 #: What Foxglove asks for: the SDK's name first, the original protocol's second.
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 OP_MESSAGE_DATA = 0x01
+OP_TIME = 0x02
+#: How far a message's time may run ahead of the last published time.
+TIME_STEP_NS = 1_000_000
 _PROC_TABLES = (Path("/proc/net/tcp"), Path("/proc/net/tcp6"))
 
 
@@ -147,6 +159,7 @@ class _Client:
     conn: Any  # websockets.sync.server.ServerConnection
     jobs: queue.Queue[tuple[int, bytes, list[int], int]]
     subs: dict[int, int] = field(default_factory=dict)  # channel id -> subscription id
+    clock_ns: int = -1  # the last time op sent (ns), the clock of the client's app
     gone: threading.Event = field(default_factory=threading.Event)
 
 
@@ -193,10 +206,11 @@ class LiveView:
         # websockets server object only lends its per-connection handshake: the
         # accept loop is ours, so the owner check runs before anything else.
         self._sock = sock
-        self._handshake = serve(self._serve_client, sock=sock,
-                                subprotocols=[Subprotocol(x) for x in SUBPROTOCOLS],
-                                ping_interval=None, max_size=1 << 20,
-                                logger=logging.getLogger("bench.telemetry.live.ws")).handler
+        self._server = serve(self._serve_client, sock=sock,
+                             subprotocols=[Subprotocol(x) for x in SUBPROTOCOLS],
+                             ping_interval=None, max_size=1 << 20,
+                             logger=logging.getLogger("bench.telemetry.live.ws"))
+        self._handshake = self._server.handler
         self._stop = threading.Event()
         self._threads = [
             threading.Thread(target=self._accept_loop, name="live-accept", daemon=True),
@@ -250,7 +264,7 @@ class LiveView:
         client = _Client(conn, queue.Queue(maxsize=self._queue_batches))
         writer = threading.Thread(target=self._write, args=(client,), name="live-client",
                                   daemon=True)
-        conn.send(json.dumps({"op": "serverInfo", "name": "hilbench", "capabilities": [],
+        conn.send(json.dumps({"op": "serverInfo", "name": "hilbench", "capabilities": ["time"],
                               "supportedEncodings": [], "metadata": {},
                               "sessionId": self._session}))
         with self._lock:
@@ -289,6 +303,7 @@ class LiveView:
 
     def _write(self, client: _Client) -> None:
         head = struct.Struct("<BIQ")
+        tick = struct.Struct("<BQ")
         while not client.gone.is_set():
             try:
                 sub, records, times, size = client.jobs.get(timeout=0.2)
@@ -296,6 +311,9 @@ class LiveView:
                 continue
             try:
                 for i, t in enumerate(times):
+                    if t >= client.clock_ns + TIME_STEP_NS or client.clock_ns < 0:
+                        client.clock_ns = t
+                        client.conn.send(tick.pack(OP_TIME, t))
                     client.conn.send(head.pack(OP_MESSAGE_DATA, sub, t) + CDR_LE_HEADER
                                      + records[i * size:(i + 1) * size])
             except Exception:  # closed: its reader thread ends the client
@@ -357,6 +375,10 @@ class LiveView:
         self._stop.set()
         self._threads[0].join(5.0)
         self._sock.close()
+        # The wake-up pair its serve_forever (which never runs here) would close.
+        for end in ("shutdown_watcher", "shutdown_notifier"):
+            with contextlib.suppress(AttributeError, OSError):
+                getattr(self._server, end).close()
         with self._lock:
             clients = list(self._clients)
         for c in clients:
