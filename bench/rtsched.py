@@ -17,16 +17,27 @@ from __future__ import annotations
 
 import argparse
 import gc
+import logging
 import os
 import sys
+import time
+from array import array
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
 
-from bench.commands._args import integer
+from bench.commands._args import integer, number
 
 #: Busy-wait of a real-time master before each SYNC (s): covers the overshoot
 #: of a sleep (timer slack of 50 us under ordinary scheduling, the wake-up on
 #: a loaded machine); benchmarks/README.md has what each setting measured.
 DEFAULT_SPIN_S = 200e-6
+
+#: Longest poll of a real-time loop for its next frame (s): a FIFO thread that
+#: polls longer than the cycle would hold its CPU for good (until the kernel's
+#: real-time throttling stops it for 50 ms a second).
+MAX_POLL_S = 0.01
 
 #: Highest ``SCHED_FIFO`` priority the bench asks for: above interrupt threads
 #: (50) would starve the network stack the bus runs on.
@@ -41,14 +52,20 @@ class Scheduling:
     ----------
     priority : ``SCHED_FIFO`` priority (1-49); 0 = ordinary scheduling
     cpu : the CPU to pin the thread to; None = wherever the kernel likes
+    poll_s : how long the loop polls the bus for a frame it expects before it
+        sleeps in the receive (s; 0 = sleep at once; :func:`receive`): the
+        master's TPDOs after its SYNC, the drive's SYNC around when it is due
     """
 
     priority: int = 0
     cpu: int | None = None
+    poll_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.priority <= MAX_PRIORITY:
             raise ValueError(f"real-time priority {self.priority} outside 0..{MAX_PRIORITY}")
+        if not 0.0 <= self.poll_s <= MAX_POLL_S:
+            raise ValueError(f"poll of {self.poll_s * 1e6:g} us outside 0..{MAX_POLL_S * 1e6:g}")
         if self.cpu is not None and self.cpu < 0:
             raise ValueError(f"CPU {self.cpu} must not be negative")
 
@@ -63,17 +80,19 @@ class Granted:
     priority : its real-time priority (0 under ordinary scheduling)
     cpus : its affinity
     refused : one reason per request the system refused (empty: all went through)
+    poll_us : the poll of :attr:`Scheduling.poll_s` (us; polling needs no permission)
     """
 
     policy: str
     priority: int
     cpus: tuple[int, ...]
     refused: tuple[str, ...]
+    poll_us: float = 0.0
 
     def to_dict(self) -> dict[str, object]:
         """For metrics.json."""
         return {"policy": self.policy, "priority": self.priority, "cpus": list(self.cpus),
-                "refused": list(self.refused)}
+                "refused": list(self.refused), "poll_us": self.poll_us}
 
 
 def freeze_heap() -> None:
@@ -114,7 +133,7 @@ def apply(want: Scheduling) -> Granted:
     policy = os.sched_getscheduler(0)
     return Granted("fifo" if policy == os.SCHED_FIFO else "other",
                    os.sched_getparam(0).sched_priority, tuple(sorted(os.sched_getaffinity(0))),
-                   tuple(refused))
+                   tuple(refused), want.poll_s * 1e6)
 
 
 def add_arguments(p: argparse.ArgumentParser, cpu_help: str) -> None:
@@ -125,8 +144,106 @@ def add_arguments(p: argparse.ArgumentParser, cpu_help: str) -> None:
     p.add_argument("--rt-cpu", type=integer(ge=-1), default=-1,
                    help=f"real time: pin the loop thread to this CPU ({cpu_help}; "
                    "-1 = no pinning, default)")
+    p.add_argument("--rt-poll-us", type=number(ge=0, le=MAX_POLL_S * 1e6, unit=" us"),
+                   default=0.0, help=POLL_HELP)
+
+
+#: What ``--rt-poll-us`` does, for every command that has it.
+POLL_HELP = ("real time: wait for the next frame by polling the bus instead of sleeping in "
+             "the receive, for up to this long: the master after each SYNC for its TPDOs, "
+             "the drive from this long before the next SYNC is due until this long after; "
+             "a frame is then taken without a wake-up, at the price of the CPU while it "
+             "polls (for a loop with a CPU of its own: with --rt-priority and a CPU; "
+             "0 = sleep, default)")
 
 
 def from_args(args: argparse.Namespace) -> Scheduling:
     """The :class:`Scheduling` of :func:`add_arguments`' flags."""
-    return Scheduling(args.rt_priority, None if args.rt_cpu < 0 else args.rt_cpu)
+    return Scheduling(args.rt_priority, None if args.rt_cpu < 0 else args.rt_cpu,
+                      args.rt_poll_us * 1e-6)
+
+
+#: A directory to write the per-stage time stamps of a real-time loop to
+#: (:class:`StageLog`); unset, nothing is logged.
+ENV_STAGES = "HILBENCH_RT_STAGES"
+
+
+class StageLog:
+    """Per-cycle time stamps (CLOCK_MONOTONIC s, shared by all processes) of a
+    real-time loop's stages, for finding where a cycle's round trip goes
+    (``benchmarks/bench_realtime.py --stages``).
+
+    Each column is an :class:`array.array` of doubles; a loop binds the columns'
+    ``append`` once and calls it per cycle (a fraction of a microsecond).
+    :meth:`save` writes them as ``<role>-<pid>.npz`` into the directory.
+    """
+
+    def __init__(self, directory: Path, role: str, columns: tuple[str, ...]) -> None:
+        self.path = directory / f"{role}-{os.getpid()}.npz"
+        self.columns = {name: array("d") for name in columns}
+        # Column "gc": when a garbage collection started (the loop should see none
+        # of generation 2, whose walk of the heap is a stall of milliseconds).
+        collections = self.columns["gc"] = array("d")
+        self._gc_generation = generations = array("d")
+        clock = time.perf_counter
+
+        def on_gc(phase: str, info: dict[str, int]) -> None:
+            if phase == "start":
+                collections.append(clock())
+                generations.append(info["generation"])
+        self._on_gc = on_gc
+        gc.callbacks.append(on_gc)
+
+    def add(self, name: str) -> Callable[[float], None]:
+        """The append method of column ``name``."""
+        return self.columns[name].append
+
+    def save(self) -> None:
+        """Write the columns (errors logged, never raised: a measurement aid)."""
+        import numpy as np
+
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+        try:
+            columns: dict[str, Any] = {k: np.array(v, dtype=float)
+                                       for k, v in self.columns.items()}
+            columns["gc_generation"] = np.array(self._gc_generation, dtype=float)
+            np.savez(self.path, **columns)
+        except OSError as err:
+            logging.getLogger(__name__).warning("cannot write %s: %s", self.path, err)
+
+
+def stage_log(role: str, columns: tuple[str, ...]) -> StageLog | None:
+    """A :class:`StageLog` when ``$HILBENCH_RT_STAGES`` names a directory, else None."""
+    where = os.environ.get(ENV_STAGES)
+    if not where:
+        return None
+    return StageLog(Path(where), role, columns)
+
+
+
+class _Receiver(Protocol):
+    def recv(self, timeout: float | None = None) -> Any: ...
+
+
+def receive(bus: _Receiver, deadline_s: float, poll_until_s: float,
+            clock: Callable[[], float] = time.perf_counter) -> Any:
+    """The next frame of ``bus`` by ``deadline_s`` (on ``clock``; None if none came):
+    polled for (``recv(timeout=0)``, no sleep) until ``poll_until_s``, then waited
+    for asleep in ``bus.recv`` for the rest.
+
+    A frame that arrives while polling is taken without a wake-up: the process
+    never left its CPU, which on a virtual machine also spares the wake-up of an
+    idle virtual CPU. This is how a loop with a CPU of its own waits (a FIFO
+    thread pinned to a core), at the price of that core's time while it polls.
+    With ``poll_until_s`` past it is a plain receive.
+    """
+    recv = bus.recv
+    now = clock()
+    end = min(poll_until_s, deadline_s)
+    while now < end:
+        msg = recv(timeout=0.0)
+        if msg is not None:
+            return msg
+        now = clock()
+    return recv(timeout=max(0.0, deadline_s - now))

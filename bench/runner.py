@@ -41,7 +41,7 @@ from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.records import Record, load_record, peak_rss_mib
 from bench.reference import Reference, SCurve, parse_reference
-from bench.rtsched import DEFAULT_SPIN_S, MAX_PRIORITY
+from bench.rtsched import DEFAULT_SPIN_S, MAX_POLL_S, MAX_PRIORITY
 from bench.telemetry.bustap import RunTap
 from bench.telemetry.config import (
     PublishOptions,
@@ -86,6 +86,8 @@ class Scenario:
         loop threads where permitted (0 = ordinary scheduling)
     rt_master_cpu, rt_drive_cpu : real time: the CPU each loop thread is pinned
         to (-1 = none)
+    rt_poll_us : real time: how long the master and the drive poll the bus for a
+        frame they expect before they sleep (us; 0 = sleep; :mod:`bench.rtsched`)
     faults : fault specs (``--fault``, :mod:`bench.faults.spec`)
     """
 
@@ -109,6 +111,7 @@ class Scenario:
     rt_priority: int = 0
     rt_master_cpu: int = -1
     rt_drive_cpu: int = -1
+    rt_poll_us: float = 0.0
     faults: tuple[str, ...] = ()
     master_heartbeat_ms: int = 0
     heartbeat_consumer_ms: int = 0
@@ -168,12 +171,15 @@ class Scenario:
             raise ConfigError(f"real-time priority {self.rt_priority} outside 0..{MAX_PRIORITY}")
         if min(self.rt_master_cpu, self.rt_drive_cpu) < -1:
             raise ConfigError("a CPU number is >= 0, or -1 for none")
+        if not (math.isfinite(self.rt_poll_us) and 0 <= self.rt_poll_us <= MAX_POLL_S * 1e6):
+            raise ConfigError(f"poll {self.rt_poll_us} us outside 0..{MAX_POLL_S * 1e6:g}")
 
     def rt_args(self, cpu: int) -> list[str]:
         """The real-time scheduling flags of a child (none in lockstep)."""
         if self.clock != "realtime":
             return []
-        return ["--rt-priority", str(self.rt_priority), "--rt-cpu", str(cpu)]
+        return ["--rt-priority", str(self.rt_priority), "--rt-cpu", str(cpu),
+                "--rt-poll-us", str(self.rt_poll_us)]
 
     def plant_args(self) -> list[str]:
         """The drive's plant time: the wall clock's in real time."""

@@ -53,10 +53,15 @@ from _machine import cpu_model  # noqa: E402
 
 from bench.config import BusConfig  # noqa: E402
 from bench.embedded_bus.broker import ENV_PATH  # noqa: E402
-from bench.rtsched import DEFAULT_SPIN_S  # noqa: E402
+from bench.rtsched import DEFAULT_SPIN_S, ENV_STAGES  # noqa: E402
 from bench.runner import RecordingPlan, RunError, Scenario, run  # noqa: E402
 
-OPTIONS = ("sleep", "spin", "spin+fifo", "spin+fifo+telemetry")
+OPTIONS = ("sleep", "spin", "spin+fifo", "spin+fifo+telemetry", "spin+fifo+poll",
+           "spin+fifo+poll+telemetry")
+
+#: The poll options' --rt-poll-us and --rt-spin-us (benchmarks/README.md: how chosen).
+DEFAULT_POLL_US = 100.0
+DEFAULT_POLL_SPIN_US = 50.0
 
 # A busy loop that dies with its parent (PR_SET_PDEATHSIG = 1): no orphaned hog.
 _HOG = ("import ctypes, signal\n"
@@ -69,25 +74,33 @@ def uptime() -> str:
 
 
 def scenario(ts_us: float, duration_s: float, option: str, spin_us: float,
-             priority: int) -> tuple[Scenario, RecordingPlan]:
+             priority: int, poll_us: float = 0.0,
+             poll_spin_us: float = 0.0) -> tuple[Scenario, RecordingPlan]:
     clock = "lockstep" if option == "lockstep" else "realtime"
     cpus = sorted(os.sched_getaffinity(0))
-    fifo = "fifo" in option
+    parts = option.split("+")
+    fifo, poll = "fifo" in parts, "poll" in parts
     s = Scenario(ts_us=ts_us, duration_s=duration_s, clock=clock,
-                 rt_spin_us=0.0 if option == "sleep" else spin_us,
+                 rt_spin_us=0.0 if option == "sleep" else poll_spin_us if poll else spin_us,
                  rt_priority=priority if fifo else 0,
                  rt_master_cpu=cpus[-1] if fifo else -1,
-                 rt_drive_cpu=cpus[-2] if fifo and len(cpus) > 1 else -1)
+                 rt_drive_cpu=cpus[-2] if fifo and len(cpus) > 1 else -1,
+                 rt_poll_us=poll_us if poll else 0.0)
     return s, RecordingPlan(telemetry=option.endswith("telemetry"))
 
 
 def one(ts_us: float, duration_s: float, option: str, spin_us: float, priority: int,
-        work: Path, path: str = "socket") -> dict[str, Any]:
-    s, plan = scenario(ts_us, duration_s, option, spin_us, priority)
+        work: Path, path: str = "socket", stages: bool = False, poll_us: float = 0.0,
+        poll_spin_us: float = 0.0) -> dict[str, Any]:
+    s, plan = scenario(ts_us, duration_s, option, spin_us, priority, poll_us, poll_spin_us)
     out = work / f"{option}-{ts_us:g}-{time.monotonic_ns()}"
     t0 = time.monotonic()
     old = os.environ.get(ENV_PATH)
     os.environ[ENV_PATH] = path  # the run's broker and, inherited, its processes
+    stage_dir = out.with_name(out.name + "-stages")
+    if stages and option != "lockstep":
+        stage_dir.mkdir(parents=True)
+        os.environ[ENV_STAGES] = str(stage_dir)
     try:
         # Figures are wanted whatever the verdict: no run is rejected for lateness here.
         result = run(s, BusConfig(channel=f"rtb{os.getpid() % 10000}"), out, recording=plan,
@@ -95,6 +108,7 @@ def one(ts_us: float, duration_s: float, option: str, spin_us: float, priority: 
     except RunError as err:
         return {"ts_us": ts_us, "option": option, "path": path, "error": str(err)}
     finally:
+        os.environ.pop(ENV_STAGES, None)
         if old is None:
             os.environ.pop(ENV_PATH, None)
         else:
@@ -102,7 +116,8 @@ def one(ts_us: float, duration_s: float, option: str, spin_us: float, priority: 
     m = result.metrics
     n = max(1, m["cycles"])
     timing = m.get("loop_timing") or {}
-    return {
+    extra = {"stages": stage_figures(stage_dir, ts_us)} if stage_dir.is_dir() else {}
+    return {**extra,
         "ts_us": ts_us, "option": option, "path": path, "wall_s": time.monotonic() - t0,
         "cycles": m["cycles"],
         "late_fraction": max(m["late_cycles"], m["missing_rpdo_cycles"]) / n,
@@ -113,6 +128,91 @@ def one(ts_us: float, duration_s: float, option: str, spin_us: float, priority: 
         "master_scheduling": timing.get("scheduling"),
         "drive_scheduling": timing.get("drive_scheduling"),
     }
+
+
+#: The stages of a real-time cycle, from the master's and the drive's stage logs
+#: (``$HILBENCH_RT_STAGES``): name, what it is.
+STAGES = (
+    ("sync send", "master: the SYNC's instant over -> SYNC sent (stale TPDOs dropped first)"),
+    ("drive wake-up", "master's SYNC sent -> the drive's loop has it"),
+    ("plant step", "the drive has the SYNC -> plant stepped, TPDOs made"),
+    ("TPDO send", "TPDOs made -> sent"),
+    ("master wake-up", "the drive's TPDOs sent -> the master's loop has them all"),
+    ("round trip", "master: the SYNC's instant -> its TPDOs in (on-time cycles)"),
+    ("law + RPDO", "TPDOs in -> law stepped, records, RPDO sent"),
+    ("left to wait", "RPDO sent -> the next SYNC's instant (negative: late)"),
+)
+
+
+def stage_figures(directory: Path, ts_us: float) -> dict[str, Any]:
+    """Per-stage durations (us: p50 / p90 / p99 / max, count) of a run's stage logs,
+    the drive's SYNCs matched to the master's by time (the first arrival after a
+    SYNC's instant and before the next one's)."""
+    import numpy as np
+
+    masters = sorted(directory.glob("master-*.npz"))
+    drives = sorted(directory.glob("drive-*.npz"))
+    if not masters or not drives:
+        return {"error": f"no stage logs in {directory}"}
+    m, d = np.load(masters[0]), np.load(drives[0])
+    due, sync, tpdo, rpdo = m["due"], m["sync"], m["tpdo"], m["rpdo"]
+    n = len(due)
+    rx = d["rx"]
+    j = np.searchsorted(rx, due)
+    ok = j < len(rx)
+    j = np.minimum(j, len(rx) - 1)
+    nxt = np.append(due[1:], np.inf)
+    ok &= rx[j] < nxt
+    d_rx, d_step, d_tx = (np.where(ok, d[c][j], np.nan) for c in ("rx", "stepped", "tx"))
+    # rpdo[k + 1] is the law of cycle k (logged at the start of the next exchange).
+    law_done = np.append(rpdo[1:], np.nan)[:n]
+    spans = {
+        "sync send": sync - due,
+        "drive wake-up": d_rx - sync,
+        "plant step": d_step - d_rx,
+        "TPDO send": d_tx - d_step,
+        "master wake-up": tpdo - d_tx,
+        "round trip": tpdo - due,
+        "law + RPDO": law_done - tpdo,
+        "left to wait": np.append(due[1:], np.nan)[:n] - law_done,
+    }
+    out: dict[str, Any] = {"cycles": n, "matched": int(ok.sum()),
+                           "late": int(np.isnan(tpdo).sum())}
+    for name, v in spans.items():
+        v = v[np.isfinite(v)] * 1e6
+        out[name] = ({"p50": float(np.percentile(v, 50)), "p90": float(np.percentile(v, 90)),
+                      "p99": float(np.percentile(v, 99)), "max": float(v.max()),
+                      "count": len(v)} if len(v) else {"count": 0})
+    for role, log in (("master", m), ("drive", d)):
+        # Collections while the paced loop ran, by generation.
+        inside = (log["gc"] >= due[0]) & (log["gc"] <= due[-1]) if n else np.zeros(0, bool)
+        gens = log["gc_generation"][inside]
+        out[f"{role} gc"] = {str(int(g)): int((gens == g).sum()) for g in np.unique(gens)}
+    steps = d["substeps"][j[ok]] if ok.any() else np.zeros(0)
+    out["substeps"] = {str(int(k)): int(c) for k, c in zip(*np.unique(steps, return_counts=True),
+                                                           strict=True)}
+    return out
+
+
+def stage_table(rows: list[dict[str, Any]]) -> str:
+    lines = ["| Ts (us) | option | bus path | stage | p50 | p90 | p99 | max (us) |",
+             "|---:|---|---|---|---:|---:|---:|---:|"]
+    for r in rows:
+        st = r.get("stages")
+        if not st or "error" in st:
+            continue
+        for name, _ in STAGES:
+            f = st[name]
+            if not f.get("count"):
+                continue
+            lines.append(f"| {r['ts_us']:g} | {r['option']} | {r['path']} | {name} | "
+                         f"{f['p50']:.0f} | {f['p90']:.0f} | {f['p99']:.0f} | {f['max']:.0f} |")
+        lines.append(f"| {r['ts_us']:g} | {r['option']} | {r['path']} | plant sub-steps per "
+                     f"SYNC (count) | {st['substeps']} ||||")
+        lines.append(f"| {r['ts_us']:g} | {r['option']} | {r['path']} | collections in the "
+                     f"loop by generation: master {st['master gc']}, drive {st['drive gc']} "
+                     f"| ||||")
+    return "\n".join(lines)
 
 
 def rel(value: float | None, base: float | None) -> str:
@@ -157,7 +257,8 @@ def sweep(args: argparse.Namespace, work: Path, hogs: int) -> list[dict[str, Any
         rows = []
         for ts in args.ts_us:
             for option, path in [(o, x) for o in args.options for x in args.paths]:
-                r = one(ts, args.duration, option, args.spin_us, args.priority, work, path)
+                r = one(ts, args.duration, option, args.spin_us, args.priority, work, path,
+                        args.stages, args.poll_us, args.poll_spin_us)
                 r["hogs"] = hogs
                 r["uptime"] = uptime()
                 print(f"  Ts {ts:g} us {option:22s} {path:6s} hogs {hogs}: "
@@ -182,12 +283,22 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"loop options, comma-separated, of {', '.join(OPTIONS)}")
     p.add_argument("--spin-us", type=float, default=DEFAULT_SPIN_S * 1e6,
                    help="busy-wait before each SYNC in the spin options (default %(default)s)")
+    p.add_argument("--poll-us", type=float, default=DEFAULT_POLL_US,
+                   help="the poll window of the poll options (--rt-poll-us; default "
+                   "%(default)s)")
+    p.add_argument("--poll-spin-us", type=float, default=DEFAULT_POLL_SPIN_US,
+                   help="the busy-wait before each SYNC in the poll options (default "
+                   "%(default)s)")
     p.add_argument("--priority", type=int, default=40, help="SCHED_FIFO priority (default 40)")
     p.add_argument("--hogs", type=int, default=0,
                    help="also repeat every real-time run with this many CPU-hog processes")
     p.add_argument("--paths", type=lambda v: v.split(","), default=["socket"],
                    help="data paths of the embedded bus, comma-separated, of socket, ring"
                    " (default socket)")
+    p.add_argument("--stages", action="store_true",
+                   help="also time each stage of the real-time cycles (the SYNC's way to the "
+                   "drive, the plant step, the TPDOs' way back, the law) and print "
+                   "percentiles per stage")
     p.add_argument("--json", type=Path, help="write all figures here")
     args = p.parse_args(argv)
     bad = [o for o in args.options if o not in OPTIONS]
@@ -210,10 +321,14 @@ def main(argv: list[str] | None = None) -> int:
                    "runs": sweep(args, work, 0)}
         print(f"\nidle (no hogs; other users' load as given) -- {uptime()}")
         print(table(results["runs"], lockstep))
+        if args.stages:
+            print(stage_table(results["runs"]))
         if args.hogs:
             results["hog_runs"] = sweep(args, work, args.hogs)
             print(f"\nwith {args.hogs} CPU-hog processes -- {uptime()}")
             print(table(results["hog_runs"], lockstep))
+            if args.stages:
+                print(stage_table(results["hog_runs"]))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
     return 0

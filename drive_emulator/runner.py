@@ -122,6 +122,13 @@ def serve(
         for why in got.refused:
             log.warning("real-time scheduling refused, running without: %s", why)
         granted = got.to_dict()
+    # $HILBENCH_RT_STAGES: per-SYNC time stamps for bench_realtime.py --stages.
+    stages = rtsched.stage_log("drive", DRIVE_STAGES) if realtime else None
+    st = tuple(stages.add(c) for c in DRIVE_STAGES) if stages is not None else None
+    after_step = 0.0
+    # Real time: poll for the SYNC around when it is due (rtsched.Scheduling.poll_s).
+    poll_s = scheduling.poll_s if realtime and scheduling is not None else 0.0
+    ts_s = node.axis.config.ts_s
     clock = time.monotonic
     # Frame time stamps are time.time() (python-can); the node runs on monotonic.
     epoch_offset = time.time() - clock()
@@ -176,7 +183,12 @@ def serve(
                 for cob_id, data in node.poll(now):
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
                 timeout, nap = _wait(node.next_deadline_s(), now)
-            msg = bus.recv(timeout=timeout)
+                if poll_s and (due := last_sync_bus + ts_s) + poll_s > now:
+                    msg = _poll_for_sync(bus, now, timeout, due, poll_s)
+                else:
+                    msg = bus.recv(timeout=timeout)
+            else:
+                msg = bus.recv(timeout=timeout)
             if stop is not None and stop.is_set():
                 break
             if msg is None:
@@ -217,6 +229,8 @@ def serve(
                         send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             # One reading for both: the plant advances by the period the drive timed.
             frames = on_frame(cid, bytes(msg.data), arrived if realtime else None)
+            if st is not None:
+                after_step = clock()
             if send_frames is not None:
                 # One system call for the TPDOs of a SYNC, no messages built (the
                 # embedded bus has it).
@@ -228,6 +242,12 @@ def serve(
             else:
                 for cob_id, data in frames:
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
+            if st is not None and is_sync:
+                st[0](msg.timestamp - epoch_offset if msg.timestamp else math.nan)
+                st[1](wire.sync_rx_s[-1])
+                st[2](after_step)
+                st[3](clock())
+                st[4](float(getattr(node, "_since_sample", 0)))
             if tap is not None:
                 tap.poll()
             if spill is not None and len(time_s) >= SPILL_ROWS:
@@ -260,6 +280,8 @@ def serve(
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
         bus.shutdown()
+        if stages is not None:
+            stages.save()
         if telemetry is not None:
             telemetry.close(timeout_s=5.0)
         if writer is not None:
@@ -274,10 +296,36 @@ def serve(
     return code
 
 
+#: Stage time stamps per SYNC of a real-time drive (:class:`bench.rtsched.StageLog`):
+#: the SYNC's bus stamp, its arrival in the loop, the plant stepped, the TPDOs sent,
+#: and the plant's sub-steps for it.
+DRIVE_STAGES = ("bus", "rx", "stepped", "tx", "substeps")
+
 #: Receive timeouts may end this late (the embedded bus's SO_RCVTIMEO is
 #: kernel-tick granular), so a timer closer than this is waited for in naps.
 _COARSE_S = 0.01
 _NAP_S = 0.0005
+
+
+def _poll_for_sync(bus: can.BusABC, now: float, timeout: float, due: float,
+                   poll_s: float) -> can.Message | None:
+    """A real-time drive's receive with a poll window of ``poll_s`` either side of
+    the next SYNC's instant ``due`` (monotonic s): before the window, what is queued
+    or a sleep up to its start (None: the loop calls again); in it, the bus polled
+    (:func:`bench.rtsched.receive`) until the window's end, then a receive asleep
+    for the rest of ``timeout``.
+
+    The sleep before the window is ``time.sleep`` (a high-resolution timer; a
+    receive timeout is kernel-tick granular, :data:`_COARSE_S`): a frame that
+    comes meanwhile (an RPDO, an SDO request) waits at most until the window opens,
+    before the SYNC it belongs to."""
+    start = due - poll_s
+    if now < start:
+        msg = bus.recv(timeout=0.0)
+        if msg is None:
+            time.sleep(min(timeout, start - now))
+        return msg
+    return rtsched.receive(bus, now + timeout, due + poll_s, time.monotonic)
 
 
 def _bus_time(stamp_s: float, epoch_offset_s: float, arrived_s: float,

@@ -25,7 +25,7 @@ from bench.config import DEFAULT_CHANNEL, BusConfig, add_bus_arguments, bus_conf
 from bench.controller.options import LOADS_KG, add_scenario_arguments
 from bench.external import DEFAULT_STALL_S, DEFAULT_START_S, ExternalMaster, check_startable
 from bench.metrics import MAX_LATE_FRACTION
-from bench.rtsched import DEFAULT_SPIN_S, MAX_PRIORITY
+from bench.rtsched import DEFAULT_SPIN_S, MAX_POLL_S, MAX_PRIORITY, POLL_HELP
 from bench.runner import (
     RunError,
     Scenario,
@@ -136,6 +136,8 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                     help="pin the master's loop thread to this CPU (-1 = no pinning, default)")
     rt.add_argument("--rt-drive-cpu", type=integer(ge=-1), default=-1,
                     help="pin the drive's loop thread to this CPU (-1 = no pinning, default)")
+    rt.add_argument("--rt-poll-us", type=number(ge=0, le=MAX_POLL_S * 1e6, unit=" us"),
+                    default=0.0, help=POLL_HELP.removeprefix("real time: "))
     add_recording_arguments(p)
     g = p.add_argument_group(
         "controller under test", "Run your own master instead of the bench's: the bench "
@@ -385,7 +387,8 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
             reference=args.reference,
             rt_spin_us=args.rt_spin_us, rt_priority=args.rt_priority,
             rt_master_cpu=args.rt_master_cpu, rt_drive_cpu=args.rt_drive_cpu,
-            faults=tuple(args.fault), master_heartbeat_ms=args.master_heartbeat_ms,
+            rt_poll_us=args.rt_poll_us, faults=tuple(args.fault),
+            master_heartbeat_ms=args.master_heartbeat_ms,
             heartbeat_consumer_ms=args.heartbeat_consumer_ms, on_reboot=args.on_reboot,
         )
     except ValueError as err:

@@ -104,7 +104,9 @@ class MasterConfig:
     spin_s : real time: the master sleeps until this long before a SYNC is due,
         then busy-waits for it (s; 0 = sleep only)
     scheduling : real time: SCHED_FIFO priority and CPU of the loop thread,
-        applied as far as permitted when the paced loop starts
+        applied as far as permitted when the paced loop starts, and how long a
+        wait for the TPDOs polls the bus before it sleeps
+        (:func:`bench.rtsched.receive`)
     heartbeat_ms : the master's producer heartbeat period (its own 0x1017, ms; 0:
         none). It beats as node ``master_node_id``, every that many ms of cycles
         (on a SYNC: simulated time in lockstep, the wall clock in real time).
@@ -353,6 +355,9 @@ class Master:
                                if self.cfg.probe_after_s is not None else None)
         self._rpdo1_pack = self._rpdo1_map.pack
         self._realtime = self.cfg.clock == Clock.REALTIME
+        #: Real time, ``$HILBENCH_RT_STAGES`` set: the loop's stage time stamps.
+        self._stages: rtsched.StageLog | None = None
+        self._stage_marks: tuple[Callable[[float], None], ...] | None = None
 
     def due(self, cycle: int) -> int:
         """The TPDOs that answer the master's SYNC ``cycle`` (see :attr:`sync_skew`)."""
@@ -576,17 +581,24 @@ class Master:
         """One real-time cycle: the RPDO now (none when ``torque_per_mille`` is
         None: the command is held), SYNC at ``sync_at`` (perf_counter s), then the
         TPDOs of that SYNC until the next one is due. True if they all came."""
+        st = self._stage_marks
         if torque_per_mille is not None:
             rpdo = self._rpdo1_map.pack(controlword, torque_per_mille)
             self._send((self._rpdo1, rpdo, self._cycle))
+        if st is not None:
+            st[0](time.perf_counter())  # law done, RPDO sent
         spin = self.cfg.spin_s
         while (now := time.perf_counter()) < sync_at:
             # Sleep up to the spin window, then busy-wait: a sleep ends late by
             # the timer slack and the wake-up, a spin within a microsecond.
             if sync_at - now > spin:
                 time.sleep(sync_at - now - spin)
+        if st is not None:
+            st[1](now)  # the wait for the SYNC's instant ended
         self._drop_stale()
         self._send((cob.SYNC_ID, b"", self._cycle + 1))
+        if st is not None:
+            st[2](time.perf_counter())  # SYNC sent
         self._cycle += 1
         self._beat()
         self._have = 0
@@ -594,13 +606,17 @@ class Master:
         due = self.due(self._cycle)
         deadline = sync_at + self.cfg.ts_s
         bus = self.bus
+        poll_until = time.perf_counter() + self.cfg.scheduling.poll_s
         while self._have & due != due:
-            remaining = deadline - time.perf_counter()
-            if remaining <= 0:
+            if time.perf_counter() >= deadline:
+                if st is not None:
+                    st[3](math.nan)
                 return False
-            msg = bus.recv(timeout=remaining)
+            msg = rtsched.receive(bus, deadline, poll_until)
             if msg is not None:
                 self._dispatch(msg)
+        if st is not None:
+            st[3](time.perf_counter())  # the SYNC's TPDOs are in
         # A frame of the previous SYNC may have come first: take the newest queued.
         while (msg := bus.recv(timeout=0)) is not None:
             self._dispatch(msg)
@@ -662,6 +678,9 @@ class Master:
             self.scheduling = rtsched.apply(cfg.scheduling)
             for why in self.scheduling.refused:
                 log.warning("real-time scheduling refused, running without: %s", why)
+            self._stages = rtsched.stage_log("master", MASTER_STAGES)
+            if self._stages is not None:
+                self._stage_marks = tuple(self._stages.add(c) for c in MASTER_STAGES)
         ts_s, gear_ratio, units = cfg.ts_s, cfg.gear_ratio, self.units
         motor_scale, arm_scale = self._motor_scale, self._arm_scale
         to_per_mille, to_nm = units.nm_to_per_mille, units.per_mille_to_nm
@@ -738,6 +757,9 @@ class Master:
                 if not (realtime or self._reboot_pending or self._reenabling):
                     passed = self.statusword
         rec.loop_wall_s = time.perf_counter() - loop_start
+        if self._stages is not None:
+            self._stage_marks = None
+            self._stages.save()
         # Leave the drive safe: disable operation, and stop the node.
         if realtime:
             self._exchange_realtime(cia402.CONTROLWORD_SHUTDOWN, 0, t0 + (tick + 1) * cfg.ts_s)
@@ -941,6 +963,10 @@ def _enable_step(state: State, previous: int) -> int:
 
 _BOOT_UP = nmt.encode_heartbeat(NmtState.BOOT_UP)
 _SYNC_FRAME = (cob.SYNC_ID, b"")
+#: Stage time stamps of a real-time cycle (:class:`bench.rtsched.StageLog`): the law
+#: done and its RPDO sent, the wait for the SYNC's instant over, the SYNC sent, the
+#: SYNC's TPDOs in (NaN: late).
+MASTER_STAGES = ("rpdo", "due", "sync", "tpdo")
 
 
 class TpdoLossError(DriveTimeoutError):
