@@ -89,6 +89,8 @@ class Axis:
             self._line = [0.0] * (whole or 0)
         self.params, self.config = params, config
         self._delay, self.arm, self._fast = delay, arm, fast
+        #: :meth:`advance`'s maps over k friction-free sub-steps, by k.
+        self._composed: dict[int, np.ndarray] = {}
         self.motor_encoder, self.arm_encoder = motor_encoder, arm_encoder
         self.tau_applied_nm = 0.0
         self.limited = False
@@ -153,9 +155,23 @@ class Axis:
         settle = delay.whole + 2
         loop = substeps if self.params.coulomb_nm != 0.0 else min(substeps, settle)
         rest = self.tau_applied_nm
-        for _ in range(loop):
-            first, rest = delay.push(tau)
-            arm.step(rest, first)
+        if loop and self.config.compose_substeps and self.params.coulomb_nm == 0.0:
+            # Without friction the sub-steps are linear: one product over all of
+            # them with the torques the dead time applies in each (a real-time
+            # drive's SYNC: about 3 us instead of 4 us per sub-step).
+            firsts, rests = [], []
+            for _ in range(loop):
+                first, rest = delay.push(tau)
+                firsts.append(first)
+                rests.append(rest)
+            m = self._composed.get(loop)
+            if m is None:
+                m = self._composed[loop] = arm.composed(loop)
+            arm.x = m @ np.array(arm.x.tolist() + rests + firsts)
+        else:
+            for _ in range(loop):
+                first, rest = delay.push(tau)
+                arm.step(rest, first)
         if loop < substeps:
             arm.x = arm.held(substeps - loop) @ np.append(arm.x, tau)
         self.tau_applied_nm = rest

@@ -186,6 +186,18 @@ class ThreeMassArm:
                 x[1] = 0.0  # stiction holds the motor
         self.x = x
 
+    def composed(self, steps: int) -> np.ndarray:
+        """The 6 x (6 + 2 steps) map from ``[x, tau_1..tau_k, first_1..first_k]`` to
+        the state after ``steps`` sub-steps of :meth:`step` without friction, the
+        torques (and first parts, with a split) of each sub-step given."""
+        powers = [np.eye(6)]
+        for _ in range(steps):
+            powers.append(self._ad @ powers[-1])
+        # Sub-step i's input reaches the end through Ad^(k-1-i).
+        taus = [powers[steps - 1 - i] @ self._b_tau for i in range(steps)]
+        firsts = [powers[steps - 1 - i] @ self._b_tau_first for i in range(steps)]
+        return np.column_stack([powers[steps], *taus, *firsts])
+
     def held(self, steps: int) -> np.ndarray:
         """The 6x7 map from ``[x, tau]`` to the state after ``steps`` sub-steps
         with the torque ``tau`` held throughout and no friction (exact ZOH)."""
