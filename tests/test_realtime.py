@@ -265,3 +265,24 @@ def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_int
     finally:
         gc.unfreeze()
         sys.setswitchinterval(before)
+
+
+@pytest.mark.parametrize("dead_time_us", [250.0, 300.0])
+def test_the_realtime_plant_s_composed_sub_steps_are_the_sub_steps_one_by_one(
+        dead_time_us: float) -> None:
+    """A SYNC's sub-steps as one product (friction-free plant) move the arm as the
+    sub-steps one after the other do, for cycles of any length and a dead time
+    that is (250 us) or is not (300 us) a whole number of sub-steps."""
+    from drive_emulator.axis import AxisConfig
+
+    one_product = Axis(arm_params(), AxisConfig(dead_time_s=dead_time_us * 1e-6))
+    stepwise = Axis(arm_params(), AxisConfig(dead_time_s=dead_time_us * 1e-6,
+                                             compose_substeps=False))
+    rng = np.random.default_rng(7)
+    for steps in [4, 4, 3, 5, 1, 0, 8, 4, 2, 4]:
+        tau = float(rng.uniform(-3.0, 3.0))
+        one_product.advance(tau, steps)
+        stepwise.advance(tau, steps)
+        np.testing.assert_allclose(one_product.arm.x, stepwise.arm.x, rtol=1e-9, atol=1e-12)
+        assert one_product.tau_applied_nm == stepwise.tau_applied_nm
+    assert abs(stepwise.arm.x[1]) > 0.1  # the arm did move
