@@ -247,3 +247,19 @@ def receive(bus: _Receiver, deadline_s: float, poll_until_s: float,
             return msg
         now = clock()
     return recv(timeout=max(0.0, deadline_s - now))
+
+
+def broker_priority(loop_priority: int, data_path: str) -> int:
+    """The ``SCHED_FIFO`` priority of a real-time run's embedded bus broker, beside
+    loops at ``loop_priority``.
+
+    On the ``socket`` path every frame passes through the broker: one above the
+    loops, so that it never waits for a loop thread to give up a CPU (a FIFO thread
+    is not preempted by one of its own priority). On the ``ring`` path the frames
+    bypass it and it reads behind them in bulk every few milliseconds: one below
+    the loops, so that such a read never holds a CPU a loop thread wakes up on,
+    and still ahead of every ordinary process (it must keep up with the ring).
+    """
+    if data_path == "ring":
+        return max(1, loop_priority - 1)
+    return min(MAX_PRIORITY, loop_priority + 1)

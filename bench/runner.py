@@ -41,7 +41,7 @@ from bench.lifeline import child_env
 from bench.metrics import MAX_LATE_FRACTION, move_metrics, verdict
 from bench.records import Record, load_record, peak_rss_mib
 from bench.reference import Reference, SCurve, parse_reference
-from bench.rtsched import DEFAULT_SPIN_S, MAX_POLL_S, MAX_PRIORITY
+from bench.rtsched import DEFAULT_SPIN_S, MAX_POLL_S, MAX_PRIORITY, broker_priority
 from bench.telemetry.bustap import RunTap
 from bench.telemetry.config import (
     PublishOptions,
@@ -88,6 +88,8 @@ class Scenario:
         to (-1 = none)
     rt_poll_us : real time: how long the master and the drive poll the bus for a
         frame they expect before they sleep (us; 0 = sleep; :mod:`bench.rtsched`)
+    rt_broker_priority : real time: SCHED_FIFO priority of the embedded bus's broker
+        (-1 = by the data path, :func:`bench.rtsched.broker_priority`; 0 = ordinary)
     faults : fault specs (``--fault``, :mod:`bench.faults.spec`)
     """
 
@@ -112,6 +114,7 @@ class Scenario:
     rt_master_cpu: int = -1
     rt_drive_cpu: int = -1
     rt_poll_us: float = 0.0
+    rt_broker_priority: int = -1
     faults: tuple[str, ...] = ()
     master_heartbeat_ms: int = 0
     heartbeat_consumer_ms: int = 0
@@ -171,8 +174,21 @@ class Scenario:
             raise ConfigError(f"real-time priority {self.rt_priority} outside 0..{MAX_PRIORITY}")
         if min(self.rt_master_cpu, self.rt_drive_cpu) < -1:
             raise ConfigError("a CPU number is >= 0, or -1 for none")
+        if not -1 <= self.rt_broker_priority <= MAX_PRIORITY:
+            raise ConfigError(f"broker priority {self.rt_broker_priority} outside "
+                              f"-1..{MAX_PRIORITY}")
         if not (math.isfinite(self.rt_poll_us) and 0 <= self.rt_poll_us <= MAX_POLL_S * 1e6):
             raise ConfigError(f"poll {self.rt_poll_us} us outside 0..{MAX_POLL_S * 1e6:g}")
+
+    def broker_priority(self) -> int:
+        """The embedded bus broker's SCHED_FIFO priority for this run (0: ordinary)."""
+        if self.clock != "realtime" or not self.rt_priority:
+            return 0
+        if self.rt_broker_priority >= 0:
+            return self.rt_broker_priority
+        from bench.embedded_bus.broker import default_data_path
+
+        return broker_priority(self.rt_priority, default_data_path())
 
     def rt_args(self, cpu: int) -> list[str]:
         """The real-time scheduling flags of a child (none in lockstep)."""
@@ -1168,7 +1184,7 @@ def _run(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None,
         metrics = collect_external(s, bus, out_dir, external, master, outcome, allow_loss,
                                    max_late_fraction)
     else:
-        with _bus_service(bus, s.rt_priority if s.clock == "realtime" else 0) as bus_gone:
+        with _bus_service(bus, s.broker_priority()) as bus_gone:
             try:
                 outcome = execute(s, bus, out_dir, timeout_s, recording, run_name, bus_gone)
             except ControllerDied as err:

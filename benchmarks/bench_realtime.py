@@ -75,7 +75,8 @@ def uptime() -> str:
 
 def scenario(ts_us: float, duration_s: float, option: str, spin_us: float,
              priority: int, poll_us: float = 0.0,
-             poll_spin_us: float = 0.0) -> tuple[Scenario, RecordingPlan]:
+             poll_spin_us: float = 0.0,
+             broker_priority: int = -1) -> tuple[Scenario, RecordingPlan]:
     clock = "lockstep" if option == "lockstep" else "realtime"
     cpus = sorted(os.sched_getaffinity(0))
     parts = option.split("+")
@@ -85,14 +86,15 @@ def scenario(ts_us: float, duration_s: float, option: str, spin_us: float,
                  rt_priority=priority if fifo else 0,
                  rt_master_cpu=cpus[-1] if fifo else -1,
                  rt_drive_cpu=cpus[-2] if fifo and len(cpus) > 1 else -1,
-                 rt_poll_us=poll_us if poll else 0.0)
+                 rt_poll_us=poll_us if poll else 0.0, rt_broker_priority=broker_priority)
     return s, RecordingPlan(telemetry=option.endswith("telemetry"))
 
 
 def one(ts_us: float, duration_s: float, option: str, spin_us: float, priority: int,
         work: Path, path: str = "socket", stages: bool = False, poll_us: float = 0.0,
-        poll_spin_us: float = 0.0) -> dict[str, Any]:
-    s, plan = scenario(ts_us, duration_s, option, spin_us, priority, poll_us, poll_spin_us)
+        poll_spin_us: float = 0.0, broker_priority: int = -1) -> dict[str, Any]:
+    s, plan = scenario(ts_us, duration_s, option, spin_us, priority, poll_us, poll_spin_us,
+                       broker_priority)
     out = work / f"{option}-{ts_us:g}-{time.monotonic_ns()}"
     t0 = time.monotonic()
     old = os.environ.get(ENV_PATH)
@@ -258,7 +260,7 @@ def sweep(args: argparse.Namespace, work: Path, hogs: int) -> list[dict[str, Any
         for ts in args.ts_us:
             for option, path in [(o, x) for o in args.options for x in args.paths]:
                 r = one(ts, args.duration, option, args.spin_us, args.priority, work, path,
-                        args.stages, args.poll_us, args.poll_spin_us)
+                        args.stages, args.poll_us, args.poll_spin_us, args.broker_priority)
                 r["hogs"] = hogs
                 r["uptime"] = uptime()
                 print(f"  Ts {ts:g} us {option:22s} {path:6s} hogs {hogs}: "
@@ -289,6 +291,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--poll-spin-us", type=float, default=DEFAULT_POLL_SPIN_US,
                    help="the busy-wait before each SYNC in the poll options (default "
                    "%(default)s)")
+    p.add_argument("--broker-priority", type=int, default=-1,
+                   help="the broker's SCHED_FIFO priority in the fifo options (-1 = by the "
+                   "data path, as hilbench run --rt-broker-priority; default %(default)s)")
     p.add_argument("--priority", type=int, default=40, help="SCHED_FIFO priority (default 40)")
     p.add_argument("--hogs", type=int, default=0,
                    help="also repeat every real-time run with this many CPU-hog processes")

@@ -138,6 +138,11 @@ def add_subparser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
                     help="pin the drive's loop thread to this CPU (-1 = no pinning, default)")
     rt.add_argument("--rt-poll-us", type=number(ge=0, le=MAX_POLL_S * 1e6, unit=" us"),
                     default=0.0, help=POLL_HELP.removeprefix("real time: "))
+    rt.add_argument("--rt-broker-priority", type=integer(ge=-1, le=MAX_PRIORITY), default=-1,
+                    help="SCHED_FIFO priority of the run's embedded bus broker with "
+                    "--rt-priority (-1 = by the data path, default: one above the loops on "
+                    "the socket path, where every frame passes through it, one below on the "
+                    "ring path, where it reads behind; 0 = ordinary scheduling)")
     add_recording_arguments(p)
     g = p.add_argument_group(
         "controller under test", "Run your own master instead of the bench's: the bench "
@@ -387,7 +392,8 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
             reference=args.reference,
             rt_spin_us=args.rt_spin_us, rt_priority=args.rt_priority,
             rt_master_cpu=args.rt_master_cpu, rt_drive_cpu=args.rt_drive_cpu,
-            rt_poll_us=args.rt_poll_us, faults=tuple(args.fault),
+            rt_poll_us=args.rt_poll_us, rt_broker_priority=args.rt_broker_priority,
+            faults=tuple(args.fault),
             master_heartbeat_ms=args.master_heartbeat_ms,
             heartbeat_consumer_ms=args.heartbeat_consumer_ms, on_reboot=args.on_reboot,
         )
