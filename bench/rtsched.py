@@ -133,7 +133,7 @@ def apply(want: Scheduling) -> Granted:
     policy = os.sched_getscheduler(0)
     return Granted("fifo" if policy == os.SCHED_FIFO else "other",
                    os.sched_getparam(0).sched_priority, tuple(sorted(os.sched_getaffinity(0))),
-                   tuple(refused), want.poll_s * 1e6)
+                   tuple(refused), round(want.poll_s * 1e6, 3))
 
 
 def add_arguments(p: argparse.ArgumentParser, cpu_help: str) -> None:
