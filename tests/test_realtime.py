@@ -286,3 +286,40 @@ def test_the_realtime_plant_s_composed_sub_steps_are_the_sub_steps_one_by_one(
         np.testing.assert_allclose(one_product.arm.x, stepwise.arm.x, rtol=1e-9, atol=1e-12)
         assert one_product.tau_applied_nm == stepwise.tau_applied_nm
     assert abs(stepwise.arm.x[1]) > 0.1  # the arm did move
+
+
+def test_a_realtime_run_with_fifo_pinning_and_poll_applies_them_in_its_children(
+        tmp_path: Path) -> None:
+    """The loop options reach the drive's and the controller's processes: each loop
+    thread pinned to its CPU and polling as asked, FIFO where permitted (else the
+    refusal is named); the run is valid or says why not."""
+    import os
+
+    from bench import rtsched
+
+    cpus = sorted(os.sched_getaffinity(0))
+    master_cpu, drive_cpu = cpus[-1], cpus[0]
+    s = Scenario(clock="realtime", duration_s=0.3, rt_priority=10, rt_master_cpu=master_cpu,
+                 rt_drive_cpu=drive_cpu, rt_poll_us=80.0, rt_spin_us=50.0)
+    result = run(s, BusConfig(channel=f"rtp{os.getpid() % 100000}"), tmp_path / "rt")
+    m = result.metrics
+    for got, cpu in ((m["loop_timing"]["scheduling"], master_cpu),
+                     (m["loop_timing"]["drive_scheduling"], drive_cpu)):
+        assert got["cpus"] == [cpu]
+        assert got["poll_us"] == pytest.approx(80.0)
+        if got["refused"]:
+            assert got["policy"] == "other" and "SCHED_FIFO" in " ".join(got["refused"])
+        else:
+            assert got["policy"] == "fifo" and got["priority"] == 10
+    late = max(m["late_cycles"], m["missing_rpdo_cycles"]) / m["cycles"]
+    assert ("late_cycles" in m["verdict"]["reasons"]) == (late > MAX_LATE_FRACTION)
+    if late > MAX_LATE_FRACTION:
+        assert result.exit_code == EXIT_INVALID
+    # The broker's priority follows the data path unless given.
+    assert s.broker_priority() == rtsched.broker_priority(10, os.environ.get(
+        "HILBENCH_BUS_PATH") or "socket")
+    assert rtsched.broker_priority(10, "socket") == 11
+    assert rtsched.broker_priority(10, "ring") == 9
+    assert rtsched.broker_priority(rtsched.MAX_PRIORITY, "socket") == rtsched.MAX_PRIORITY
+    assert Scenario(clock="realtime", rt_priority=10, rt_broker_priority=0).broker_priority() == 0
+    assert Scenario(clock="lockstep", rt_priority=10).broker_priority() == 0

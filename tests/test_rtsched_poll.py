@@ -133,3 +133,20 @@ def test_a_stage_log_writes_its_columns_and_the_collections_it_saw(
     assert list(data["a"]) == [0.0, 1.0, 2.0] and list(data["b"]) == [0.0, 2.0, 4.0]
     assert len(data["gc"]) == len(data["gc_generation"]) >= 1
     assert 0.0 in list(data["gc_generation"])
+
+
+@pytest.mark.parametrize("flag", [["--rt-poll-us", "20000"], ["--rt-poll-us", "-1"],
+                                  ["--rt-broker-priority", "50"]])
+def test_a_poll_or_broker_priority_out_of_range_is_refused_with_exit_2(
+        flag: list[str], tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from bench.commands._args import EXIT_USAGE
+
+    r = subprocess.run([sys.executable, "-m", "bench.cli", "run", "--clock", "realtime",
+                        *flag, "--out", str(tmp_path / "x")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == EXIT_USAGE
+    assert flag[0] in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
