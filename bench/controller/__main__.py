@@ -196,11 +196,14 @@ class RecordSpool:
                       and isinstance(getattr(rec, f.name), list)}
 
     def on_cycle(self, cycle: int) -> None:
-        """Per-cycle hook (after telemetry's)."""
+        """Per-cycle hook (after telemetry's). A deferred writer's pieces are written
+        by :meth:`work` (``Master.on_idle``), in the time before the next SYNC."""
         if len(self.rec.time_s) >= SPILL_ROWS:
             self.spill(cycle)
-        elif self.writer.deferred:
-            self.writer.work()  # one piece, in the time before the next SYNC
+
+    def work(self) -> None:
+        """One piece of a deferred writer's rows (``Master.on_idle``)."""
+        self.writer.work()
 
     def spill(self, cycle: int | None) -> None:
         """Write every row, and the frames of cycles before ``cycle`` (None: all)."""
@@ -324,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
             spool.on_cycle(cycle)
 
     master.on_cycle = on_cycle
+    if spool is not None and spool.writer.deferred:
+        master.on_idle = spool.work
     master.fault_hook = fault_hook
     code = 0
     stop: dict[str, object] | None = None

@@ -343,6 +343,10 @@ class Master:
         #: Times the master re-learnt TPDO2's phase (``sync_skew`` changed).
         self.rephased = 0
         self._skew_unsure = self._skew_waiting = False
+        #: Real time: called once a cycle when its RPDO is out, before its SYNC: work
+        #: that can wait (a deferred record writer's piece), so that it never sits
+        #: between the TPDOs and the command.
+        self.on_idle: Callable[[], object] | None = None
         #: Called once per control cycle with the SYNC number (master-side faults).
         self.fault_hook: Callable[[int], None] | None = None
         #: The master's heartbeat period in SYNCs (0: it sends none).
@@ -587,6 +591,8 @@ class Master:
             self._send((self._rpdo1, rpdo, self._cycle))
         if st is not None:
             st[0](time.perf_counter())  # law done, RPDO sent
+        if self.on_idle is not None:
+            self.on_idle()
         spin = self.cfg.spin_s
         while (now := time.perf_counter()) < sync_at:
             # Sleep up to the spin window, then busy-wait: a sleep ends late by
