@@ -113,10 +113,18 @@ SWITCH_INTERVAL_S = 50e-6
 
 def apply(want: Scheduling) -> Granted:
     """Apply ``want`` to the calling thread as far as permitted, freeze the heap
-    (:func:`freeze_heap`) and shorten the interpreter's switch interval
-    (:data:`SWITCH_INTERVAL_S`: a publisher or record-writer thread hands the lock
-    back within it); return what the thread got."""
+    (:func:`freeze_heap`), switch the cyclic garbage collector off and shorten the
+    interpreter's switch interval (:data:`SWITCH_INTERVAL_S`: a publisher or
+    record-writer thread hands the lock back within it); return what the thread got.
+
+    Without the collector the loop's objects are still freed by reference counting
+    as they go (a cycle's frames and records form no reference cycles); a real-time
+    master collected about 11 times a second otherwise (generation 0 after 700
+    allocations, tens to hundreds of microseconds each, more for generation 1), at
+    random cycles. The process ends with the run; :func:`collect_again` turns the
+    collector back on for one that goes on."""
     freeze_heap()
+    gc.disable()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     refused: list[str] = []
     if want.cpu is not None:
@@ -134,6 +142,11 @@ def apply(want: Scheduling) -> Granted:
     return Granted("fifo" if policy == os.SCHED_FIFO else "other",
                    os.sched_getparam(0).sched_priority, tuple(sorted(os.sched_getaffinity(0))),
                    tuple(refused), round(want.poll_s * 1e6, 3))
+
+
+def collect_again() -> None:
+    """The cyclic garbage collector on again after :func:`apply`."""
+    gc.enable()
 
 
 def add_arguments(p: argparse.ArgumentParser, cpu_help: str) -> None:

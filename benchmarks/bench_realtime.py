@@ -143,6 +143,8 @@ STAGES = (
     ("round trip", "master: the SYNC's instant -> its TPDOs in (on-time cycles)"),
     ("law + RPDO", "TPDOs in -> law stepped, records, RPDO sent"),
     ("left to wait", "RPDO sent -> the next SYNC's instant (negative: late)"),
+    ("master idle work", "RPDO sent -> the master's deferred record piece written"),
+    ("drive after SYNC", "TPDOs sent -> the drive's record and telemetry work done"),
 )
 
 
@@ -165,7 +167,8 @@ def stage_figures(directory: Path, ts_us: float) -> dict[str, Any]:
     j = np.minimum(j, len(rx) - 1)
     nxt = np.append(due[1:], np.inf)
     ok &= rx[j] < nxt
-    d_rx, d_step, d_tx = (np.where(ok, d[c][j], np.nan) for c in ("rx", "stepped", "tx"))
+    d_rx, d_step, d_tx, d_done = (np.where(ok, d[c][j], np.nan)
+                                  for c in ("rx", "stepped", "tx", "done"))
     # rpdo[k + 1] is the law of cycle k (logged at the start of the next exchange).
     law_done = np.append(rpdo[1:], np.nan)[:n]
     spans = {
@@ -177,6 +180,8 @@ def stage_figures(directory: Path, ts_us: float) -> dict[str, Any]:
         "round trip": tpdo - due,
         "law + RPDO": law_done - tpdo,
         "left to wait": np.append(due[1:], np.nan)[:n] - law_done,
+        "master idle work": m["idle"] - rpdo,
+        "drive after SYNC": d_done - d_tx,
     }
     out: dict[str, Any] = {"cycles": n, "matched": int(ok.sum()),
                            "late": int(np.isnan(tpdo).sum())}

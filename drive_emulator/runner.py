@@ -254,6 +254,8 @@ def serve(
                 spill()
             elif realtime and writer is not None and is_sync:
                 writer.work()  # one piece of the record, in the time before the next SYNC
+            if st is not None and is_sync:
+                st[5](clock())  # the record and telemetry work after the SYNC done
             if run_for_s is not None and is_sync:
                 if enabled_at_s is None and node.drive.state == State.OPERATION_ENABLED:
                     enabled_at_s = node.axis.time_s
@@ -277,6 +279,8 @@ def serve(
             # A stop request from now on waits for the record to be written.
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if realtime and scheduling is not None:
+            rtsched.collect_again()  # the loop is over (rtsched.apply stopped it)
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
         bus.shutdown()
@@ -298,8 +302,8 @@ def serve(
 
 #: Stage time stamps per SYNC of a real-time drive (:class:`bench.rtsched.StageLog`):
 #: the SYNC's bus stamp, its arrival in the loop, the plant stepped, the TPDOs sent,
-#: and the plant's sub-steps for it.
-DRIVE_STAGES = ("bus", "rx", "stepped", "tx", "substeps")
+#: the plant's sub-steps for it, and the record and telemetry work after it done.
+DRIVE_STAGES = ("bus", "rx", "stepped", "tx", "substeps", "done")
 
 #: Receive timeouts may end this late (the embedded bus's SO_RCVTIMEO is
 #: kernel-tick granular), so a timer closer than this is waited for in naps.

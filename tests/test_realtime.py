@@ -243,7 +243,7 @@ def test_a_broker_killed_before_its_clients_connect_fails_the_run_at_once(
     assert time.monotonic() - t0 < 15.0 * timing_slack()
 
 
-def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_interval(
+def test_a_loop_thread_s_scheduling_freezes_the_heap_stops_the_gc_and_shortens_the_switch(
 ) -> None:
     """What a real-time loop asks for on top of SCHED_FIFO: the set-up's objects out of
     the collector's reach, and other threads handing the interpreter lock back within
@@ -262,7 +262,11 @@ def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_int
         assert gc.get_freeze_count() > 1000
         assert sys.getswitchinterval() == pytest.approx(rtsched.SWITCH_INTERVAL_S)
         assert rtsched.SWITCH_INTERVAL_S < 0.005
+        assert not gc.isenabled()  # no collection at a random cycle
+        rtsched.collect_again()
+        assert gc.isenabled()
     finally:
+        gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(before)
 

@@ -108,7 +108,10 @@ def test_the_drive_sleeps_until_its_poll_window_then_polls_for_the_sync(
 def test_the_poll_window_is_bounded() -> None:
     with pytest.raises(ValueError, match="poll"):
         rtsched.Scheduling(poll_s=rtsched.MAX_POLL_S * 2)
-    got = rtsched.apply(rtsched.Scheduling(poll_s=100e-6))
+    try:
+        got = rtsched.apply(rtsched.Scheduling(poll_s=100e-6))
+    finally:
+        rtsched.collect_again()
     assert got.to_dict()["poll_us"] == pytest.approx(100.0)
 
 

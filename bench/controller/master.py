@@ -593,6 +593,8 @@ class Master:
             st[0](time.perf_counter())  # law done, RPDO sent
         if self.on_idle is not None:
             self.on_idle()
+        if st is not None:
+            st[4](time.perf_counter())  # the idle work done
         spin = self.cfg.spin_s
         while (now := time.perf_counter()) < sync_at:
             # Sleep up to the spin window, then busy-wait: a sleep ends late by
@@ -643,6 +645,9 @@ class Master:
         except DriveError:
             stop_safely(self)
             raise
+        finally:
+            if self.scheduling is not None:
+                rtsched.collect_again()  # the loop is over (rtsched.apply stopped it)
 
     def _run(self, duration_s: float) -> ControllerRecord:
         cfg, rec = self.cfg, self.record
@@ -971,8 +976,8 @@ _BOOT_UP = nmt.encode_heartbeat(NmtState.BOOT_UP)
 _SYNC_FRAME = (cob.SYNC_ID, b"")
 #: Stage time stamps of a real-time cycle (:class:`bench.rtsched.StageLog`): the law
 #: done and its RPDO sent, the wait for the SYNC's instant over, the SYNC sent, the
-#: SYNC's TPDOs in (NaN: late).
-MASTER_STAGES = ("rpdo", "due", "sync", "tpdo")
+#: SYNC's TPDOs in (NaN: late), the idle work (:attr:`Master.on_idle`) done.
+MASTER_STAGES = ("rpdo", "due", "sync", "tpdo", "idle")
 
 
 class TpdoLossError(DriveTimeoutError):
