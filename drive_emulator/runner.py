@@ -182,8 +182,18 @@ def serve(
                 now = clock()
                 for cob_id, data in node.poll(now):
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
-                timeout, nap = _wait(node.next_deadline_s(), now)
-                if poll_s and (due := last_sync_bus + ts_s) + poll_s > now:
+                timer = node.next_deadline_s()
+                timeout, nap = _wait(timer, now)
+                due = last_sync_bus + ts_s  # the next SYNC's instant, by the last one
+                if nap and due + ts_s > now:
+                    # A timer is close (naps instead of a coarse receive timeout): never
+                    # nap across the next SYNC's instant (its poll window's start), or
+                    # the SYNC waits for the nap's end.
+                    nap = min(nap, max(_NAP_MIN_S, due - poll_s - now))
+                if poll_s and due + poll_s > now:
+                    if now >= due - poll_s and nap:
+                        # In the poll window with a timer close: poll up to the timer.
+                        timeout, nap = max(0.0, min(timer or now, due + poll_s) - now), 0.0
                     msg = _poll_for_sync(bus, now, timeout, due, poll_s)
                 else:
                     msg = bus.recv(timeout=timeout)
@@ -309,6 +319,8 @@ DRIVE_STAGES = ("bus", "rx", "stepped", "tx", "substeps", "done")
 #: kernel-tick granular), so a timer closer than this is waited for in naps.
 _COARSE_S = 0.01
 _NAP_S = 0.0005
+#: The shortest nap when a SYNC is due sooner (s).
+_NAP_MIN_S = 50e-6
 
 
 def _poll_for_sync(bus: can.BusABC, now: float, timeout: float, due: float,
