@@ -185,11 +185,7 @@ def serve(
                 timer = node.next_deadline_s()
                 timeout, nap = _wait(timer, now)
                 due = last_sync_bus + ts_s  # the next SYNC's instant, by the last one
-                if nap and due + ts_s > now:
-                    # A timer is close (naps instead of a coarse receive timeout): never
-                    # nap across the next SYNC's instant (its poll window's start), or
-                    # the SYNC waits for the nap's end.
-                    nap = min(nap, max(_NAP_MIN_S, due - poll_s - now))
+                nap = _nap_before_sync(nap, now, due, ts_s, poll_s)
                 if poll_s and due + poll_s > now:
                     if now >= due - poll_s and nap:
                         # In the poll window with a timer close: poll up to the timer.
@@ -321,6 +317,17 @@ _COARSE_S = 0.01
 _NAP_S = 0.0005
 #: The shortest nap when a SYNC is due sooner (s).
 _NAP_MIN_S = 50e-6
+
+
+def _nap_before_sync(nap: float, now: float, due: float, ts_s: float, poll_s: float) -> float:
+    """The nap of :func:`_wait` (a timer is close, so the loop naps instead of a
+    coarse receive timeout), cut so that it never lasts past the next SYNC's instant
+    ``due`` (its poll window's start with ``poll_s``): a SYNC that came during a nap
+    would wait for its end. Not cut (a SYNC is not expected) once ``due`` is more
+    than a cycle ``ts_s`` past."""
+    if not nap or due + ts_s <= now:
+        return nap
+    return min(nap, max(_NAP_MIN_S, due - poll_s - now))
 
 
 def _poll_for_sync(bus: can.BusABC, now: float, timeout: float, due: float,

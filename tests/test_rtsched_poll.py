@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from bench import rtsched
-from drive_emulator.runner import _poll_for_sync
+from drive_emulator.runner import _NAP_MIN_S, _NAP_S, _nap_before_sync, _poll_for_sync
 
 
 class Spy:
@@ -153,3 +153,19 @@ def test_a_poll_or_broker_priority_out_of_range_is_refused_with_exit_2(
     assert r.returncode == EXIT_USAGE
     assert flag[0] in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_a_nap_before_a_close_timer_ends_at_the_next_sync_s_instant() -> None:
+    ts = 250e-6
+    # A SYNC due in 120 us: the 0.5 ms nap is cut to it (to its poll window with a poll).
+    assert _nap_before_sync(_NAP_S, 10.0, 10.0 + 120e-6, ts, 0.0) == pytest.approx(120e-6)
+    assert _nap_before_sync(_NAP_S, 10.0, 10.0 + 120e-6, ts, 50e-6) == pytest.approx(70e-6)
+    assert _nap_before_sync(_NAP_S, 10.0, 10.0 + 120e-6, ts, 100e-6) == _NAP_MIN_S
+    # Due now or just past (the SYNC is late): short naps only.
+    assert _nap_before_sync(_NAP_S, 10.0, 10.0 - 50e-6, ts, 0.0) == _NAP_MIN_S
+    # No SYNC expected (none yet, or the master stopped): the nap stands; no nap stays none.
+    assert _nap_before_sync(_NAP_S, 10.0, float("-inf"), ts, 0.0) == _NAP_S
+    assert _nap_before_sync(_NAP_S, 10.0, 10.0 - 2 * ts, ts, 0.0) == _NAP_S
+    assert _nap_before_sync(0.0, 10.0, 10.0 + 120e-6, ts, 0.0) == 0.0
+    # A SYNC far off: the nap stands.
+    assert _nap_before_sync(_NAP_S, 10.0, 10.0 + 0.2, 1.0, 0.0) == _NAP_S
