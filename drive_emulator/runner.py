@@ -122,6 +122,13 @@ def serve(
         for why in got.refused:
             log.warning("real-time scheduling refused, running without: %s", why)
         granted = got.to_dict()
+    # $HILBENCH_RT_STAGES: per-SYNC time stamps for bench_realtime.py --stages.
+    stages = rtsched.stage_log("drive", DRIVE_STAGES) if realtime else None
+    st = tuple(stages.add(c) for c in DRIVE_STAGES) if stages is not None else None
+    after_step = 0.0
+    # Real time: poll for the SYNC around when it is due (rtsched.Scheduling.poll_s).
+    poll_s = scheduling.poll_s if realtime and scheduling is not None else 0.0
+    ts_s = node.axis.config.ts_s
     clock = time.monotonic
     # Frame time stamps are time.time() (python-can); the node runs on monotonic.
     epoch_offset = time.time() - clock()
@@ -175,8 +182,19 @@ def serve(
                 now = clock()
                 for cob_id, data in node.poll(now):
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
-                timeout, nap = _wait(node.next_deadline_s(), now)
-            msg = bus.recv(timeout=timeout)
+                timer = node.next_deadline_s()
+                timeout, nap = _wait(timer, now)
+                due = last_sync_bus + ts_s  # the next SYNC's instant, by the last one
+                nap = _nap_before_sync(nap, now, due, ts_s, poll_s)
+                if poll_s and due + poll_s > now:
+                    if now >= due - poll_s and nap:
+                        # In the poll window with a timer close: poll up to the timer.
+                        timeout, nap = max(0.0, min(timer or now, due + poll_s) - now), 0.0
+                    msg = _poll_for_sync(bus, now, timeout, due, poll_s)
+                else:
+                    msg = bus.recv(timeout=timeout)
+            else:
+                msg = bus.recv(timeout=timeout)
             if stop is not None and stop.is_set():
                 break
             if msg is None:
@@ -217,6 +235,8 @@ def serve(
                         send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
             # One reading for both: the plant advances by the period the drive timed.
             frames = on_frame(cid, bytes(msg.data), arrived if realtime else None)
+            if st is not None:
+                after_step = clock()
             if send_frames is not None:
                 # One system call for the TPDOs of a SYNC, no messages built (the
                 # embedded bus has it).
@@ -228,12 +248,20 @@ def serve(
             else:
                 for cob_id, data in frames:
                     send(make(arbitration_id=cob_id, data=data, is_extended_id=False))
+            if st is not None and is_sync:
+                st[0](msg.timestamp - epoch_offset if msg.timestamp else math.nan)
+                st[1](wire.sync_rx_s[-1])
+                st[2](after_step)
+                st[3](clock())
+                st[4](float(getattr(node, "_since_sample", 0)))
             if tap is not None:
                 tap.poll()
             if spill is not None and len(time_s) >= SPILL_ROWS:
                 spill()
             elif realtime and writer is not None and is_sync:
                 writer.work()  # one piece of the record, in the time before the next SYNC
+            if st is not None and is_sync:
+                st[5](clock())  # the record and telemetry work after the SYNC done
             if run_for_s is not None and is_sync:
                 if enabled_at_s is None and node.drive.state == State.OPERATION_ENABLED:
                     enabled_at_s = node.axis.time_s
@@ -257,9 +285,13 @@ def serve(
             # A stop request from now on waits for the record to be written.
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
             signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if realtime and scheduling is not None:
+            rtsched.collect_again()  # the loop is over (rtsched.apply stopped it)
         cpu = {"loop_thread_cpu_s": time.thread_time() - cpu0[0],
                "process_cpu_s": time.process_time() - cpu0[1]}
         bus.shutdown()
+        if stages is not None:
+            stages.save()
         if telemetry is not None:
             telemetry.close(timeout_s=5.0)
         if writer is not None:
@@ -274,10 +306,49 @@ def serve(
     return code
 
 
+#: Stage time stamps per SYNC of a real-time drive (:class:`bench.rtsched.StageLog`):
+#: the SYNC's bus stamp, its arrival in the loop, the plant stepped, the TPDOs sent,
+#: the plant's sub-steps for it, and the record and telemetry work after it done.
+DRIVE_STAGES = ("bus", "rx", "stepped", "tx", "substeps", "done")
+
 #: Receive timeouts may end this late (the embedded bus's SO_RCVTIMEO is
 #: kernel-tick granular), so a timer closer than this is waited for in naps.
 _COARSE_S = 0.01
 _NAP_S = 0.0005
+#: The shortest nap when a SYNC is due sooner (s).
+_NAP_MIN_S = 50e-6
+
+
+def _nap_before_sync(nap: float, now: float, due: float, ts_s: float, poll_s: float) -> float:
+    """The nap of :func:`_wait` (a timer is close, so the loop naps instead of a
+    coarse receive timeout), cut so that it never lasts past the next SYNC's instant
+    ``due`` (its poll window's start with ``poll_s``): a SYNC that came during a nap
+    would wait for its end. Not cut (a SYNC is not expected) once ``due`` is more
+    than a cycle ``ts_s`` past."""
+    if not nap or due + ts_s <= now:
+        return nap
+    return min(nap, max(_NAP_MIN_S, due - poll_s - now))
+
+
+def _poll_for_sync(bus: can.BusABC, now: float, timeout: float, due: float,
+                   poll_s: float) -> can.Message | None:
+    """A real-time drive's receive with a poll window of ``poll_s`` either side of
+    the next SYNC's instant ``due`` (monotonic s): before the window, what is queued
+    or a sleep up to its start (None: the loop calls again); in it, the bus polled
+    (:func:`bench.rtsched.receive`) until the window's end, then a receive asleep
+    for the rest of ``timeout``.
+
+    The sleep before the window is ``time.sleep`` (a high-resolution timer; a
+    receive timeout is kernel-tick granular, :data:`_COARSE_S`): a frame that
+    comes meanwhile (an RPDO, an SDO request) waits at most until the window opens,
+    before the SYNC it belongs to."""
+    start = due - poll_s
+    if now < start:
+        msg = bus.recv(timeout=0.0)
+        if msg is None:
+            time.sleep(min(timeout, start - now))
+        return msg
+    return rtsched.receive(bus, now + timeout, due + poll_s, time.monotonic)
 
 
 def _bus_time(stamp_s: float, epoch_offset_s: float, arrived_s: float,

@@ -243,7 +243,7 @@ def test_a_broker_killed_before_its_clients_connect_fails_the_run_at_once(
     assert time.monotonic() - t0 < 15.0 * timing_slack()
 
 
-def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_interval(
+def test_a_loop_thread_s_scheduling_freezes_the_heap_stops_the_gc_and_shortens_the_switch(
 ) -> None:
     """What a real-time loop asks for on top of SCHED_FIFO: the set-up's objects out of
     the collector's reach, and other threads handing the interpreter lock back within
@@ -262,6 +262,68 @@ def test_a_loop_thread_s_scheduling_freezes_the_heap_and_shortens_the_switch_int
         assert gc.get_freeze_count() > 1000
         assert sys.getswitchinterval() == pytest.approx(rtsched.SWITCH_INTERVAL_S)
         assert rtsched.SWITCH_INTERVAL_S < 0.005
+        assert not gc.isenabled()  # no collection at a random cycle
+        rtsched.collect_again()
+        assert gc.isenabled()
     finally:
+        gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(before)
+
+
+@pytest.mark.parametrize("dead_time_us", [250.0, 300.0])
+def test_the_realtime_plant_s_composed_sub_steps_are_the_sub_steps_one_by_one(
+        dead_time_us: float) -> None:
+    """A SYNC's sub-steps as one product (friction-free plant) move the arm as the
+    sub-steps one after the other do, for cycles of any length and a dead time
+    that is (250 us) or is not (300 us) a whole number of sub-steps."""
+    from drive_emulator.axis import AxisConfig
+
+    one_product = Axis(arm_params(), AxisConfig(dead_time_s=dead_time_us * 1e-6))
+    stepwise = Axis(arm_params(), AxisConfig(dead_time_s=dead_time_us * 1e-6,
+                                             compose_substeps=False))
+    rng = np.random.default_rng(7)
+    for steps in [4, 4, 3, 5, 1, 0, 8, 4, 2, 4]:
+        tau = float(rng.uniform(-3.0, 3.0))
+        one_product.advance(tau, steps)
+        stepwise.advance(tau, steps)
+        np.testing.assert_allclose(one_product.arm.x, stepwise.arm.x, rtol=1e-9, atol=1e-12)
+        assert one_product.tau_applied_nm == stepwise.tau_applied_nm
+    assert abs(stepwise.arm.x[1]) > 0.1  # the arm did move
+
+
+def test_a_realtime_run_with_fifo_pinning_and_poll_applies_them_in_its_children(
+        tmp_path: Path) -> None:
+    """The loop options reach the drive's and the controller's processes: each loop
+    thread pinned to its CPU and polling as asked, FIFO where permitted (else the
+    refusal is named); the run is valid or says why not."""
+    import os
+
+    from bench import rtsched
+
+    cpus = sorted(os.sched_getaffinity(0))
+    master_cpu, drive_cpu = cpus[-1], cpus[0]
+    s = Scenario(clock="realtime", duration_s=0.3, rt_priority=10, rt_master_cpu=master_cpu,
+                 rt_drive_cpu=drive_cpu, rt_poll_us=80.0, rt_spin_us=50.0)
+    result = run(s, BusConfig(channel=f"rtp{os.getpid() % 100000}"), tmp_path / "rt")
+    m = result.metrics
+    for got, cpu in ((m["loop_timing"]["scheduling"], master_cpu),
+                     (m["loop_timing"]["drive_scheduling"], drive_cpu)):
+        assert got["cpus"] == [cpu]
+        assert got["poll_us"] == pytest.approx(80.0)
+        if got["refused"]:
+            assert got["policy"] == "other" and "SCHED_FIFO" in " ".join(got["refused"])
+        else:
+            assert got["policy"] == "fifo" and got["priority"] == 10
+    late = max(m["late_cycles"], m["missing_rpdo_cycles"]) / m["cycles"]
+    assert ("late_cycles" in m["verdict"]["reasons"]) == (late > MAX_LATE_FRACTION)
+    if late > MAX_LATE_FRACTION:
+        assert result.exit_code == EXIT_INVALID
+    # The broker's priority follows the data path unless given.
+    assert s.broker_priority() == rtsched.broker_priority(10, os.environ.get(
+        "HILBENCH_BUS_PATH") or "socket")
+    assert rtsched.broker_priority(10, "socket") == 11
+    assert rtsched.broker_priority(10, "ring") == 9
+    assert rtsched.broker_priority(rtsched.MAX_PRIORITY, "socket") == rtsched.MAX_PRIORITY
+    assert Scenario(clock="realtime", rt_priority=10, rt_broker_priority=0).broker_priority() == 0
+    assert Scenario(clock="lockstep", rt_priority=10).broker_priority() == 0
