@@ -997,28 +997,25 @@ class EmbeddedBus(can.BusABC):
                 return None
             if not ready:
                 return self._ring_events.pop(0)
-            i = self._ready_pos
-            msg = ready[i]
-            i += 1
-            if i == len(ready):
-                ready.clear()
-                i = 0
-            self._ready_pos = i
-            return msg
+            return self._pop_ready(ready)
+
+    def _pop_ready(self, ready: list[can.Message]) -> can.Message:
+        """The next of the messages the core took (with ``_rx_lock`` held)."""
+        i = self._ready_pos
+        msg = ready[i]
+        i += 1
+        if i == len(ready):
+            ready.clear()
+            i = 0
+        self._ready_pos = i
+        return msg
 
     def _c_recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         with self._rx_lock:
             while True:
                 ready = self._ready
                 if ready:
-                    i = self._ready_pos
-                    msg = ready[i]
-                    i += 1
-                    if i == len(ready):
-                        ready.clear()
-                        i = 0
-                    self._ready_pos = i
-                    return msg, True  # the core applied the filters
+                    return self._pop_ready(ready), True  # the core applied the filters
                 if self._ring_events:
                     return self._ring_events.pop(0), True
                 if not self._ring_fill(timeout):
