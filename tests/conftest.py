@@ -19,6 +19,19 @@ from drive_emulator.runner import serve
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """With ``$HILBENCH_REQUIRE_RING_CORE`` set (CI sets it), a missing compiled
+    ring core fails the run instead of skipping its tests: the install is
+    allowed to go without it (no compiler), CI is not."""
+    if os.environ.get("HILBENCH_REQUIRE_RING_CORE"):
+        from bench.embedded_bus import ring
+
+        if ring.load_core() is None:
+            raise pytest.UsageError(
+                "the ring's compiled core (bench/embedded_bus/_ringcore.c) is not built, and "
+                "$HILBENCH_REQUIRE_RING_CORE asks for it: see tools/bootstrap's output")
+
+
 def _children() -> set[int]:
     """Pids of this process's live children (Linux /proc)."""
     me = os.getpid()
