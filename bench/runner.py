@@ -538,10 +538,10 @@ def execute(s: Scenario, bus: BusConfig, out_dir: Path, timeout_s: float | None 
     # The tees close after the processes stopped, with their last lines read.
     # Exit order: the processes are stopped first, then the tap takes the last frames.
     with _tees(logs) as tees, contextlib.ExitStack() as stack, _processes() as procs:
-        # The recorder starts beside the drive and the controller (their publishers
-        # wait for it): a run does not pay its start-up before theirs.
-        started = _start_telemetry(s, bus, plan, out_dir, run_name, env, tees, procs, stack,
-                                   parallel=True)
+        # The recorder is subscribed before the drive and the controller start. Started
+        # beside them, on a slow machine (the vcan VM tier) their publishers' wait for
+        # it ran out before it subscribed, and the run's stop then waited on it.
+        started = _start_telemetry(s, bus, plan, out_dir, run_name, env, tees, procs, stack)
         recorder, tap, telemetry = started.recorder, started.tap, started.args
         drive = tees["drive"].start(_drive_args(s, bus, out_dir / DRIVE_RECORD, telemetry),
                                     env)

@@ -154,7 +154,7 @@ def test_publishers_retry_a_recorder_that_is_not_listening_yet_quickly(tmp_path:
         "period_init_ms"] == 3000
 
 
-def test_a_recorder_started_beside_the_run_has_every_stream_from_its_first_sample(
+def test_a_runs_recording_has_every_stream_from_its_first_sample(
         tmp_path: Path) -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
