@@ -62,11 +62,6 @@ TAP_FRAME_SCHEMA = StreamSchema.build(CAN_FRAME_SCHEMA.name, (
 ))
 
 
-#: Sleep of :class:`RunTap`'s tap between drains of the embedded bus (s): about 40
-#: lockstep cycles at full speed per wake-up, well inside what the bus keeps for it.
-TAP_PACE_S = 0.01
-
-
 @dataclass
 class TapStats:
     """What a tap saw."""
@@ -95,19 +90,11 @@ class BusTap:
         the wire time of each frame
     sync_id : COB-ID of SYNC
     batch_cycles : cycles per put (default: the publisher's)
-    pace_s : after taking every frame the bus holds, sleep this long before the
-        next receive (0: wait in the receive, woken by each frame). Only for a bus
-        that keeps a reader's frames while it sleeps, however many (the embedded
-        bus: queued in the broker or held in the ring, never dropped): the tap then
-        takes a few hundred frames per wake-up instead of waking for each cycle,
-        and stays off the cores while the run's loop passes frames back and forth.
-        Frame times are the interface's and the bus order, so the recording does
-        not change.
     """
 
     def __init__(self, bus: can.BusABC, publisher: Publisher, ts_s: float, bitrate: int,
                  data_bitrate: int, sync_id: int = cob.SYNC_ID,
-                 batch_cycles: int | None = None, pace_s: float = 0.0) -> None:
+                 batch_cycles: int | None = None) -> None:
         if ts_s <= 0:
             raise ValueError(f"cycle time must be positive, not {ts_s}")
         self.bus = bus
@@ -119,10 +106,6 @@ class BusTap:
         self._bitrate, self._data_bitrate = bitrate, data_bitrate
         self._sync_id = sync_id
         self._batch = batch_cycles or publisher.options.batch_cycles
-        if pace_s < 0:
-            raise ValueError(f"tap pace must be >= 0, not {pace_s}")
-        self._pace_s = pace_s
-        self.wakeups = 0  # receives that found frames (what the pace cuts down)
         self._cycle = 0
         self._offset_s = 0.0  # wire time of the current cycle's frames so far
         self._cycle_bits = 0
@@ -160,20 +143,13 @@ class BusTap:
     def _run(self) -> None:
         last = time.monotonic()
         try:
-            recv, on_frame, stop, pace = self.bus.recv, self._on_frame, self._stop, self._pace_s
             while True:
-                msg = recv(0.05)
+                msg = self.bus.recv(0.05)
                 now = time.monotonic()
                 if msg is not None:
-                    self.wakeups += 1
-                    while msg is not None:  # everything the bus holds, without waiting
-                        on_frame(msg)
-                        msg = recv(0.0)
+                    self._on_frame(msg)
                     last = now
-                    if pace and not stop.is_set():
-                        stop.wait(pace)  # the bus keeps what arrives meanwhile
-                        continue
-                if stop.is_set() and (now - last >= self._quiet_s
+                if self._stop.is_set() and (now - last >= self._quiet_s
                                             or now >= self._drain_until):
                     break
         except (can.CanError, OSError) as err:
@@ -292,11 +268,8 @@ class RunTap:
         except BaseException:
             self.bus.shutdown()
             raise
-        # The embedded bus never drops a reader's frames: the tap may sleep between
-        # drains. A SocketCAN socket's receive buffer overflows instead; wait in it.
-        pace = TAP_PACE_S if bus_config.interface == "hilbench" else 0.0
         self.tap = BusTap(self.bus, self.publisher, ts_s, bus_config.bitrate,
-                          bus_config.data_bitrate, pace_s=pace).start()
+                          bus_config.data_bitrate).start()
         self._closed = False
 
     def close(self) -> TapStats:

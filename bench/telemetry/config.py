@@ -71,10 +71,6 @@ def socket_path(endpoint: str) -> Path | None:
 
 Role = Literal["publisher", "recorder"]
 
-#: How a publisher retries an endpoint that does not listen yet (Zenoh's
-#: ``connect/retry``, unless a ``--zenoh-config`` file sets it).
-CONNECT_RETRY = "{period_init_ms: 20, period_max_ms: 200, period_increase_factor: 2}"
-
 
 class TelemetryError(HilBenchError):
     """Telemetry could not be set up (bad endpoint, Zenoh refused the config)."""
@@ -126,13 +122,6 @@ class TelemetryConfig:
             conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
             # Always explicit: Zenoh's own peer default listens on every interface.
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-            if role == "publisher" and connect and json.loads(
-                    conf.get_json("connect/retry")) is None:
-                # A run starts its recorder beside the processes that publish: one may
-                # connect before the recorder listens. Zenoh's default retry (after 1 s,
-                # then slower) would hold their first put that long; the hand-off queue
-                # keeps the samples meanwhile either way.
-                conf.insert_json5("connect/retry", CONNECT_RETRY)
             multicast = json.loads(conf.get_json("scouting/multicast/enabled"))
             if self.zenoh_config is None or multicast is None:
                 conf.insert_json5("scouting/multicast/enabled", "false")
